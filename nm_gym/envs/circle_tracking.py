@@ -1,0 +1,468 @@
+"""``nm_gym/PA10CircleTracking-v0``: choose the speed along a circle near a singularity."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import ArrayLike, NDArray
+
+from nm_gym.errors import NmGymError, UnreachablePathError
+from nm_gym.kinematics import Pa10Kinematics
+from nm_gym.model import (
+    ACTIVE_JOINT_NAMES,
+    HOME_QPOS_DEG,
+    JOINT_NAMES,
+    JOINT_SPEED_LIMITS_RAD_S,
+    JOINT_TORQUE_LIMITS_NM,
+    limits_of,
+    load_model,
+)
+from nm_gym.path import CirclePath, joint_path
+from nm_gym.ramp import quintic_ramp
+from nm_gym.tracking import PathTracker, SingularityError
+
+# det J of the 6x6 tip Jacobian is in m^3 (three rows in m/rad, three in rad/rad); the
+# observation divides it by this (about its value at the study's initial pose, 0.011).
+DET_J_SCALE_M3 = 0.01
+# Tracking error in the observation is in millimetres.
+_MM_PER_M = 1000.0
+
+# (name, unit, bound): the observation, field by field. The bound is the Box's
+# high (low = -high); values are clipped into it.
+OBSERVATION_FIELDS: tuple[tuple[str, str, float], ...] = (
+    *((f"q_{n}", "rad", math.pi * 1.5) for n in ACTIVE_JOINT_NAMES),
+    *((f"qdot_{n}", "rad/s", 100.0) for n in ACTIVE_JOINT_NAMES),
+    ("cos_q_star", "1", 1.0),
+    ("sin_q_star", "1", 1.0),
+    ("laps", "q*/(2 pi)", 1000.0),
+    ("det_j_scaled", f"det J / {DET_J_SCALE_M3} m^3", 1e4),
+    ("time_left_fraction", "1", 1.0),
+    ("ramp_factor", "1", 1.0),
+    ("last_command", "commanded qdot* / max_path_rate", 1.0),
+    ("peak_joint_speed", "rad/s", 1e3),
+    ("peak_joint_torque", "N m", 1e6),
+    ("tracking_error", "mm", 1e6),
+    ("work", "J", 1e9),
+)
+OBS_INDEX: dict[str, int] = {name: i for i, (name, _, _) in enumerate(OBSERVATION_FIELDS)}
+
+LIMIT_FLAGS = ("singular", "joint_speed_limit", "joint_torque_limit", "joint_position_limit")
+
+
+def _finite(name: str, value: Any) -> float:
+    try:
+        out = float(value)
+    except (TypeError, ValueError) as exc:
+        raise NmGymError(f"{name} must be a number, got {value!r}") from exc
+    if not math.isfinite(out):
+        raise NmGymError(f"{name} must be finite, got {value!r}")
+    return out
+
+
+def _positive(name: str, value: Any) -> float:
+    out = _finite(name, value)
+    if out <= 0.0:
+        raise NmGymError(f"{name} must be > 0, got {value!r}")
+    return out
+
+
+def _non_negative(name: str, value: Any) -> float:
+    out = _finite(name, value)
+    if out < 0.0:
+        raise NmGymError(f"{name} must be >= 0, got {value!r}")
+    return out
+
+
+def _per_joint_limits(name: str, value: ArrayLike | str | None, defaults: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """``"pa10"`` -> the PA-10's, ``None`` -> off, a number or 7 numbers (S1..W2) -> those."""
+    if value is None:
+        return None
+    if isinstance(value, str):
+        if value != "pa10":
+            raise NmGymError(f'{name} must be "pa10", None, a number or 7 numbers (S1..W2), got {value!r}')
+        return limits_of(defaults)
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim == 0:
+        arr = np.full(len(JOINT_NAMES), float(arr))
+    if arr.shape != (len(JOINT_NAMES),) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise NmGymError(f"{name} must be positive and finite, one number or 7 (S1..W2), got {value!r}")
+    return limits_of(arr)
+
+
+class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
+    """The PA-10's tip tracks a 0.2 m circle near its shoulder singularity; the agent sets the speed.
+
+    ## Description
+    A Mitsubishi PA-10 arm with S3 locked (6R: S1 S2 E1 E2 W1 W2) moves its tip around a
+    horizontal circle that starts 0.07 m from the shoulder singularity P (wrist centre
+    on the S1 axis), holding the tip orientation. A resolved-rate loop with feedback
+    ``kp`` follows the path (:mod:`nm_gym.tracking`); joint torques come from MuJoCo
+    inverse dynamics. The only decision is the path rate ``qdot*`` (rad/s of path
+    angle). Near P a constant rate drives joint speeds and torques up; natural motion
+    (``qdot* = b det J``) slows down by itself.
+
+    ## Action space
+    ``Box(-1, 1, (1,), float32)``: the commanded path rate, ``c = (a + 1) / 2 *
+    max_path_rate`` in [0, max_path_rate] rad/s, or ``c = a * max_path_rate`` when
+    ``signed_rate=True``. Out-of-range actions are clipped; NaN raises ``NmGymError``.
+    The env then applies, to every policy alike: (1) a linear blend inside the control
+    step from the previous command to the new one, so ``qddot*`` stays bounded and a
+    change of command gives no torque impulse (a step of command becomes a ramp of
+    ``control_dt`` seconds); (2) the study's start/stop protocol, ``qdot* = rho(t) c``
+    with the quintic ``rho`` of :func:`nm_gym.ramp.quintic_ramp` over the first and last
+    ``ramp_time`` seconds (``ramp=False`` switches it off). The episode starts at rest.
+
+    ## Observation space
+    ``Box(-high, high, (23,), float32)``; fields in :data:`OBSERVATION_FIELDS` order:
+
+    | index | field | unit |
+    |---|---|---|
+    | 0-5 | joint angles S1 S2 E1 E2 W1 W2 | rad |
+    | 6-11 | joint rates | rad/s |
+    | 12, 13 | cos q*, sin q* (path phase) | 1 |
+    | 14 | laps travelled, q*/(2 pi) | 1 |
+    | 15 | det J / DET_J_SCALE_M3 (0.01 m^3) | 1 |
+    | 16 | time left / duration | 1 |
+    | 17 | ramp factor rho(t) now | 1 |
+    | 18 | last command c / max_path_rate (before the ramp) | 1 |
+    | 19 | running peak joint speed | rad/s |
+    | 20 | running peak joint torque | N m |
+    | 21 | tip position error norm | mm |
+    | 22 | work so far | J |
+
+    CS (``c`` constant) and NM (``c = b det J``, det J from index 15) are both
+    functions of the observation alone.
+
+    ## Rewards
+    Per step, with increments over the step (``d``) of the episode quantities:
+    ``reward = w_distance d(distance) - w_torque d(peak |tau|) - w_work d(work)
+    - w_speed d(peak |qdot|)``, where distance = radius * (q* advanced) (m), peaks
+    are over joints and time (N m, rad/s), work = integral of sum_i |tau_i qdot_i| (J).
+    The episode sum is therefore ``w_distance distance - w_torque peak|tau| - w_work
+    work - w_speed peak|qdot|``. A limit termination also charges ``violation_penalty``
+    once (default 0). Every term is in ``info``.
+
+    ## Starting state
+    The study's pose ``initial_qpos_deg`` (S3 must be 0), at rest, q* = 0, plus a
+    uniform perturbation of +-``initial_qpos_noise_deg`` on the active joints drawn
+    from ``self.np_random`` (default 0: deterministic). The circle, its frame and P are
+    rebuilt from each initial pose.
+
+    ## Episode end
+    ``terminated`` when ``duration`` seconds have passed (the task ends; time is in the
+    observation), or when a limit is crossed, flagged in ``info``: ``joint_speed_limit``,
+    ``joint_torque_limit``, ``joint_position_limit``, or ``singular`` (the command would
+    need joint rates above ``singular_joint_speed``: the step stops at the last good
+    sample instead of diverging). ``truncated`` is never set by the env.
+
+    ## Arguments
+    radius (m, 0.2), duration (s, 60), ramp_time (s, 15), ramp (True), kp (1/s, 15),
+    initial_qpos_deg (7 values S1..W2, the study's [15, -37, 0, 80, 15, -45, -15]),
+    initial_qpos_noise_deg (0), control_dt (s, 0.05), n_substeps (inner steps per
+    control step, 1: RK4 at 20 Hz, within 1% of a 1 kHz run on CS-1), max_path_rate
+    (rad/s, 4), signed_rate (False), gravity (False), viscous_friction (False),
+    armature (False), w_distance (1/m, 1), w_torque (1/(N m), 1), w_work (1/J, 0.1),
+    w_speed (s/rad, 0), violation_penalty (0), joint_speed_limits ("pa10" rad/s, a
+    number, 7 numbers, or None for off), joint_torque_limits ("pa10" N m, ...),
+    position_limits (True), singular_joint_speed (rad/s, 50), render_mode (None or
+    "rgb_array"), width, height (px, 640 x 480).
+
+    ## Rendering
+    ``rgb_array`` uses MuJoCo's offscreen renderer with the path drawn; headless
+    machines need ``MUJOCO_GL=egl`` (GPU) or ``MUJOCO_GL=osmesa`` (CPU, Debian's
+    ``libosmesa6``) set before mujoco is imported.
+
+    ## Version history
+    v0: initial release.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+
+    def __init__(
+        self,
+        *,
+        radius: float = 0.2,
+        duration: float = 60.0,
+        ramp_time: float = 15.0,
+        ramp: bool = True,
+        kp: float = 15.0,
+        initial_qpos_deg: ArrayLike = HOME_QPOS_DEG,
+        initial_qpos_noise_deg: float = 0.0,
+        control_dt: float = 0.05,
+        n_substeps: int = 1,
+        max_path_rate: float = 4.0,
+        signed_rate: bool = False,
+        gravity: bool = False,
+        viscous_friction: bool = False,
+        armature: bool = False,
+        w_distance: float = 1.0,
+        w_torque: float = 1.0,
+        w_work: float = 0.1,
+        w_speed: float = 0.0,
+        violation_penalty: float = 0.0,
+        joint_speed_limits: ArrayLike | str | None = "pa10",
+        joint_torque_limits: ArrayLike | str | None = "pa10",
+        position_limits: bool = True,
+        singular_joint_speed: float = 50.0,
+        render_mode: str | None = None,
+        width: int = 640,
+        height: int = 480,
+    ) -> None:
+        self.radius = _positive("radius", radius)
+        self.duration = _positive("duration", duration)
+        self.ramp_time = _non_negative("ramp_time", ramp_time)
+        self.ramp = bool(ramp)
+        if self.ramp and 2.0 * self.ramp_time > self.duration:
+            raise NmGymError(f"2 * ramp_time ({ramp_time!r} s) must not exceed duration ({duration!r} s)")
+        self.kp = _non_negative("kp", kp)
+        self.control_dt = _positive("control_dt", control_dt)
+        steps = self.duration / self.control_dt
+        self.max_steps = int(round(steps))
+        if self.max_steps < 1 or abs(steps - self.max_steps) > 1e-9 * steps:
+            raise NmGymError(f"duration ({duration!r} s) must be a whole number of control_dt ({control_dt!r} s)")
+        if isinstance(n_substeps, bool) or not isinstance(n_substeps, (int, np.integer)) or n_substeps < 1:
+            raise NmGymError(f"n_substeps must be a positive integer, got {n_substeps!r}")
+        self.n_substeps = int(n_substeps)
+        self.max_path_rate = _positive("max_path_rate", max_path_rate)
+        self.signed_rate = bool(signed_rate)
+        self.w_distance = _finite("w_distance", w_distance)
+        self.w_torque = _finite("w_torque", w_torque)
+        self.w_work = _finite("w_work", w_work)
+        self.w_speed = _finite("w_speed", w_speed)
+        self.violation_penalty = _finite("violation_penalty", violation_penalty)
+        self.singular_joint_speed = _positive("singular_joint_speed", singular_joint_speed)
+        self.initial_qpos_noise_deg = _non_negative("initial_qpos_noise_deg", initial_qpos_noise_deg)
+        self.position_limits = bool(position_limits)
+        self.speed_limits = _per_joint_limits("joint_speed_limits", joint_speed_limits, JOINT_SPEED_LIMITS_RAD_S)
+        self.torque_limits = _per_joint_limits("joint_torque_limits", joint_torque_limits, JOINT_TORQUE_LIMITS_NM)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise NmGymError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.render_mode = render_mode
+        self.width, self.height = int(width), int(height)
+
+        q_deg = np.asarray(initial_qpos_deg, dtype=np.float64) if np.ndim(initial_qpos_deg) == 1 else None
+        if q_deg is None or q_deg.shape != (len(JOINT_NAMES),):
+            raise NmGymError(f"initial_qpos_deg must hold 7 angles (S1..W2, degrees), got {initial_qpos_deg!r}")
+        if not np.all(np.isfinite(q_deg)):
+            raise NmGymError(f"initial_qpos_deg must be finite, got {q_deg.tolist()}")
+        if q_deg[JOINT_NAMES.index("S3")] != 0.0:
+            raise NmGymError(f"S3 is locked at 0 in this env; initial_qpos_deg has S3 = {q_deg[2]!r}")
+        self.initial_qpos_deg = q_deg
+
+        self.model = load_model(gravity=bool(gravity), viscous_friction=bool(viscous_friction), armature=bool(armature), scene=True)
+        self.gravity, self.viscous_friction, self.armature = bool(gravity), bool(viscous_friction), bool(armature)
+        self.kin = Pa10Kinematics(self.model)
+        self.joint_range_rad = np.array([self.model.joint(n).range for n in ACTIVE_JOINT_NAMES])
+        self._q0_nominal = np.deg2rad(q_deg[[JOINT_NAMES.index(n) for n in ACTIVE_JOINT_NAMES]])
+        bad = (self._q0_nominal < self.joint_range_rad[:, 0]) | (self._q0_nominal > self.joint_range_rad[:, 1])
+        if np.any(bad):
+            raise NmGymError(f"initial_qpos_deg {q_deg.tolist()} is outside the joint limits of {[ACTIVE_JOINT_NAMES[i] for i in np.flatnonzero(bad)]}")
+        # Reject a circle the arm cannot follow (out of reach, through a singularity, or
+        # past a joint limit): one lap of IK continuation from the nominal pose.
+        path = self._make_path(self._q0_nominal)
+        try:
+            joint_path(self.kin, path, self._q0_nominal, np.linspace(0.0, 2.0 * np.pi, 721), self.joint_range_rad)
+        except UnreachablePathError as exc:
+            raise UnreachablePathError(f"the arm cannot follow a circle of radius {self.radius} m from {q_deg.tolist()} deg: {exc}") from exc
+
+        # Plain-float copies for the per-step checks.
+        self._speed_limits = None if self.speed_limits is None else self.speed_limits.tolist()
+        self._torque_limits = None if self.torque_limits is None else self.torque_limits.tolist()
+        self._joint_range = [tuple(r) for r in self.joint_range_rad.tolist()]
+
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self._obs_high = np.array([b for _, _, b in OBSERVATION_FIELDS], dtype=np.float32)
+        self.observation_space = spaces.Box(-self._obs_high, self._obs_high, dtype=np.float32)
+
+        self.path = path
+        self.tracker = PathTracker(self.kin, path, self.kp, self.singular_joint_speed)
+        self._renderer: mujoco.Renderer | None = None
+        self._step = 0
+        self._command = 0.0
+        self._done = True
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _make_path(self, q0: NDArray[np.float64]) -> CirclePath:
+        self.kin.set_qpos(q0)
+        return CirclePath.from_initial_pose(
+            self.kin.tip_position.copy(), self.kin.wrist_centre.copy(), self.kin.tip_rotation.copy(), self.radius
+        )
+
+    def _ramp(self, t: float) -> tuple[float, float]:
+        return quintic_ramp(t, self.duration, self.ramp_time) if self.ramp else (1.0, 0.0)
+
+    def _get_obs(self) -> NDArray[np.float32]:
+        tr = self.tracker
+        m = tr.metrics
+        t = tr.time_s
+        obs = np.empty(len(OBSERVATION_FIELDS), dtype=np.float64)
+        obs[0:6] = tr.q_rad
+        obs[6:12] = tr.qdot_rad_s
+        s = tr.q_star_rad
+        obs[12:23] = (
+            math.cos(s),
+            math.sin(s),
+            s / (2.0 * math.pi),
+            tr.det_j / DET_J_SCALE_M3,
+            max(self.duration - t, 0.0) / self.duration,
+            self._ramp(t)[0],
+            self._command / self.max_path_rate,
+            m.peak_joint_speed_rad_s,
+            m.peak_joint_torque_nm,
+            tr.tracking_error_m * _MM_PER_M,
+            m.work_j,
+        )
+        return np.clip(obs, -self._obs_high, self._obs_high).astype(np.float32)
+
+    def _metrics_info(self) -> dict[str, Any]:
+        tr = self.tracker
+        m = tr.metrics
+        return {
+            "time_s": tr.time_s,
+            "q_star_rad": tr.q_star_rad,
+            "path_rate_rad_s": tr.q_star_dot_rad_s,
+            "path_speed_m_s": self.radius * tr.q_star_dot_rad_s,
+            "command_rad_s": self._command,
+            "det_j": tr.det_j,
+            "joint_speed_rad_s": tr.qdot_rad_s,
+            "joint_torque_nm": tr.tau_nm,
+            "distance_m": self.radius * tr.q_star_rad,
+            "peak_joint_speed_rad_s": m.peak_joint_speed_rad_s,
+            "peak_joint_speed_joint": ACTIVE_JOINT_NAMES[m.peak_joint_speed_joint],
+            "peak_joint_torque_nm": m.peak_joint_torque_nm,
+            "peak_joint_torque_joint": ACTIVE_JOINT_NAMES[m.peak_joint_torque_joint],
+            "work_j": m.work_j,
+            "max_tracking_error_m": m.max_tracking_error_m,
+            "min_abs_det_j": m.min_abs_det_j,
+        }
+
+    def action_to_rate(self, action: ArrayLike) -> float:
+        """Commanded path rate (rad/s) for an action, after clipping to [-1, 1]."""
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.size != 1:
+            raise NmGymError(f"action must hold one number, got {action!r}")
+        x = float(a[0])
+        if math.isnan(x):
+            raise NmGymError(f"action is NaN: {action!r}")
+        x = min(max(x, -1.0), 1.0)
+        return x * self.max_path_rate if self.signed_rate else 0.5 * (x + 1.0) * self.max_path_rate
+
+    def rate_to_action(self, rate_rad_s: float) -> NDArray[np.float32]:
+        """Inverse of :meth:`action_to_rate` (clipped), for scripted policies."""
+        x = rate_rad_s / self.max_path_rate if self.signed_rate else 2.0 * rate_rad_s / self.max_path_rate - 1.0
+        return np.array([min(max(x, -1.0), 1.0)], dtype=np.float32)
+
+    # -- Gymnasium API ------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        super().reset(seed=seed)
+        q0 = self._q0_nominal
+        if self.initial_qpos_noise_deg > 0.0:
+            noise = np.deg2rad(self.initial_qpos_noise_deg)
+            q0 = q0 + self.np_random.uniform(-noise, noise, size=q0.shape)
+            self.path = self._make_path(q0)
+            self.tracker = PathTracker(self.kin, self.path, self.kp, self.singular_joint_speed)
+        self.tracker.reset(q0)
+        self._step = 0
+        self._command = 0.0
+        self._done = False
+        info = self._metrics_info()
+        info.update({flag: False for flag in LIMIT_FLAGS})
+        return self._get_obs(), info
+
+    def step(self, action: ArrayLike) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        if self._done:
+            raise NmGymError("step() called on a finished episode; call reset() first")
+        command = self.action_to_rate(action)
+        tr = self.tracker
+        m = tr.metrics
+        before = (tr.q_star_rad, m.peak_joint_torque_nm, m.work_j, m.peak_joint_speed_rad_s)
+        t0, c0, dt = tr.time_s, self._command, self.control_dt
+        dc = (command - c0) / dt
+        duration, ramp_time, ramp = self.duration, self.ramp_time, self.ramp
+
+        def rate(t: float) -> tuple[float, float]:
+            c = c0 + dc * (t - t0)
+            if not ramp:
+                return c, dc
+            rho, rho_dot = quintic_ramp(t, duration, ramp_time)
+            return rho * c, rho_dot * c + rho * dc
+
+        singular = False
+        try:
+            tr.advance(rate, dt, self.n_substeps)
+        except SingularityError:
+            singular = True
+        self._command = command
+        self._step += 1
+
+        flags = {
+            "singular": singular,
+            "joint_speed_limit": self._speed_limits is not None
+            and any(p > lim for p, lim in zip(m.joint_peak_speeds_rad_s, self._speed_limits)),
+            "joint_torque_limit": self._torque_limits is not None
+            and any(p > lim for p, lim in zip(m.joint_peak_torques_nm, self._torque_limits)),
+            "joint_position_limit": self.position_limits
+            and any(not lo <= q <= hi for q, (lo, hi) in zip(tr.q_rad.tolist(), self._joint_range)),
+        }
+        violated = any(flags.values())
+        terminated = violated or self._step >= self.max_steps
+
+        reward, info = self._get_rew(before, violated)
+        info.update(self._metrics_info())
+        info.update(flags)
+        self._done = terminated
+        return self._get_obs(), reward, terminated, False, info
+
+    def _get_rew(self, before: tuple[float, float, float, float], violated: bool) -> tuple[float, dict[str, float]]:
+        """Reward and its terms for one step, from increments of the episode quantities."""
+        tr = self.tracker
+        m = tr.metrics
+        s0, peak_tau0, work0, peak_v0 = before
+        distance_reward = self.w_distance * self.radius * (tr.q_star_rad - s0)
+        torque_cost = self.w_torque * (m.peak_joint_torque_nm - peak_tau0)
+        work_cost = self.w_work * (m.work_j - work0)
+        speed_cost = self.w_speed * (m.peak_joint_speed_rad_s - peak_v0)
+        violation_cost = self.violation_penalty if violated else 0.0
+        reward = distance_reward - torque_cost - work_cost - speed_cost - violation_cost
+        return reward, {
+            "reward_distance": distance_reward,
+            "reward_torque": -torque_cost,
+            "reward_work": -work_cost,
+            "reward_speed": -speed_cost,
+            "reward_violation": -violation_cost,
+        }
+
+    def render(self) -> NDArray[np.uint8] | None:
+        if self.render_mode is None:
+            gym.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array' to make()")
+            return None
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, height=self.height, width=self.width)
+        data = self.kin.data
+        mujoco.mj_forward(self.model, data)
+        self._renderer.update_scene(data, camera="overview")
+        scene = self._renderer.scene
+        points = self.path.sample(121)
+        for a, b in zip(points[:-1], points[1:]):
+            if scene.ngeom >= scene.maxgeom:
+                break
+            geom = scene.geoms[scene.ngeom]
+            mujoco.mjv_initGeom(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), np.zeros(9), np.array([1.0, 0.6, 0.1, 1.0], dtype=np.float32))
+            mujoco.mjv_connector(geom, mujoco.mjtGeom.mjGEOM_CAPSULE, 0.003, a, b)
+            scene.ngeom += 1
+        return self._renderer.render()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_renderer"] = None  # holds a GL context; rebuilt on the next render()
+        return state

@@ -1,0 +1,273 @@
+"""Resolved-rate path tracking with inverse-dynamics torques (study Sec. 3).
+
+The tip follows ``x_d(q*)`` with the reference twist (study, with the error sign
+corrected as PAPER.md explains)
+
+    v_ref = [t_v*(q*) qdot* + kp (x_d - x);  kp e_o],     e_o: orientation error to R_d,
+
+and the joints move at ``qdot = J^-1 v_ref``. The path rate ``qdot*(t)`` is supplied by
+the caller as a function of time (the environment passes its ramped, interpolated
+command, so ``qddot*`` is bounded and torques stay free of impulses).
+
+Integration: every inner step of ``h`` seconds is a classical fourth-order Runge-Kutta
+step of ``q`` (the closed loop above is the ODE) and a Simpson step of ``q*``. After
+each inner step the tracker *samples* the motion: joint rates; joint accelerations from
+the exact time derivative of ``v_ref``, using ``d(x_d - x)/dt = -kp (x_d - x)``,
+
+    qddot = J^-1 (a_ref - Jdot qdot),
+    a_ref = [dt_v*/dq* qdot*^2 + t_v* qddot* - kp^2 (x_d - x);  -kp^2 e_o],
+
+(no finite differences); and joint torques from MuJoCo inverse dynamics
+(``mj_rne``: ``M qddot + c``, plus gravity, armature and damping as the model sets
+them, i.e. what ``mj_inverse`` returns for this unconstrained arm). Peaks and work are taken over these samples; work is the trapezoidal integral
+of ``sum_i |tau_i qdot_i|``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg.lapack import dgetrf, dgetrs
+
+from nm_gym.kinematics import Pa10Kinematics
+from nm_gym.path import CirclePath
+
+# (path rate qdot* [rad/s], path acceleration qddot* [rad/s^2]) at a time [s].
+RateFunction = Callable[[float], tuple[float, float]]
+
+
+class SingularityError(RuntimeError):
+    """The commanded path rate needs joint rates beyond the tracker's bound."""
+
+
+@dataclass
+class TrackingMetrics:
+    """Running episode metrics over the active joints and all samples so far.
+
+    Joint indices are positions in the active-joint tuple (S1 S2 E1 E2 W1 W2).
+    """
+
+    peak_joint_speed_rad_s: float = 0.0
+    peak_joint_speed_joint: int = 0
+    peak_joint_torque_nm: float = 0.0
+    peak_joint_torque_joint: int = 0
+    work_j: float = 0.0
+    max_tracking_error_m: float = 0.0
+    min_abs_det_j: float = math.inf
+    # Per active joint, for limit checks.
+    joint_peak_speeds_rad_s: list[float] = field(default_factory=list)
+    joint_peak_torques_nm: list[float] = field(default_factory=list)
+
+
+class PathTracker:
+    """Integrates the joints along a :class:`CirclePath` and samples rates and torques.
+
+    After :meth:`reset` and every :meth:`advance`, the attributes describe the latest
+    sample: ``time_s``, ``q_rad``, ``qdot_rad_s``, ``qddot_rad_s2``, ``tau_nm`` (active
+    joints), ``q_star_rad``, ``q_star_dot_rad_s``, ``det_j`` (m^3, the 6x6 Jacobian's
+    determinant), ``tracking_error_m``, ``power_w`` and the running ``metrics``.
+
+    Args:
+        kin: kinematics of the model used for both Jacobians and inverse dynamics.
+        path: the tip path (base frame).
+        kp_1_s: position/orientation feedback gain (1/s).
+        singular_joint_speed_rad_s: a joint rate above this, or a singular J, raises
+            :class:`SingularityError` instead of diverging.
+    """
+
+    def __init__(
+        self,
+        kin: Pa10Kinematics,
+        path: CirclePath,
+        kp_1_s: float,
+        singular_joint_speed_rad_s: float,
+    ) -> None:
+        self.kin = kin
+        self.path = path
+        self.kp = float(kp_1_s)
+        self.singular_speed = float(singular_joint_speed_rad_s)
+        # Plain-float copies: centre, r x_a, r y_a; the rows of R_d.
+        self._circle = (
+            tuple(path.centre_m.tolist()),
+            tuple((path.radius_m * path.rot_base_circle[:, 0]).tolist()),
+            tuple((path.radius_m * path.rot_base_circle[:, 1]).tolist()),
+        )
+        self._rd = tuple(tuple(row) for row in path.rot_base_tip.tolist())
+        self._a_ref = np.zeros(6)
+        # Latest evaluation of `_rates`: LU of J and the errors there.
+        self._lu = np.eye(kin.n)
+        self._piv = np.zeros(kin.n, dtype=np.int32)
+        self._err = (0.0,) * 6  # position (m) and orientation (rad) error, base frame
+        self._rne = np.zeros(kin.model.nv)
+        armature = kin.model.dof_armature[kin.active]
+        damping = kin.model.dof_damping[kin.active]
+        self._armature = armature.copy() if np.any(armature) else None
+        self._damping = damping.copy() if np.any(damping) else None
+        self.metrics = TrackingMetrics()
+        self.time_s = 0.0
+        self.q_rad = np.zeros(kin.n)
+        self.qdot_rad_s = np.zeros(kin.n)
+        self.qddot_rad_s2 = np.zeros(kin.n)
+        self.tau_nm = np.zeros(kin.n)
+        self.q_star_rad = 0.0
+        self.q_star_dot_rad_s = 0.0
+        self.det_j = 0.0
+        self.tracking_error_m = 0.0
+        self.power_w = 0.0
+
+    # -- the closed loop ------------------------------------------------------------------------
+    # The 3-vector algebra below is in plain floats: at this size it is several times
+    # faster than numpy calls, and this runs five times per environment step.
+    def _rates(self, q: NDArray[np.float64], q_star: float, q_star_dot: float) -> NDArray[np.float64]:
+        """Joint rates ``J^-1 v_ref`` at ``q``; keeps the LU of J and the errors."""
+        kin = self.kin
+        kin.set_qpos(q)
+        jac = kin.jacobian()
+        c, s = math.cos(q_star), math.sin(q_star)
+        (cx, cy, cz), (ax, ay, az), (bx, by, bz) = self._circle
+        x, y, z = kin.tip_position.tolist()
+        ex, ey, ez = cx + c * ax + s * bx - x, cy + c * ay + s * by - y, cz + c * az + s * bz - z
+        # Orientation error, base frame: 0.5 sum_i r_i x rd_i = 0.5 vee(M^T - M), M = R Rd^T
+        # (small-angle form: exact axis, magnitude sin(angle)).
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = kin.tip_rotation.ravel().tolist()
+        (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = self._rd
+        m01 = r00 * d10 + r01 * d11 + r02 * d12
+        m02 = r00 * d20 + r01 * d21 + r02 * d22
+        m10 = r10 * d00 + r11 * d01 + r12 * d02
+        m12 = r10 * d20 + r11 * d21 + r12 * d22
+        m20 = r20 * d00 + r21 * d01 + r22 * d02
+        m21 = r20 * d10 + r21 * d11 + r22 * d12
+        ox, oy, oz = 0.5 * (m12 - m21), 0.5 * (m20 - m02), 0.5 * (m01 - m10)
+        self._err = (ex, ey, ez, ox, oy, oz)
+        kp, ts, tc = self.kp, -s * q_star_dot, c * q_star_dot  # t_v* qdot* = r (ts x_a + tc y_a)
+        v_ref = (
+            ts * ax + tc * bx + kp * ex,
+            ts * ay + tc * by + kp * ey,
+            ts * az + tc * bz + kp * ez,
+            kp * ox,
+            kp * oy,
+            kp * oz,
+        )
+        lu, piv, info = dgetrf(jac)
+        if info != 0:
+            raise SingularityError(f"J is singular at q = {np.round(q, 6).tolist()} rad")
+        self._lu, self._piv = lu, piv
+        qdot, _ = dgetrs(lu, piv, v_ref)
+        return qdot
+
+    def _check(self, qdot: NDArray[np.float64], q_star_dot: float) -> None:
+        """Raise :class:`SingularityError` when ``qdot`` is unbounded or non-finite."""
+        peak = max(map(abs, qdot.tolist()))
+        if not peak <= self.singular_speed:  # also catches NaN
+            raise SingularityError(
+                f"path rate {q_star_dot:.6g} rad/s needs a joint speed of {peak:.6g} rad/s near "
+                f"det J = {self._det_from_lu():.3e} m^3 (bound {self.singular_speed} rad/s)"
+            )
+
+    def _det_from_lu(self) -> float:
+        """det J from the latest LU factors (product of U's diagonal, sign of the pivots)."""
+        swaps = sum(i != p for i, p in enumerate(self._piv.tolist()))
+        det = math.prod(self._lu.diagonal().tolist())
+        return -det if swaps % 2 else det
+
+    def _sample(self, time_s: float, q: NDArray[np.float64], qdot: NDArray[np.float64], q_star: float, q_star_dot: float, q_star_ddot: float) -> None:
+        """Accelerations, torques and errors at the pose `_rates` was last called at."""
+        kin, kp2 = self.kin, self.kp * self.kp
+        c, s = math.cos(q_star), math.sin(q_star)
+        _, (ax, ay, az), (bx, by, bz) = self._circle
+        ex, ey, ez, ox, oy, oz = self._err
+        # dt_v*/dq* qdot*^2 + t_v* qddot* = r (ua x_a + ub y_a); dt_v*/dq* = -r (cos x_a + sin y_a).
+        sd2 = q_star_dot * q_star_dot
+        ua, ub = -s * q_star_ddot - c * sd2, c * q_star_ddot - s * sd2
+        a_ref = self._a_ref
+        a_ref[:] = (
+            ua * ax + ub * bx - kp2 * ex,
+            ua * ay + ub * by - kp2 * ey,
+            ua * az + ub * bz - kp2 * ez,
+            -kp2 * ox,
+            -kp2 * oy,
+            -kp2 * oz,
+        )
+        a_ref -= kin.jacobian_dot_qdot(qdot)  # also sets qvel and the velocity stages
+        qddot, _ = dgetrs(self._lu, self._piv, a_ref)
+        # Inverse dynamics: RNE gives M qddot + c (+ gravity unless disabled); armature and
+        # viscous friction are added as mj_inverse would. The arm has no constraints.
+        data = kin.data
+        data.qacc[kin.active] = qddot
+        rne = self._rne
+        mujoco.mj_rne(kin.model, data, 1, rne)
+        tau = np.array(rne[kin.active])
+        if self._armature is not None:
+            tau += self._armature * qddot
+        if self._damping is not None:
+            tau += self._damping * qdot
+        qdot_l, tau_l = qdot.tolist(), tau.tolist()
+        power = sum(abs(a * b) for a, b in zip(tau_l, qdot_l))
+        err = math.sqrt(ex * ex + ey * ey + ez * ez)
+        det_j = self._det_from_lu()
+
+        m = self.metrics
+        m.work_j += 0.5 * (time_s - self.time_s) * (power + self.power_w)
+        speeds = [abs(v) for v in qdot_l]
+        peak = max(speeds)
+        if peak > m.peak_joint_speed_rad_s:
+            m.peak_joint_speed_rad_s, m.peak_joint_speed_joint = peak, speeds.index(peak)
+        m.joint_peak_speeds_rad_s = [a if a > b else b for a, b in zip(speeds, m.joint_peak_speeds_rad_s)]
+        torques = [abs(v) for v in tau_l]
+        peak = max(torques)
+        if peak > m.peak_joint_torque_nm:
+            m.peak_joint_torque_nm, m.peak_joint_torque_joint = peak, torques.index(peak)
+        m.joint_peak_torques_nm = [a if a > b else b for a, b in zip(torques, m.joint_peak_torques_nm)]
+        if err > m.max_tracking_error_m:
+            m.max_tracking_error_m = err
+        if abs(det_j) < m.min_abs_det_j:
+            m.min_abs_det_j = abs(det_j)
+
+        self.time_s, self.q_rad, self.qdot_rad_s, self.qddot_rad_s2, self.tau_nm = time_s, q, qdot, qddot, tau
+        self.q_star_rad, self.q_star_dot_rad_s = q_star, q_star_dot
+        self.det_j, self.tracking_error_m, self.power_w = det_j, err, power
+
+    # -- public -------------------------------------------------------------------------------
+    def reset(self, q0_rad: NDArray[np.float64], q_star0_rad: float = 0.0) -> None:
+        """Start at rest at ``q0_rad`` (active joints, Radians), path position ``q_star0_rad``."""
+        q0 = np.array(q0_rad, dtype=np.float64)
+        self.metrics = TrackingMetrics(joint_peak_speeds_rad_s=[0.0] * self.kin.n, joint_peak_torques_nm=[0.0] * self.kin.n)
+        self.time_s, self.power_w = 0.0, 0.0
+        qdot = self._rates(q0, q_star0_rad, 0.0)
+        self._check(qdot, 0.0)
+        self._sample(0.0, q0, qdot, q_star0_rad, 0.0, 0.0)
+
+    def advance(self, rate: RateFunction, duration_s: float, n_substeps: int) -> None:
+        """Integrate for ``duration_s`` seconds in ``n_substeps`` equal inner steps.
+
+        Args:
+            rate: ``t -> (qdot*, qddot*)`` over the interval; continuous in ``qdot*``.
+            duration_s: length of the interval (Seconds).
+            n_substeps: number of inner steps, each sampled at its end.
+
+        Raises:
+            SingularityError: the joint rates became unbounded; the attributes keep the
+                last good sample.
+        """
+        h = duration_s / n_substeps
+        t0 = self.time_s
+        q, s, sd, k1 = self.q_rad, self.q_star_rad, self.q_star_dot_rad_s, self.qdot_rad_s
+        for k in range(1, n_substeps + 1):
+            t_end = t0 + k * h
+            sd_mid, _ = rate(t_end - 0.5 * h)
+            sd_end, sdd_end = rate(t_end)
+            s_mid = s + 0.25 * h * (sd + sd_mid)  # trapezoid over the first half-step
+            s_end = s + h / 6.0 * (sd + 4.0 * sd_mid + sd_end)  # Simpson
+            k2 = self._rates(q + 0.5 * h * k1, s_mid, sd_mid)
+            k3 = self._rates(q + 0.5 * h * k2, s_mid, sd_mid)
+            k4 = self._rates(q + h * k3, s_end, sd_end)
+            q = q + h / 6.0 * (k1 + 2.0 * (k2 + k3) + k4)
+            s, sd = s_end, sd_end
+            k1 = self._rates(q, s, sd)
+            self._check(k1, sd)  # a blow-up in any stage shows here too, as inf or NaN
+            self._sample(t_end, q, k1, s, sd, sdd_end)
