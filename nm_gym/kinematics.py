@@ -163,7 +163,8 @@ def solve_ik(
     q_init_rad: NDArray[np.float64],
     *,
     tol_m: float = 1e-12,
-    max_iter: int = 30,
+    max_iter: int = 100,
+    max_step_rad: float = 0.2,
 ) -> NDArray[np.float64]:
     """Newton's method for the active joints that put the tip at a pose (base frame).
 
@@ -174,6 +175,8 @@ def solve_ik(
         q_init_rad: starting guess; Newton stays on its branch when it is close.
         tol_m: stop when the position and orientation errors are below this.
         max_iter: give up after this many iterations.
+        max_step_rad: largest joint change per iteration (longer Newton steps are scaled
+            down), which keeps Newton on its branch near singular poses.
 
     Raises:
         UnreachablePathError: no convergence, or a singular Jacobian on the way.
@@ -185,9 +188,11 @@ def solve_ik(
         if np.max(np.abs(err)) < tol_m:
             return q
         try:
-            q = q + np.linalg.solve(kin.jacobian(), err)
+            dq = np.linalg.solve(kin.jacobian(), err)
         except np.linalg.LinAlgError as exc:
             raise UnreachablePathError(f"singular Jacobian while solving IK for {np.round(position_m, 6).tolist()} m") from exc
+        longest = float(np.max(np.abs(dq)))
+        q = q + (dq if longest <= max_step_rad else dq * (max_step_rad / longest))
     raise UnreachablePathError(
         f"IK did not converge for tip position {np.round(position_m, 6).tolist()} m "
         f"(error {np.max(np.abs(err)):.3e} after {max_iter} iterations)"

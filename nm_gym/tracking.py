@@ -116,6 +116,7 @@ class PathTracker:
         self.tau_nm = np.zeros(kin.n)
         self.q_star_rad = 0.0
         self.q_star_dot_rad_s = 0.0
+        self.q_star_ddot_rad_s2 = 0.0
         self.det_j = 0.0
         self.tracking_error_m = 0.0
         self.power_w = 0.0
@@ -195,17 +196,7 @@ class PathTracker:
         )
         a_ref -= kin.jacobian_dot_qdot(qdot)  # also sets qvel and the velocity stages
         qddot, _ = dgetrs(self._lu, self._piv, a_ref)
-        # Inverse dynamics: RNE gives M qddot + c (+ gravity unless disabled); armature and
-        # viscous friction are added as mj_inverse would. The arm has no constraints.
-        data = kin.data
-        data.qacc[kin.active] = qddot
-        rne = self._rne
-        mujoco.mj_rne(kin.model, data, 1, rne)
-        tau = np.array(rne[kin.active])
-        if self._armature is not None:
-            tau += self._armature * qddot
-        if self._damping is not None:
-            tau += self._damping * qdot
+        tau = self._inverse_dynamics(qddot, qdot)
         qdot_l, tau_l = qdot.tolist(), tau.tolist()
         power = sum(abs(a * b) for a, b in zip(tau_l, qdot_l))
         err = math.sqrt(ex * ex + ey * ey + ez * ez)
@@ -218,19 +209,57 @@ class PathTracker:
         if peak > m.peak_joint_speed_rad_s:
             m.peak_joint_speed_rad_s, m.peak_joint_speed_joint = peak, speeds.index(peak)
         m.joint_peak_speeds_rad_s = [a if a > b else b for a, b in zip(speeds, m.joint_peak_speeds_rad_s)]
-        torques = [abs(v) for v in tau_l]
-        peak = max(torques)
-        if peak > m.peak_joint_torque_nm:
-            m.peak_joint_torque_nm, m.peak_joint_torque_joint = peak, torques.index(peak)
-        m.joint_peak_torques_nm = [a if a > b else b for a, b in zip(torques, m.joint_peak_torques_nm)]
+        self._fold_torque(tau_l)
         if err > m.max_tracking_error_m:
             m.max_tracking_error_m = err
         if abs(det_j) < m.min_abs_det_j:
             m.min_abs_det_j = abs(det_j)
 
         self.time_s, self.q_rad, self.qdot_rad_s, self.qddot_rad_s2, self.tau_nm = time_s, q, qdot, qddot, tau
-        self.q_star_rad, self.q_star_dot_rad_s = q_star, q_star_dot
+        self.q_star_rad, self.q_star_dot_rad_s, self.q_star_ddot_rad_s2 = q_star, q_star_dot, q_star_ddot
         self.det_j, self.tracking_error_m, self.power_w = det_j, err, power
+
+    def _inverse_dynamics(self, qddot: NDArray[np.float64], qdot: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Joint torques (N m) for ``qddot`` at the pose and rates already in ``kin.data``.
+
+        RNE gives ``M qddot + c`` (+ gravity unless disabled); armature and viscous
+        friction are added as ``mj_inverse`` would. The arm has no constraints.
+        """
+        kin = self.kin
+        kin.data.qacc[kin.active] = qddot
+        mujoco.mj_rne(kin.model, kin.data, 1, self._rne)
+        tau = np.array(self._rne[kin.active])
+        if self._armature is not None:
+            tau += self._armature * qddot
+        if self._damping is not None:
+            tau += self._damping * qdot
+        return tau
+
+    def _fold_torque(self, tau_l: list[float]) -> None:
+        m = self.metrics
+        torques = [abs(v) for v in tau_l]
+        peak = max(torques)
+        if peak > m.peak_joint_torque_nm:
+            m.peak_joint_torque_nm, m.peak_joint_torque_joint = peak, torques.index(peak)
+        m.joint_peak_torques_nm = [a if a > b else b for a, b in zip(torques, m.joint_peak_torques_nm)]
+
+    def _boundary_sample(self, q_star_ddot: float) -> None:
+        """Torques just after a control-step boundary, where the caller's qddot* may jump.
+
+        q, qdot and qdot* are continuous there; only ``t_v* qddot*`` in ``a_ref`` changes,
+        so ``qddot`` moves by ``J^-1 [t_v*; 0] (qddot*+ - qddot*-)``, reusing the last LU.
+        The torque peak sees this sample and the next work interval starts from its power.
+        """
+        jump = q_star_ddot - self.q_star_ddot_rad_s2
+        if jump == 0.0:
+            return
+        c, s = math.cos(self.q_star_rad), math.sin(self.q_star_rad)
+        _, (ax, ay, az), (bx, by, bz) = self._circle
+        ua, ub = -s * jump, c * jump
+        dq, _ = dgetrs(self._lu, self._piv, (ua * ax + ub * bx, ua * ay + ub * by, ua * az + ub * bz, 0.0, 0.0, 0.0))
+        tau_l = self._inverse_dynamics(self.qddot_rad_s2 + dq, self.qdot_rad_s).tolist()
+        self.power_w = sum(abs(a * b) for a, b in zip(tau_l, self.qdot_rad_s.tolist()))
+        self._fold_torque(tau_l)
 
     # -- public -------------------------------------------------------------------------------
     def reset(self, q0_rad: NDArray[np.float64], q_star0_rad: float = 0.0) -> None:
@@ -246,7 +275,8 @@ class PathTracker:
         """Integrate for ``duration_s`` seconds in ``n_substeps`` equal inner steps.
 
         Args:
-            rate: ``t -> (qdot*, qddot*)`` over the interval; continuous in ``qdot*``.
+            rate: ``t -> (qdot*, qddot*)`` over the interval; ``qdot*`` continuous with the
+                previous interval, ``qddot*`` may jump at its start (sampled on both sides).
             duration_s: length of the interval (Seconds).
             n_substeps: number of inner steps, each sampled at its end.
 
@@ -256,6 +286,7 @@ class PathTracker:
         """
         h = duration_s / n_substeps
         t0 = self.time_s
+        self._boundary_sample(rate(t0)[1])
         q, s, sd, k1 = self.q_rad, self.q_star_rad, self.q_star_dot_rad_s, self.qdot_rad_s
         for k in range(1, n_substeps + 1):
             t_end = t0 + k * h

@@ -161,16 +161,34 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     sample instead of diverging). ``truncated`` is never set by the env.
 
     ## Arguments
-    radius (m, 0.2), duration (s, 60), ramp_time (s, 15), ramp (True), kp (1/s, 15),
-    initial_qpos_deg (7 values S1..W2, the study's [15, -37, 0, 80, 15, -45, -15]),
-    initial_qpos_noise_deg (0), control_dt (s, 0.05), n_substeps (inner steps per
-    control step, 1: RK4 at 20 Hz, within 1% of a 1 kHz run on CS-1), max_path_rate
-    (rad/s, 4), signed_rate (False), gravity (False), viscous_friction (False),
-    armature (False), w_distance (1/m, 1), w_torque (1/(N m), 1), w_work (1/J, 0.1),
-    w_speed (s/rad, 0), violation_penalty (0), joint_speed_limits ("pa10" rad/s, a
-    number, 7 numbers, or None for off), joint_torque_limits ("pa10" N m, ...),
-    position_limits (True), singular_joint_speed (rad/s, 50), render_mode (None or
-    "rgb_array"), width, height (px, 640 x 480).
+    | argument | default | unit | meaning |
+    |---|---|---|---|
+    | radius | 0.2 | m | circle radius |
+    | duration | 60 | s | episode length |
+    | ramp_time | 15 | s | quintic start/stop blend at each end |
+    | ramp | True | | apply the blend (False: the command is used as is) |
+    | kp | 15 | 1/s | feedback gain of the tracking loop |
+    | initial_qpos_deg | [15, -37, 0, 80, 15, -45, -15] | deg | S1..W2; S3 must be 0 |
+    | initial_qpos_noise_deg | 0 | deg | uniform reset noise on the active joints |
+    | control_dt | 0.05 | s | one env step; duration must be a multiple |
+    | n_substeps | 1 | | RK4 inner steps per env step (50 = 1 kHz); 1 is within 1% of 1 kHz on CS-1 |
+    | max_path_rate | 4 | rad/s | action +1 maps to this path rate |
+    | signed_rate | False | | action -1 maps to -max_path_rate instead of 0 |
+    | gravity | False | | gravity in the inverse dynamics |
+    | viscous_friction | False | | joint viscous friction 1 N m s/rad |
+    | armature | False | | link-referred motor inertia |
+    | w_distance | 1 | 1/m | reward per metre of path |
+    | w_torque | 1 | 1/(N m) | cost per N m of peak joint torque |
+    | w_work | 0.1 | 1/J | cost per joule of work |
+    | w_speed | 0 | s/rad | cost per rad/s of peak joint speed |
+    | violation_penalty | 0 | | charged once when a limit terminates the episode |
+    | joint_speed_limits | pa10 | rad/s | "pa10" (S1..W2: 0.99 0.99 1.99 1.99 6.28 6.28 6.28), a number, 7 numbers, or None (off) |
+    | joint_torque_limits | pa10 | N m | "pa10" (158 158 68 68 17 17 17), a number, 7 numbers, or None |
+    | position_limits | True | | terminate at the model's joint position limits |
+    | singular_joint_speed | 50 | rad/s | joint rate treated as unbounded: terminates with ``singular`` |
+    | render_mode | None | | None or "rgb_array" |
+    | width | 640 | px | render width |
+    | height | 480 | px | render height |
 
     ## Rendering
     ``rgb_array`` uses MuJoCo's offscreen renderer with the path drawn; headless
@@ -299,12 +317,8 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     def _get_obs(self) -> NDArray[np.float32]:
         tr = self.tracker
         m = tr.metrics
-        t = tr.time_s
-        obs = np.empty(len(OBSERVATION_FIELDS), dtype=np.float64)
-        obs[0:6] = tr.q_rad
-        obs[6:12] = tr.qdot_rad_s
-        s = tr.q_star_rad
-        obs[12:23] = (
+        t, s = tr.time_s, tr.q_star_rad
+        tail = [
             math.cos(s),
             math.sin(s),
             s / (2.0 * math.pi),
@@ -316,8 +330,12 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             m.peak_joint_torque_nm,
             tr.tracking_error_m * _MM_PER_M,
             m.work_j,
-        )
-        return np.clip(obs, -self._obs_high, self._obs_high).astype(np.float32)
+        ]
+        obs = np.array(tr.q_rad.tolist() + tr.qdot_rad_s.tolist() + tail, dtype=np.float32)
+        # Only a diverging run gets near the bounds; clip then, so obs stays in the space.
+        if not (np.abs(obs) <= self._obs_high).all():
+            obs = np.clip(np.nan_to_num(obs), -self._obs_high, self._obs_high)
+        return obs
 
     def _metrics_info(self) -> dict[str, Any]:
         tr = self.tracker
@@ -343,10 +361,13 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
     def action_to_rate(self, action: ArrayLike) -> float:
         """Commanded path rate (rad/s) for an action, after clipping to [-1, 1]."""
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.size != 1:
-            raise NmGymError(f"action must hold one number, got {action!r}")
-        x = float(a[0])
+        if isinstance(action, np.ndarray) and action.shape == (1,):
+            x = float(action[0])  # the common case, kept cheap
+        else:
+            a = np.asarray(action, dtype=np.float64).reshape(-1)
+            if a.size != 1:
+                raise NmGymError(f"action must hold one number, got {action!r}")
+            x = float(a[0])
         if math.isnan(x):
             raise NmGymError(f"action is NaN: {action!r}")
         x = min(max(x, -1.0), 1.0)
@@ -409,13 +430,13 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             "joint_position_limit": self.position_limits
             and any(not lo <= q <= hi for q, (lo, hi) in zip(tr.q_rad.tolist(), self._joint_range)),
         }
-        violated = any(flags.values())
+        violated = flags["singular"] or flags["joint_speed_limit"] or flags["joint_torque_limit"] or flags["joint_position_limit"]
         terminated = violated or self._step >= self.max_steps
+        self._done = terminated
 
         reward, info = self._get_rew(before, violated)
         info.update(self._metrics_info())
         info.update(flags)
-        self._done = terminated
         return self._get_obs(), reward, terminated, False, info
 
     def _get_rew(self, before: tuple[float, float, float, float], violated: bool) -> tuple[float, dict[str, float]]:

@@ -1,0 +1,180 @@
+"""Calibrate the natural-motion gain ``b`` so that NM matches a target metric (NM-1/2/3).
+
+Distance, peak joint speed and peak joint torque all grow monotonically with ``b``
+(``qdot* = b det J`` scales every rate), so ``b`` is found by a bracketing root finder
+on ``metric(b) / target - 1``: the bracket grows geometrically from a first guess until
+the sign changes, then :func:`scipy.optimize.brentq` closes it. The achieved metric is
+re-checked against the target; a miss raises :class:`CalibrationError`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import gymnasium as gym
+from scipy.optimize import brentq
+
+from baselines.policies import NaturalMotion
+from baselines.rollout import EpisodeMetrics, rollout
+from nm_gym.errors import NmGymError
+
+# --match name -> EpisodeMetrics field (the study's NM-1, NM-2, NM-3).
+MATCH_METRICS: dict[str, str] = {
+    "distance": "distance_m",
+    "peak-speed": "peak_joint_speed_rad_s",
+    "peak-torque": "peak_joint_torque_nm",
+}
+# The study's criterion for "same as CS-1" (relative).
+DEFAULT_TOLERANCE = 0.002
+# A first guess for b ((rad/s)/m^3) when the caller has none: 0.1 rad/s at det J = 0.01 m^3.
+DEFAULT_B_GUESS = 10.0
+# brentq's tolerance on b, as a fraction of the metric tolerance. The metrics grow at
+# most about as b^2 (torque at high speed), so an error of tol/20 in b costs at most
+# ~tol/10 in the metric.
+_B_RTOL_FRACTION = 0.05
+_MAX_REFINEMENTS = 3
+
+
+class CalibrationError(NmGymError):
+    """No ``b`` reaches the target metric within the tolerance (e.g. only past a limit)."""
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Result of :func:`calibrate_nm`.
+
+    Attributes:
+        match: which metric was matched (a key of :data:`MATCH_METRICS`).
+        target: the target value of that metric (its unit: m, rad/s or N m).
+        b: the calibrated gain ((rad/s)/m^3).
+        metrics: the episode metrics at ``b``.
+        n_runs: episodes run (bracketing, root finding and checks).
+    """
+
+    match: str
+    target: float
+    b: float
+    metrics: EpisodeMetrics
+    n_runs: int
+
+    @property
+    def achieved(self) -> float:
+        """The matched metric at ``b``."""
+        return float(getattr(self.metrics, MATCH_METRICS[self.match]))
+
+    @property
+    def relative_error(self) -> float:
+        """``achieved / target - 1``."""
+        return self.achieved / self.target - 1.0
+
+
+def initial_b_guess(env: gym.Env, rate_rad_s: float) -> float:
+    """The ``b`` whose NM starts at CS's rate: ``rate / det J`` at the reset pose ((rad/s)/m^3).
+
+    A first guess for calibrating against a CS run at ``rate_rad_s``; det J is read
+    from the reset observation, as the policy would.
+
+    Raises:
+        NmGymError: det J at reset is zero or the rate is not positive.
+    """
+    obs, _ = env.reset()
+    det_j = float(NaturalMotion.det_j_m3(obs)[0])
+    if not (det_j != 0.0 and math.isfinite(det_j)) or not rate_rad_s > 0.0:
+        raise NmGymError(f"no first guess for b from rate {rate_rad_s!r} rad/s and det J {det_j!r} m^3")
+    return abs(rate_rad_s / det_j)
+
+
+def calibrate_nm(
+    env: gym.Env,
+    match: str,
+    target: float,
+    *,
+    b_guess: float = DEFAULT_B_GUESS,
+    tolerance: float = DEFAULT_TOLERANCE,
+    growth: float = 1.5,
+    max_expansions: int = 40,
+    progress: Callable[[str], None] | None = None,
+) -> Calibration:
+    """Find ``b`` such that NM's ``match`` metric equals ``target`` within ``tolerance``.
+
+    An episode that ends on a limit (singular, joint speed/torque/position) counts as
+    overshooting: limits are crossed only by going faster, i.e. by a larger ``b``.
+
+    Args:
+        env: the benchmark env (one instance, reused for every run).
+        match: ``"distance"`` (NM-1), ``"peak-speed"`` (NM-2) or ``"peak-torque"`` (NM-3).
+        target: target value (m, rad/s or N m), > 0; typically the CS run's metric.
+        b_guess: first ``b`` to try ((rad/s)/m^3), > 0.
+        tolerance: allowed relative miss of the achieved metric.
+        growth: factor by which the bracket grows per expansion, > 1.
+        max_expansions: give up bracketing after this many expansions.
+        progress: called with a one-line message after each run, if given.
+
+    Returns:
+        The calibrated ``b`` with its metrics.
+
+    Raises:
+        NmGymError: a bad argument (unknown ``match``, non-positive target or guess).
+        CalibrationError: the target could not be bracketed or matched.
+    """
+    if match not in MATCH_METRICS:
+        raise NmGymError(f"match must be one of {sorted(MATCH_METRICS)}, got {match!r}")
+    for name, value, low in (("target", target, 0.0), ("b_guess", b_guess, 0.0), ("tolerance", tolerance, 0.0), ("growth", growth, 1.0)):
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > low):
+            raise NmGymError(f"{name} must be a finite number > {low}, got {value!r}")
+    field = MATCH_METRICS[match]
+    runs: dict[float, EpisodeMetrics] = {}
+
+    def metrics_at(b: float) -> EpisodeMetrics:
+        if b not in runs:
+            runs[b] = rollout(env, NaturalMotion.from_env(env, b)).metrics
+            if progress is not None:
+                m = runs[b]
+                note = " (hit a limit)" if m.hit_limit else ""
+                progress(f"  b = {b:.6g}: {field} = {getattr(m, field):.6g}{note}")
+        return runs[b]
+
+    def excess(b: float) -> float:
+        m = metrics_at(b)
+        rel = getattr(m, field) / target - 1.0
+        return max(rel, 1.0) if m.hit_limit else rel
+
+    # Bracket: grow geometrically away from the guess until the sign changes.
+    lo = hi = float(b_guess)
+    f0 = excess(lo)
+    if f0 == 0.0:
+        return Calibration(match, float(target), lo, runs[lo], len(runs))
+    for _ in range(max_expansions):
+        if f0 < 0.0:
+            lo, hi = hi, hi * growth
+            if excess(hi) >= 0.0:
+                break
+        else:
+            lo, hi = lo / growth, lo
+            if excess(lo) <= 0.0:
+                break
+    else:
+        raise CalibrationError(
+            f"could not bracket {field} = {target!r} in {max_expansions} expansions from b = {b_guess!r} "
+            f"(last b in [{lo:.6g}, {hi:.6g}])"
+        )
+
+    rtol = _B_RTOL_FRACTION * tolerance
+    for _ in range(_MAX_REFINEMENTS):
+        b = float(brentq(excess, lo, hi, xtol=1e-12 * hi, rtol=rtol))
+        m = metrics_at(b)
+        if abs(getattr(m, field) / target - 1.0) <= tolerance and not m.hit_limit:
+            return Calibration(match, float(target), b, m, len(runs))
+        # Close in on the tightest bracket seen so far and try again with a finer tolerance.
+        below = [x for x in runs if x <= b and excess(x) < 0.0]
+        above = [x for x in runs if x >= b and excess(x) > 0.0]
+        if not below or not above:
+            break
+        lo, hi, rtol = max(below), min(above), rtol / 10.0
+    m = metrics_at(b)
+    raise CalibrationError(
+        f"NM cannot match {field} = {target:.6g} within {tolerance:.2%}: b = {b:.6g} gives "
+        f"{getattr(m, field):.6g}{' and hits a limit' if m.hit_limit else ''}"
+    )

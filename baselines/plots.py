@@ -1,0 +1,192 @@
+"""Figures of the reproduction: the study's Fig. 2/3 time series, the path, and the Pareto plot.
+
+Figures are built on :class:`matplotlib.figure.Figure` directly (no pyplot), so they
+render with the Agg canvas whatever backend the caller has and leave no global state.
+
+:func:`plot_pareto` takes any number of extra labelled points, so later work (a learned
+agent, the time-optimal profile) can be added to the same figure, e.g. from the saved
+``results/pareto.json`` with :func:`plot_pareto_from_json`.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+from numpy.typing import NDArray
+
+from baselines.rollout import EpisodeMetrics, TimeSeries
+from baselines.sweep import Sweep
+from nm_gym.model import ACTIVE_JOINT_NAMES
+from nm_gym.path import CirclePath
+
+_DPI = 150
+_FAMILY_STYLE = {"cs": ("CS family (swept rate)", "tab:blue"), "nm": ("NM family (swept b)", "tab:orange")}
+
+
+@dataclass(frozen=True)
+class ParetoPoint:
+    """A labelled point of the Pareto plot.
+
+    Attributes:
+        label: legend / annotation text, e.g. ``"CS-1"`` or ``"PPO"``.
+        distance_m: distance travelled along the path (Metres).
+        peak_joint_speed_rad_s: peak joint speed (rad/s).
+        peak_joint_torque_nm: peak joint torque (Newton metres).
+        marker: matplotlib marker.
+        color: matplotlib colour (``None``: black).
+    """
+
+    label: str
+    distance_m: float
+    peak_joint_speed_rad_s: float
+    peak_joint_torque_nm: float
+    marker: str = "o"
+    color: str | None = None
+
+    @classmethod
+    def from_metrics(cls, label: str, metrics: EpisodeMetrics, marker: str = "o", color: str | None = None) -> ParetoPoint:
+        """A point from an episode's metrics (e.g. a trained agent's rollout)."""
+        return cls(label, metrics.distance_m, metrics.peak_joint_speed_rad_s, metrics.peak_joint_torque_nm, marker, color)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return asdict(self)
+
+
+def plot_time_series(series: TimeSeries, title: str, out_path: str | Path) -> Path:
+    """The study's Fig. 2/3 layout: (a) tip speed, (b) joint speeds, (c) joint torques, (d) det J.
+
+    Args:
+        series: a recorded episode.
+        title: figure title, e.g. ``"CS-1: qdot* = 0.279 rad/s"``.
+        out_path: PNG file to write (parent directories are created).
+
+    Returns:
+        The written path.
+    """
+    fig = Figure(figsize=(10, 7), layout="constrained")
+    axes = fig.subplots(2, 2, sharex=True)
+    t = series.time_s
+    (ax_v, ax_qd), (ax_tau, ax_det) = axes
+    ax_v.plot(t, series.path_speed_m_s, color="k")
+    ax_v.set(title="(a) tip speed along the path", ylabel="tip speed [m/s]")
+    panels = (
+        (ax_qd, series.joint_speed_rad_s, "(b) joint speeds", "joint speed [rad/s]"),
+        (ax_tau, series.joint_torque_nm, "(c) joint torques (inverse dynamics)", "joint torque [N m]"),
+    )
+    for ax, data, title_text, ylabel in panels:
+        for i, name in enumerate(ACTIVE_JOINT_NAMES):
+            ax.plot(t, data[:, i], label=name, linewidth=1.2)
+        ax.set(title=title_text, ylabel=ylabel)
+        ax.legend(ncol=3, fontsize="small")
+    ax_det.plot(t, series.det_j_m3, color="k")
+    ax_det.set(title="(d) det J", ylabel="det J [m$^3$]")
+    for ax in axes.ravel():
+        ax.grid(True, alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("time [s]")
+    fig.suptitle(title)
+    return _save(fig, out_path)
+
+
+def plot_path(
+    path: CirclePath,
+    tips_m: Mapping[str, NDArray[np.float64]],
+    out_path: str | Path,
+    max_tracking_error_m: Mapping[str, float] | None = None,
+) -> Path:
+    """Top view (base x-y) of the desired circle, its centre, the singular point P and actual tip paths.
+
+    Args:
+        path: the env's circle (``env.unwrapped.path``).
+        tips_m: label -> recorded tip positions (n, 3), base frame (Metres).
+        out_path: PNG file to write.
+        max_tracking_error_m: label -> the run's largest tip error (Metres), shown in
+            the legend (the paths are indistinguishable from the circle at this scale).
+
+    Returns:
+        The written path.
+    """
+    fig = Figure(figsize=(6.5, 6.5), layout="constrained")
+    ax = fig.subplots()
+    circle = path.sample(361)
+    ax.plot(circle[:, 0], circle[:, 1], color="0.6", linewidth=5, alpha=0.5, label=f"desired circle (r = {path.radius_m} m)")
+    styles = iter(("--", ":", "-."))
+    for label, tip in tips_m.items():
+        err = (max_tracking_error_m or {}).get(label)
+        text = label if err is None else f"{label} tip (max error {err * 1e6:.2g} µm)"
+        ax.plot(tip[:, 0], tip[:, 1], next(styles, "--"), linewidth=1.5, label=text)
+    start = path.position(0.0)
+    p, c = path.singular_point_m, path.centre_m
+    ax.plot(*c[:2], "k+", markersize=10, label="centre")
+    ax.plot(*start[:2], "go", label="start (q* = 0)")
+    ax.plot(*p[:2], "rx", markersize=10, mew=2, label=f"P, singular point ({np.linalg.norm(p - start):.3f} m from start)")
+    ax.plot(0.0, 0.0, "k.", label="S1 axis")
+    ax.set(xlabel="x [m] (base frame)", ylabel="y [m] (base frame)", title="Tip path, top view")
+    ax.set_aspect("equal")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize="small", loc="best")
+    return _save(fig, out_path)
+
+
+def plot_pareto(
+    sweeps: Sequence[Sweep],
+    points: Sequence[ParetoPoint],
+    out_path: str | Path,
+    extra_points: Sequence[ParetoPoint] = (),
+) -> Path:
+    """Distance against peak joint torque (left) and against peak joint speed (right).
+
+    Args:
+        sweeps: family sweeps drawn as lines (runs cut short by a limit are left out).
+        points: labelled points, e.g. CS-1 and NM-1..3.
+        out_path: PNG file to write.
+        extra_points: more labelled points (learned agent, time-optimal, ...).
+
+    Returns:
+        The written path.
+    """
+    fig = Figure(figsize=(12, 5), layout="constrained")
+    ax_tau, ax_qd = fig.subplots(1, 2, sharey=True)
+    for sweep in sweeps:
+        done = sweep.completed()
+        label, color = _FAMILY_STYLE.get(sweep.rule, (sweep.rule, None))
+        dist = [m.distance_m for m in done.metrics]
+        for ax, x in ((ax_tau, [m.peak_joint_torque_nm for m in done.metrics]), (ax_qd, [m.peak_joint_speed_rad_s for m in done.metrics])):
+            ax.plot(x, dist, ".-", color=color, label=label, alpha=0.8)
+    for pt in (*points, *extra_points):
+        for ax, x in ((ax_tau, pt.peak_joint_torque_nm), (ax_qd, pt.peak_joint_speed_rad_s)):
+            ax.plot(x, pt.distance_m, pt.marker, color=pt.color or "k", markersize=8, zorder=3)
+            ax.annotate(pt.label, (x, pt.distance_m), textcoords="offset points", xytext=(6, -10), fontsize="small")
+    ax_tau.set(xlabel="peak joint torque [N m]", ylabel="distance along the path [m]", title="distance vs peak joint torque")
+    ax_qd.set(xlabel="peak joint speed [rad/s]", title="distance vs peak joint speed")
+    for ax in (ax_tau, ax_qd):
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize="small", loc="lower right")
+    return _save(fig, out_path)
+
+
+def pareto_data(sweeps: Sequence[Sweep], points: Sequence[ParetoPoint]) -> dict[str, Any]:
+    """JSON-ready data of a Pareto plot (read back by :func:`plot_pareto_from_json`)."""
+    return {"sweeps": [s.to_dict() for s in sweeps], "points": [p.to_dict() for p in points]}
+
+
+def plot_pareto_from_json(json_path: str | Path, out_path: str | Path, extra_points: Sequence[ParetoPoint] = ()) -> Path:
+    """Redraw a saved Pareto plot (``results/pareto.json``) with extra points, without rerunning."""
+    data = json.loads(Path(json_path).read_text())
+    sweeps = [Sweep.from_dict(s) for s in data["sweeps"]]
+    points = [ParetoPoint(**p) for p in data["points"]]
+    return plot_pareto(sweeps, points, out_path, extra_points)
+
+
+def _save(fig: Figure, out_path: str | Path) -> Path:
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=_DPI)
+    return out

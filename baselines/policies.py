@@ -1,0 +1,204 @@
+"""Scripted speed profiles of the study, as drop-in replacements for a trained SB3 agent.
+
+Both policies are deterministic functions of the observation alone (they never read
+the simulator) and expose Stable-Baselines3's ``predict`` signature, so the rollout and
+evaluation code treats them exactly like a learned agent:
+
+* :class:`ConstantSpeed` (CS): ``qdot* = c`` constant.
+* :class:`NaturalMotion` (NM, Nenchev 2007): ``qdot* = b det J`` (study eq. 8), with
+  det J read from the observation (``det_j_scaled * DET_J_SCALE_M3``, in m^3).
+
+The command is the path rate *before* the env's quintic start/stop ramp: the env
+multiplies every command by ``rho(t)`` itself, so neither policy ramps.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, OBS_INDEX, OBSERVATION_FIELDS
+from nm_gym.errors import NmGymError
+
+# The env's default action mapping (PA10CircleTrackingEnv kwargs).
+DEFAULT_MAX_PATH_RATE_RAD_S = 4.0
+DEFAULT_SIGNED_RATE = False
+
+_OBS_DIM = len(OBSERVATION_FIELDS)
+_DET_J_INDEX = OBS_INDEX["det_j_scaled"]
+
+
+def _finite(name: str, value: Any) -> float:
+    try:
+        out = float(value)
+    except (TypeError, ValueError) as exc:
+        raise NmGymError(f"{name} must be a number, got {value!r}") from exc
+    if not math.isfinite(out):
+        raise NmGymError(f"{name} must be finite, got {value!r}")
+    return out
+
+
+class _ScriptedPolicy:
+    """Shared action mapping and SB3 ``predict`` plumbing.
+
+    Args:
+        max_path_rate: path rate (rad/s) that the action +1 stands for; must equal the
+            env's ``max_path_rate``.
+        signed_rate: the env's ``signed_rate``: action in [-1, 1] maps to
+            [-max_path_rate, max_path_rate] instead of [0, max_path_rate].
+
+    Raises:
+        NmGymError: ``max_path_rate`` is not a positive finite number.
+    """
+
+    def __init__(self, max_path_rate: float = DEFAULT_MAX_PATH_RATE_RAD_S, signed_rate: bool = DEFAULT_SIGNED_RATE) -> None:
+        self.max_path_rate = _finite("max_path_rate", max_path_rate)
+        if self.max_path_rate <= 0.0:
+            raise NmGymError(f"max_path_rate must be > 0, got {max_path_rate!r}")
+        self.signed_rate = bool(signed_rate)
+
+    @property
+    def min_path_rate(self) -> float:
+        """Lowest path rate the action range can command (rad/s)."""
+        return -self.max_path_rate if self.signed_rate else 0.0
+
+    def rates_to_actions(self, rates_rad_s: NDArray[np.float64]) -> NDArray[np.float32]:
+        """Actions (n, 1) for path rates (n,) (rad/s), clipped to [-1, 1] like the env does.
+
+        Same mapping as ``PA10CircleTrackingEnv.rate_to_action``.
+        """
+        rates = np.asarray(rates_rad_s, dtype=np.float64)
+        x = rates / self.max_path_rate if self.signed_rate else 2.0 * rates / self.max_path_rate - 1.0
+        return np.clip(x, -1.0, 1.0).astype(np.float32).reshape(-1, 1)
+
+    def commanded_rate(self, observation: ArrayLike) -> NDArray[np.float64]:
+        """Commanded path rates ``qdot*`` (n,) (rad/s) for observations (n, 23), before the ramp."""
+        raise NotImplementedError
+
+    def predict(
+        self,
+        observation: ArrayLike,
+        state: tuple[NDArray[Any], ...] | None = None,
+        episode_start: NDArray[np.bool_] | None = None,
+        deterministic: bool = True,
+    ) -> tuple[NDArray[np.float32], tuple[NDArray[Any], ...] | None]:
+        """SB3-style action for one observation (23,) or a batch (n, 23).
+
+        Args:
+            observation: the env's observation(s).
+            state: recurrent state; unused, returned as is.
+            episode_start: unused (the policy is memoryless).
+            deterministic: unused (the policy is deterministic).
+
+        Returns:
+            ``(action, state)``: action (1,) for a single observation, (n, 1) for a batch,
+            float32 in [-1, 1].
+
+        Raises:
+            NmGymError: the observation does not have 23 entries per row.
+        """
+        obs = np.asarray(observation, dtype=np.float64)
+        single = obs.ndim == 1
+        batch = obs.reshape(1, -1) if single else obs
+        if batch.ndim != 2 or batch.shape[1] != _OBS_DIM:
+            raise NmGymError(f"observation must have shape ({_OBS_DIM},) or (n, {_OBS_DIM}), got {obs.shape}")
+        actions = self.rates_to_actions(self.commanded_rate(batch))
+        return (actions[0] if single else actions), state
+
+    def __call__(self, observation: ArrayLike) -> NDArray[np.float32]:
+        """The deterministic action for ``observation`` (shortcut for ``predict(obs)[0]``)."""
+        return self.predict(observation)[0]
+
+    @staticmethod
+    def _mapping_of(env: Any) -> dict[str, Any]:
+        base = getattr(env, "unwrapped", env)
+        return {"max_path_rate": base.max_path_rate, "signed_rate": base.signed_rate}
+
+
+class ConstantSpeed(_ScriptedPolicy):
+    """CS: command the same path rate ``qdot* = rate_rad_s`` at every step.
+
+    Args:
+        rate_rad_s: commanded path rate (rad/s of path angle; tip speed = radius * rate).
+        max_path_rate: the env's ``max_path_rate`` (rad/s).
+        signed_rate: the env's ``signed_rate``.
+
+    Raises:
+        NmGymError: ``rate_rad_s`` is not finite or outside the commandable range.
+    """
+
+    def __init__(
+        self,
+        rate_rad_s: float,
+        max_path_rate: float = DEFAULT_MAX_PATH_RATE_RAD_S,
+        signed_rate: bool = DEFAULT_SIGNED_RATE,
+    ) -> None:
+        super().__init__(max_path_rate, signed_rate)
+        rate = _finite("rate_rad_s", rate_rad_s)
+        if not self.min_path_rate <= rate <= self.max_path_rate:
+            raise NmGymError(
+                f"rate_rad_s must lie in [{self.min_path_rate}, {self.max_path_rate}] rad/s "
+                f"(max_path_rate={self.max_path_rate}, signed_rate={self.signed_rate}), got {rate_rad_s!r}"
+            )
+        self.rate_rad_s = rate
+
+    @classmethod
+    def from_env(cls, env: Any, rate_rad_s: float) -> ConstantSpeed:
+        """A CS policy with ``env``'s action mapping (``env`` may be wrapped)."""
+        return cls(rate_rad_s, **cls._mapping_of(env))
+
+    def commanded_rate(self, observation: ArrayLike) -> NDArray[np.float64]:
+        obs = np.asarray(observation, dtype=np.float64).reshape(-1, _OBS_DIM)
+        return np.full(obs.shape[0], self.rate_rad_s)
+
+    def __repr__(self) -> str:
+        return f"ConstantSpeed(rate_rad_s={self.rate_rad_s!r}, max_path_rate={self.max_path_rate!r}, signed_rate={self.signed_rate!r})"
+
+
+class NaturalMotion(_ScriptedPolicy):
+    """NM: command ``qdot* = b det J`` (study eq. 8), det J from the observation.
+
+    With ``signed_rate=False`` a negative det J (past the singularity) commands 0; use
+    ``signed_rate=True`` to let the tip reverse. Commands beyond ``max_path_rate``
+    saturate, as for any policy.
+
+    Args:
+        b: natural-motion gain ((rad/s) / m^3: det J of the 6x6 Jacobian is in m^3).
+        max_path_rate: the env's ``max_path_rate`` (rad/s).
+        signed_rate: the env's ``signed_rate``.
+
+    Raises:
+        NmGymError: ``b`` is not finite, or negative with ``signed_rate=False``.
+    """
+
+    def __init__(
+        self,
+        b: float,
+        max_path_rate: float = DEFAULT_MAX_PATH_RATE_RAD_S,
+        signed_rate: bool = DEFAULT_SIGNED_RATE,
+    ) -> None:
+        super().__init__(max_path_rate, signed_rate)
+        gain = _finite("b", b)
+        if gain < 0.0 and not self.signed_rate:
+            raise NmGymError(f"b must be >= 0 when signed_rate=False (no backward motion), got {b!r}")
+        self.b = gain
+
+    @classmethod
+    def from_env(cls, env: Any, b: float) -> NaturalMotion:
+        """An NM policy with ``env``'s action mapping (``env`` may be wrapped)."""
+        return cls(b, **cls._mapping_of(env))
+
+    @staticmethod
+    def det_j_m3(observation: ArrayLike) -> NDArray[np.float64]:
+        """det J (n,) (m^3) from observations (n, 23)."""
+        obs = np.asarray(observation, dtype=np.float64).reshape(-1, _OBS_DIM)
+        return obs[:, _DET_J_INDEX] * DET_J_SCALE_M3
+
+    def commanded_rate(self, observation: ArrayLike) -> NDArray[np.float64]:
+        return self.b * self.det_j_m3(observation)  # eq. (8)
+
+    def __repr__(self) -> str:
+        return f"NaturalMotion(b={self.b!r}, max_path_rate={self.max_path_rate!r}, signed_rate={self.signed_rate!r})"

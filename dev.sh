@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# One entry point for a fresh machine with Python 3.10+ and pip: creates (or reuses) the
+# local virtual environment .venv, installs the project into it, then runs a job.
+#
+#   bash dev.sh main        # the study reproduced: python -m baselines.reproduce
+#   bash dev.sh test        # the test suite: python -m pytest
+#   bash dev.sh bench       # speed figure: python -m nm_gym.benchmark
+#   bash dev.sh python ...  # anything else inside the venv
+set -euo pipefail
+cd "$(dirname "$0")"
+
+PYTHON="${PYTHON:-python3}"
+# These machines carry the CPU wheel of torch 2.13.0 on disk; any other torch release
+# would download a multi-GB CUDA build. Override with TORCH_SPEC elsewhere.
+TORCH_SPEC="${TORCH_SPEC:-torch==2.13.0}"
+
+if [ ! -x .venv/bin/python ]; then
+  "$PYTHON" -m venv .venv
+fi
+stamp=.venv/.nm-gym-installed
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ dev.sh -nt "$stamp" ]; then
+  .venv/bin/python -m pip install --quiet --upgrade pip
+  .venv/bin/python -m pip install --quiet "$TORCH_SPEC"
+  .venv/bin/python -m pip install --quiet -e ".[dev]"
+  touch "$stamp"
+fi
+
+job="${1:-main}"
+[ $# -gt 0 ] && shift
+case "$job" in
+  main) exec .venv/bin/python -m baselines.reproduce "$@" ;;
+  test) MUJOCO_GL="${MUJOCO_GL:-osmesa}" exec .venv/bin/python -m pytest "$@" ;;
+  bench) exec .venv/bin/python -m nm_gym.benchmark "$@" ;;
+  python) exec .venv/bin/python "$@" ;;
+  *) echo "usage: bash dev.sh main|test|bench|python ARGS" >&2; exit 2 ;;
+esac

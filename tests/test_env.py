@@ -1,0 +1,313 @@
+"""The Gymnasium environment: API conformance, spec vs code, study figures, bad input."""
+
+from __future__ import annotations
+
+import inspect
+import json
+import math
+import pickle
+import re
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import nm_gym
+from nm_gym.envs.circle_tracking import LIMIT_FLAGS, OBS_INDEX, OBSERVATION_FIELDS, PA10CircleTrackingEnv
+from nm_gym.errors import NmGymError, UnreachablePathError
+
+CS1_RATE_RAD_S = 0.279
+METRIC_KEYS = (
+    "distance_m",
+    "peak_joint_speed_rad_s",
+    "peak_joint_torque_nm",
+    "work_j",
+    "max_tracking_error_m",
+    "min_abs_det_j",
+)
+
+
+def run_constant(env: gym.Env, rate_rad_s: float, seed: int | None = 0) -> tuple[list[np.ndarray], list[float], dict]:
+    """One episode at a constant command; observations, rewards and the last info."""
+    obs, info = env.reset(seed=seed)
+    action = env.unwrapped.rate_to_action(rate_rad_s)
+    observations, rewards = [obs], []
+    while True:
+        obs, reward, terminated, truncated, info = env.step(action)
+        observations.append(obs)
+        rewards.append(reward)
+        if terminated or truncated:
+            return observations, rewards, info
+
+
+@pytest.fixture(scope="module")
+def cs1() -> tuple[list[np.ndarray], list[float], dict]:
+    return run_constant(gym.make(nm_gym.ENV_ID), CS1_RATE_RAD_S)
+
+
+# -- registration and API -------------------------------------------------------------------------
+def test_make_by_both_ids_and_make_vec() -> None:
+    assert isinstance(gym.make("nm_gym/PA10CircleTracking-v0").unwrapped, PA10CircleTrackingEnv)
+    assert isinstance(gym.make("nm_gym:nm_gym/PA10CircleTracking-v0").unwrapped, PA10CircleTrackingEnv)
+    envs = gym.make_vec(nm_gym.ENV_ID, num_envs=2)
+    obs, _ = envs.reset(seed=0)
+    assert obs.shape == (2, len(OBSERVATION_FIELDS))
+    obs, reward, terminated, truncated, _ = envs.step(np.zeros((2, 1), dtype=np.float32))
+    assert obs.shape == (2, len(OBSERVATION_FIELDS)) and reward.shape == (2,)
+    envs.close()
+
+
+def test_gymnasium_check_env_without_warnings() -> None:
+    from gymnasium.utils.env_checker import check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(PA10CircleTrackingEnv(), skip_render_check=True)
+
+
+def test_sb3_check_env_without_warnings() -> None:
+    from stable_baselines3.common.env_checker import check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(PA10CircleTrackingEnv(), warn=True)
+
+
+def test_documented_spaces_and_defaults_match_the_code() -> None:
+    env = PA10CircleTrackingEnv()
+    doc = inspect.getdoc(PA10CircleTrackingEnv) or ""
+    assert env.action_space == gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+    assert env.observation_space.shape == (len(OBSERVATION_FIELDS),)
+    assert f"Box(-high, high, ({len(OBSERVATION_FIELDS)},), float32)" in doc
+    # The observation table lists every index once, in order.
+    rows = re.findall(r"^\| ([\d, -]+) \|", doc, flags=re.MULTILINE)
+    indices: list[int] = []
+    for row in rows:
+        for part in row.split(","):
+            lo, _, hi = part.strip().partition("-")
+            indices.extend(range(int(lo), int(hi or lo) + 1))
+    assert indices == list(range(len(OBSERVATION_FIELDS)))
+    # Every keyword argument has a row in the Arguments table, with the code's default.
+    args_section = doc.split("## Arguments", 1)[1].split("\n## ", 1)[0]
+    table = {m[0]: m[1].strip() for m in re.findall(r"^\| (\w+) \| ([^|]*)\|", args_section, flags=re.MULTILINE)}
+    params = inspect.signature(PA10CircleTrackingEnv).parameters
+    assert set(table) - {"argument"} == set(params)
+    for name, param in params.items():
+        default = param.default
+        if name == "initial_qpos_deg":
+            assert json.loads(table[name]) == list(default)
+        elif isinstance(default, (bool, str)) or default is None:
+            assert table[name] == str(default), name
+        else:
+            assert float(table[name]) == default, name
+    assert np.allclose(env.initial_qpos_deg, [15, -37, 0, 80, 15, -45, -15])
+
+
+# -- determinism and pickling ---------------------------------------------------------------------
+def test_same_seed_same_episode_and_seed_matters() -> None:
+    kwargs = {"initial_qpos_noise_deg": 1.0, "duration": 5.0, "ramp_time": 1.0}
+
+    def episode(seed: int) -> np.ndarray:
+        env = PA10CircleTrackingEnv(**kwargs)
+        obs, _ = env.reset(seed=seed)
+        out = [obs]
+        for k in range(100):
+            obs, *_ = env.step(np.array([-0.85 + 0.05 * math.sin(0.1 * k)], dtype=np.float32))
+            out.append(obs)
+        return np.array(out)
+
+    a, b, c = episode(3), episode(3), episode(4)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_pickle_round_trip_mid_episode() -> None:
+    env = PA10CircleTrackingEnv()
+    env.reset(seed=0)
+    action = env.rate_to_action(0.5)
+    for _ in range(50):
+        env.step(action)
+    clone = pickle.loads(pickle.dumps(env))
+    for _ in range(50):
+        o1, r1, *_ = env.step(action)
+        o2, r2, *_ = clone.step(action)
+        np.testing.assert_array_equal(o1, o2)
+        assert r1 == r2
+
+
+# -- reward -----------------------------------------------------------------------------------------
+def test_reward_terms_sum_to_reward_and_episode_sum_is_the_formula() -> None:
+    w = {"w_distance": 1.3, "w_torque": 0.7, "w_work": 0.2, "w_speed": 0.5}
+    env = PA10CircleTrackingEnv(duration=10.0, ramp_time=2.0, **w)
+    env.reset(seed=0)
+    total = 0.0
+    terms = ("reward_distance", "reward_torque", "reward_work", "reward_speed", "reward_violation")
+    for k in range(200):
+        _, reward, terminated, _, info = env.step(np.array([-0.8 + 0.1 * math.sin(0.2 * k)], dtype=np.float32))
+        assert reward == pytest.approx(sum(info[t] for t in terms), abs=1e-12)
+        total += reward
+        if terminated:
+            break
+    assert terminated and not any(info[f] for f in LIMIT_FLAGS)
+    formula = (
+        w["w_distance"] * info["distance_m"]
+        - w["w_torque"] * info["peak_joint_torque_nm"]
+        - w["w_work"] * info["work_j"]
+        - w["w_speed"] * info["peak_joint_speed_rad_s"]
+    )
+    assert total == pytest.approx(formula, rel=1e-9)
+
+
+# -- the study's CS-1 ---------------------------------------------------------------------------------
+def test_cs1_distance_and_peak_joint_speed(cs1) -> None:
+    _, _, info = cs1
+    assert info["distance_m"] == pytest.approx(2.51, rel=0.005)
+    assert info["peak_joint_speed_rad_s"] == pytest.approx(0.80, rel=0.03)
+    assert info["peak_joint_speed_joint"] == "S1"
+    for key in METRIC_KEYS:
+        assert math.isfinite(info[key])
+
+
+def test_cs1_observations_stay_in_the_space(cs1) -> None:
+    observations, rewards, info = cs1
+    space = gym.make(nm_gym.ENV_ID).observation_space
+    assert len(observations) == 1201
+    assert all(space.contains(o) for o in observations)
+    last = observations[-1]
+    assert last[OBS_INDEX["time_left_fraction"]] == pytest.approx(0.0, abs=1e-6)
+    assert last[OBS_INDEX["peak_joint_torque"]] == pytest.approx(info["peak_joint_torque_nm"], rel=1e-6)
+    assert all(math.isfinite(r) for r in rewards)
+
+
+def test_default_step_is_within_one_percent_of_a_1khz_inner_rate(cs1) -> None:
+    _, _, coarse = cs1
+    _, _, fine = run_constant(gym.make(nm_gym.ENV_ID, n_substeps=50), CS1_RATE_RAD_S)  # 0.05 s / 50 = 1 ms
+    for key in ("distance_m", "peak_joint_speed_rad_s", "peak_joint_torque_nm", "work_j"):
+        assert coarse[key] == pytest.approx(fine[key], rel=0.01), key
+
+
+# -- actions -------------------------------------------------------------------------------------------
+def test_nan_action_raises_and_out_of_range_is_clipped() -> None:
+    env = PA10CircleTrackingEnv(duration=1.0, ramp_time=0.0)
+    env.reset(seed=0)
+    with pytest.raises(NmGymError, match="NaN"):
+        env.step(np.array([np.nan], dtype=np.float32))
+    assert env.action_to_rate(np.array([5.0])) == env.action_to_rate(np.array([1.0])) == env.max_path_rate
+    assert env.action_to_rate(np.array([-7.0])) == 0.0
+    signed = PA10CircleTrackingEnv(signed_rate=True)
+    assert signed.action_to_rate(np.array([-1.0])) == -signed.max_path_rate
+    with pytest.raises(NmGymError, match="one number"):
+        env.step(np.zeros(2, dtype=np.float32))
+
+
+def test_step_after_the_end_raises() -> None:
+    env = PA10CircleTrackingEnv(duration=0.1, ramp=False)
+    env.reset(seed=0)
+    slow = env.rate_to_action(0.1)
+    _, _, terminated, _, _ = env.step(slow)
+    assert not terminated
+    _, _, terminated, _, info = env.step(slow)
+    assert terminated and all(k in info for k in METRIC_KEYS) and not any(info[f] for f in LIMIT_FLAGS)
+    with pytest.raises(NmGymError, match="reset"):
+        env.step(slow)
+
+
+# -- limits and singularities -------------------------------------------------------------------------
+def test_speed_and_torque_limits_terminate_with_a_flag() -> None:
+    env = PA10CircleTrackingEnv(ramp=False)
+    env.reset(seed=0)
+    _, _, terminated, _, info = env.step(env.rate_to_action(4.0))
+    steps = 1
+    while not terminated:
+        _, _, terminated, _, info = env.step(env.rate_to_action(4.0))
+        steps += 1
+    assert info["joint_speed_limit"] and steps < env.max_steps
+    env = PA10CircleTrackingEnv(joint_torque_limits=0.05, joint_speed_limits=None)
+    _, _, info = run_constant(env, CS1_RATE_RAD_S)
+    assert info["joint_torque_limit"] and not info["joint_speed_limit"]
+    assert info["peak_joint_torque_nm"] > 0.05
+
+
+def _pose_with_wrist_near_axis(distance_m: float) -> list[float]:
+    """The study's pose with E1 changed so the wrist centre is ``distance_m`` from the S1 axis."""
+    from scipy.optimize import brentq
+
+    from nm_gym.kinematics import Pa10Kinematics
+    from nm_gym.model import load_model
+
+    kin = Pa10Kinematics(load_model())
+    q = np.deg2rad([15.0, -37.0, 80.0, 15.0, -45.0, -15.0])
+    kin.set_qpos(q)
+    towards = kin.wrist_centre[:2] / np.linalg.norm(kin.wrist_centre[:2])
+
+    def signed_offset(e1: float) -> float:
+        kin.set_qpos(np.array([q[0], q[1], e1, *q[3:]]))
+        return float(kin.wrist_centre[:2] @ towards) - distance_m
+
+    e1 = brentq(signed_offset, np.deg2rad(60.0), q[2], xtol=1e-14)
+    return [15.0, -37.0, 0.0, float(np.rad2deg(e1)), 15.0, -45.0, -15.0]
+
+
+def test_constant_speed_through_a_near_singular_start_terminates_as_singular() -> None:
+    pose = _pose_with_wrist_near_axis(1e-3)
+    env = PA10CircleTrackingEnv(initial_qpos_deg=pose, ramp=False, joint_speed_limits=None, duration=5.0)
+    obs, _ = env.reset(seed=0)
+    assert abs(obs[OBS_INDEX["det_j_scaled"]]) < 0.05 * abs(PA10CircleTrackingEnv().reset(seed=0)[0][OBS_INDEX["det_j_scaled"]])
+    terminated = False
+    while not terminated:
+        obs, reward, terminated, _, info = env.step(env.rate_to_action(1.0))
+        assert np.all(np.isfinite(obs)) and math.isfinite(reward)
+        assert all(math.isfinite(v) for k, v in info.items() if isinstance(v, float))
+    assert info["singular"] and info["time_s"] < 1.0
+
+
+def test_natural_motion_on_the_same_start_stays_bounded() -> None:
+    pose = _pose_with_wrist_near_axis(1e-3)
+    env = PA10CircleTrackingEnv(initial_qpos_deg=pose, ramp=False, joint_speed_limits=None, duration=5.0)
+    obs, _ = env.reset(seed=0)
+    b = 30.0  # (rad/s)/m^3
+    terminated = False
+    while not terminated:
+        rate = b * float(obs[OBS_INDEX["det_j_scaled"]]) * nm_gym.envs.circle_tracking.DET_J_SCALE_M3
+        obs, _, terminated, _, info = env.step(env.rate_to_action(rate))
+    assert not info["singular"] and info["time_s"] == pytest.approx(5.0)
+    assert info["distance_m"] > 0.0 and info["peak_joint_speed_rad_s"] < 5.0
+
+
+# -- bad input --------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("kwargs", "exc", "needle"),
+    [
+        ({"radius": -0.2}, NmGymError, "-0.2"),
+        ({"radius": float("nan")}, NmGymError, "nan"),
+        ({"radius": 2.0}, UnreachablePathError, "2.0"),
+        ({"initial_qpos_deg": [15, -37, 0, 80, 15, -45]}, NmGymError, "7 angles"),
+        ({"initial_qpos_deg": [15, -37, 0, 80, float("nan"), -45, -15]}, NmGymError, "nan"),
+        ({"initial_qpos_deg": [15, -37, 10, 80, 15, -45, -15]}, NmGymError, "S3"),
+        ({"initial_qpos_deg": [15, -137, 0, 80, 15, -45, -15]}, NmGymError, "limits"),
+        ({"duration": 0.0}, NmGymError, "0.0"),
+        ({"duration": 10.0, "ramp_time": 6.0}, NmGymError, "ramp_time"),
+        ({"control_dt": 0.07}, NmGymError, "whole number"),
+        ({"kp": -1.0}, NmGymError, "kp"),
+        ({"n_substeps": 0}, NmGymError, "n_substeps"),
+        ({"max_path_rate": 0.0}, NmGymError, "max_path_rate"),
+        ({"joint_torque_limits": [1.0, 2.0]}, NmGymError, "joint_torque_limits"),
+        ({"joint_speed_limits": "fast"}, NmGymError, "fast"),
+        ({"w_torque": float("inf")}, NmGymError, "w_torque"),
+        ({"render_mode": "human"}, NmGymError, "human"),
+    ],
+)
+def test_invalid_arguments_raise_a_clear_error(kwargs: dict, exc: type, needle: str) -> None:
+    with pytest.raises(exc, match=re.escape(needle)):
+        PA10CircleTrackingEnv(**kwargs)
+
+
+# -- rendering ----------------------------------------------------------------------------------------
+def test_rgb_array_render() -> None:
+    env = PA10CircleTrackingEnv(render_mode="rgb_array", width=160, height=120)
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame is not None and frame.shape == (120, 160, 3) and frame.dtype == np.uint8
+    assert frame.std() > 5.0  # not a blank image
+    env.close()

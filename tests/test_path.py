@@ -1,0 +1,156 @@
+"""Invariants of :mod:`nm_gym.path`: the study's circle from the home pose, and IK along it."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from nm_gym.errors import NmGymError, UnreachablePathError
+from nm_gym.kinematics import Pa10Kinematics, solve_ik
+from nm_gym.model import HOME_QPOS_DEG, active_index, load_model
+from nm_gym.path import CirclePath, joint_path
+
+_RADIUS_M = 0.2  # the study's circle
+_Q_HOME_RAD = np.deg2rad(HOME_QPOS_DEG)[active_index()]
+_Q_STAR_RAD = np.linspace(0.0, 2.0 * np.pi, 12, endpoint=False)
+_FD_STEP_RAD = 1e-5
+# IK continuation step along the path: "a few hundredths of a radian" (joint_path docstring).
+_LAP_RAD = np.linspace(0.0, 2.0 * np.pi, 315)
+
+
+@pytest.fixture(scope="module")
+def kin() -> Pa10Kinematics:
+    return Pa10Kinematics(load_model())
+
+
+@pytest.fixture(scope="module")
+def home(kin: Pa10Kinematics) -> dict[str, np.ndarray]:
+    """Tip, wrist centre and tip orientation at the home pose (base frame)."""
+    kin.set_qpos(_Q_HOME_RAD)
+    return {
+        "tip_m": kin.tip_position.copy(),
+        "wrist_m": kin.wrist_centre.copy(),
+        "rot_base_tip": kin.tip_rotation.copy(),
+    }
+
+
+def _path(home: dict[str, np.ndarray], radius_m: float = _RADIUS_M) -> CirclePath:
+    return CirclePath.from_initial_pose(home["tip_m"], home["wrist_m"], home["rot_base_tip"], radius_m)
+
+
+def test_circle_starts_at_the_tip_and_lies_in_its_horizontal_plane(home: dict[str, np.ndarray]) -> None:
+    path = _path(home)
+    np.testing.assert_allclose(path.position(0.0), home["tip_m"], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(path.position(2.0 * np.pi), home["tip_m"], rtol=0, atol=1e-15)
+    for q_star in _Q_STAR_RAD:
+        point = path.position(q_star)
+        assert np.linalg.norm(point - path.centre_m) == pytest.approx(_RADIUS_M, abs=1e-15)
+        assert point[2] == pytest.approx(home["tip_m"][2], abs=1e-15)
+    samples = path.sample(50)
+    assert samples.shape == (50, 3)
+    np.testing.assert_allclose(np.linalg.norm(samples - path.centre_m, axis=1), _RADIUS_M, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(path.rot_base_tip, home["rot_base_tip"])
+    assert path.radius_m == _RADIUS_M
+
+
+def test_circle_frame_is_orthonormal_with_x_a_from_the_wrist_towards_the_s1_axis(
+    home: dict[str, np.ndarray],
+) -> None:
+    rot = _path(home).rot_base_circle
+    np.testing.assert_allclose(rot.T @ rot, np.eye(3), rtol=0, atol=1e-15)
+    assert np.linalg.det(rot) == pytest.approx(1.0, abs=1e-15)
+    x_a, z_a = rot[:, 0], rot[:, 2]
+    np.testing.assert_array_equal(z_a, [0.0, 0.0, 1.0])
+    assert x_a[2] == 0.0
+    towards_axis = -home["wrist_m"][:2]
+    np.testing.assert_allclose(x_a[:2], towards_axis / np.linalg.norm(towards_axis), rtol=0, atol=1e-15)
+    # The centre is at -r x_a: the circle bends away from the singular point.
+    np.testing.assert_allclose(_path(home).centre_m, home["tip_m"] - _RADIUS_M * x_a, rtol=0, atol=1e-15)
+
+
+def test_singular_point_is_0p0702_m_along_x_a_and_puts_the_wrist_on_the_s1_axis(
+    home: dict[str, np.ndarray],
+) -> None:
+    path = _path(home)
+    offset_m = path.singular_point_m - home["tip_m"]
+    distance_m = np.linalg.norm(offset_m)
+    assert distance_m == pytest.approx(0.0702, abs=5e-4)
+    np.testing.assert_allclose(offset_m, distance_m * path.rot_base_circle[:, 0], rtol=0, atol=1e-15)
+    shifted_wrist_m = home["wrist_m"] + offset_m
+    np.testing.assert_allclose(shifted_wrist_m[:2], 0.0, rtol=0, atol=1e-15)
+
+
+def test_singular_point_is_a_singular_pose(kin: Pa10Kinematics, home: dict[str, np.ndarray]) -> None:
+    """The wrist keeps its offset from the tip when the orientation is held: IK to P is singular."""
+    path = _path(home)
+    # Stop short of P (Newton cannot land exactly on a singular pose) and extrapolate det J.
+    q = _Q_HOME_RAD.copy()
+    dets = []
+    fractions = np.linspace(0.0, 0.9, 10)
+    for fraction in fractions:
+        target = home["tip_m"] + fraction * (path.singular_point_m - home["tip_m"])
+        q = solve_ik(kin, target, home["rot_base_tip"], q)
+        dets.append(np.linalg.det(kin.jacobian()))
+    # det J is linear in the wrist's distance from the S1 axis to first order: it vanishes at P.
+    slope, intercept = np.polyfit(fractions[-3:], dets[-3:], 1)
+    assert abs(-intercept / slope - 1.0) < 0.02
+
+
+@pytest.mark.parametrize("q_star", _Q_STAR_RAD)
+def test_tangent_and_curvature_term_are_derivatives_of_position(home: dict[str, np.ndarray], q_star: float) -> None:
+    path, h = _path(home), _FD_STEP_RAD
+    fd_tangent = (path.position(q_star + h) - path.position(q_star - h)) / (2.0 * h)
+    np.testing.assert_allclose(path.tangent(q_star), fd_tangent, rtol=0, atol=1e-10)
+    fd_curvature = (path.tangent(q_star + h) - path.tangent(q_star - h)) / (2.0 * h)
+    np.testing.assert_allclose(path.curvature_term(q_star), fd_curvature, rtol=0, atol=1e-10)
+    second_difference = (path.position(q_star + h) - 2.0 * path.position(q_star) + path.position(q_star - h)) / h**2
+    np.testing.assert_allclose(path.curvature_term(q_star), second_difference, rtol=0, atol=1e-5)
+    t_star = path.t_star(q_star)
+    np.testing.assert_array_equal(t_star[:3], path.tangent(q_star))
+    np.testing.assert_array_equal(t_star[3:], 0.0)
+
+
+@pytest.mark.parametrize("radius_m", [0.0, -1.0, math.nan, math.inf, -math.inf])
+def test_bad_radius_raises_with_the_value(home: dict[str, np.ndarray], radius_m: float) -> None:
+    with pytest.raises(NmGymError) as excinfo:
+        _path(home, radius_m)
+    assert repr(radius_m) in str(excinfo.value)
+
+
+def test_wrist_on_the_s1_axis_raises(home: dict[str, np.ndarray]) -> None:
+    wrist_on_axis_m = np.array([0.0, 0.0, home["wrist_m"][2]])
+    with pytest.raises(NmGymError, match="S1 axis"):
+        CirclePath.from_initial_pose(home["tip_m"], wrist_on_axis_m, home["rot_base_tip"], _RADIUS_M)
+
+
+def test_sample_needs_two_points(home: dict[str, np.ndarray]) -> None:
+    with pytest.raises(NmGymError, match="1"):
+        _path(home).sample(1)
+
+
+def test_joint_path_reproduces_the_circle(kin: Pa10Kinematics, home: dict[str, np.ndarray]) -> None:
+    path = _path(home)
+    joints = joint_path(kin, path, _Q_HOME_RAD, _LAP_RAD)
+    assert joints.shape == (_LAP_RAD.size, 6)
+    np.testing.assert_allclose(joints[0], _Q_HOME_RAD, rtol=0, atol=1e-9)
+    for q, q_star in zip(joints, _LAP_RAD, strict=True):
+        kin.set_qpos(q)
+        np.testing.assert_allclose(kin.tip_position, path.position(q_star), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(kin.tip_rotation, path.rot_base_tip, rtol=0, atol=1e-9)
+    # Continuation: the joints move smoothly and come back to the start after one lap.
+    assert np.max(np.abs(np.diff(joints, axis=0))) < 0.1
+    np.testing.assert_allclose(joints[-1], joints[0], rtol=0, atol=1e-9)
+
+
+def test_joint_path_too_big_a_circle_is_unreachable(kin: Pa10Kinematics, home: dict[str, np.ndarray]) -> None:
+    with pytest.raises(UnreachablePathError):
+        joint_path(kin, _path(home, 2.0), _Q_HOME_RAD, _LAP_RAD)
+
+
+def test_joint_path_outside_joint_limits_raises(kin: Pa10Kinematics, home: dict[str, np.ndarray]) -> None:
+    # Limits that only just contain the home pose: the first step off it leaves them.
+    tight_rad = np.column_stack((_Q_HOME_RAD - 1e-6, _Q_HOME_RAD + 1e-6))
+    with pytest.raises(UnreachablePathError, match="outside their limits"):
+        joint_path(kin, _path(home), _Q_HOME_RAD, _LAP_RAD, joint_range_rad=tight_rad)

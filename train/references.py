@@ -1,0 +1,172 @@
+"""Scripted reference runs the learned agent is measured against (CS-1, NM-1/2/3).
+
+CS-1 is the study's constant path rate, 0.279 rad/s; the NM cases use ``qdot* = b det J``
+with ``b`` calibrated so that one figure matches CS-1's (NM-1: distance, NM-2: peak
+joint speed, NM-3: peak joint torque). The runs use the baselines' policies and rollout
+(:mod:`baselines.policies`, :mod:`baselines.rollout`) in the env built from the
+*physics* of the given env kwargs, with every limit off, so a reference is never cut
+short by the very cap it defines. When ``baselines.calibrate`` exists its calibration
+is preferred; until then :func:`nm_gain_matching` bisects ``b`` itself.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+from collections.abc import Mapping
+from typing import Any
+
+from baselines.policies import ConstantSpeed, NaturalMotion
+from baselines.rollout import EpisodeMetrics, make_env, rollout
+from nm_gym.errors import NmGymError
+
+# The study's CS-1 (Table 1): a constant path rate of 0.279 rad/s, 2 laps in 60 s.
+CS1_PATH_RATE_RAD_S = 0.279
+
+# Env kwargs that change the motion or the dynamics (and so a reference's figures);
+# reward weights, limits and the action mapping do not.
+PHYSICS_KWARGS = (
+    "radius",
+    "duration",
+    "ramp_time",
+    "ramp",
+    "kp",
+    "initial_qpos_deg",
+    "initial_qpos_noise_deg",
+    "control_dt",
+    "n_substeps",
+    "gravity",
+    "viscous_friction",
+    "armature",
+)
+
+# Which episode figure each NM case matches to CS-1's.
+NM_CASES: dict[str, str] = {
+    "NM-1": "distance_m",
+    "NM-2": "peak_joint_speed_rad_s",
+    "NM-3": "peak_joint_torque_nm",
+}
+
+# det J scale up to which the reference env's action range must reach: NM commands above
+# max_path_rate would saturate, so the reference env gets a generous range.
+_REFERENCE_MAX_PATH_RATE_RAD_S = 20.0
+
+
+def reference_env_kwargs(env_kwargs: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Env kwargs of a reference run: the physics of ``env_kwargs``, no limits, wide action range."""
+    kwargs = {k: v for k, v in (env_kwargs or {}).items() if k in PHYSICS_KWARGS}
+    kwargs.update(joint_speed_limits=None, joint_torque_limits=None, max_path_rate=_REFERENCE_MAX_PATH_RATE_RAD_S)
+    return kwargs
+
+
+def _key(env_kwargs: Mapping[str, Any] | None) -> str:
+    return json.dumps(reference_env_kwargs(env_kwargs), sort_keys=True)
+
+
+@functools.lru_cache(maxsize=32)
+def _cs_metrics(key: str, rate_rad_s: float) -> EpisodeMetrics:
+    env = make_env(json.loads(key))
+    try:
+        return rollout(env, ConstantSpeed.from_env(env, rate_rad_s), seed=0).metrics
+    finally:
+        env.close()
+
+
+@functools.lru_cache(maxsize=256)
+def _nm_metrics(key: str, b: float) -> EpisodeMetrics:
+    env = make_env(json.loads(key))
+    try:
+        return rollout(env, NaturalMotion.from_env(env, b), seed=0).metrics
+    finally:
+        env.close()
+
+
+def cs_metrics(env_kwargs: Mapping[str, Any] | None = None, rate_rad_s: float = CS1_PATH_RATE_RAD_S) -> EpisodeMetrics:
+    """Metrics of a constant-speed run (default: CS-1) with the physics of ``env_kwargs``."""
+    return _cs_metrics(_key(env_kwargs), float(rate_rad_s))
+
+
+def nm_metrics(b: float, env_kwargs: Mapping[str, Any] | None = None) -> EpisodeMetrics:
+    """Metrics of a natural-motion run, ``qdot* = b det J`` (b in (rad/s)/m^3)."""
+    return _nm_metrics(_key(env_kwargs), float(b))
+
+
+def nm_gain_matching(
+    metric: str,
+    target: float,
+    env_kwargs: Mapping[str, Any] | None = None,
+    rel_tol: float = 1e-7,
+) -> float:
+    """NM gain ``b`` ((rad/s)/m^3) at which ``metric`` of the NM run equals ``target``.
+
+    Every figure used here (distance, peak joint speed, peak joint torque) grows with
+    ``b``, so a bisection on log b finds it; the bracket starts from a power-law guess.
+
+    Args:
+        metric: an :class:`EpisodeMetrics` field, e.g. ``"peak_joint_torque_nm"``.
+        target: the value to match (the field's unit).
+        env_kwargs: the env kwargs whose physics to use.
+        rel_tol: stop when the bracket's ratio is below ``1 + rel_tol``.
+
+    Raises:
+        NmGymError: ``target`` not positive, or not bracketed in a factor of 1e4.
+    """
+    if not (math.isfinite(target) and target > 0.0):
+        raise NmGymError(f"target must be positive and finite, got {target!r}")
+    key = _key(env_kwargs)
+
+    def value(b: float) -> float:
+        return float(getattr(_nm_metrics(key, b), metric))
+
+    b0 = 10.0
+    v0 = value(b0)
+    # Peaks of speed grow like b, of torque like b^2 away from the ramps: a first guess.
+    power = 2.0 if metric == "peak_joint_torque_nm" else 1.0
+    guess = b0 * (target / v0) ** (1.0 / power)
+    lo, hi = guess / 2.0, guess * 2.0
+    for _ in range(20):
+        if value(lo) <= target:
+            break
+        lo /= 4.0
+    for _ in range(20):
+        if value(hi) >= target:
+            break
+        hi *= 4.0
+    if not value(lo) <= target <= value(hi):
+        raise NmGymError(f"could not bracket {metric} = {target!r} with b in [{lo!r}, {hi!r}]")
+    while hi / lo > 1.0 + rel_tol:
+        mid = math.sqrt(lo * hi)
+        if value(mid) > target:
+            hi = mid
+        else:
+            lo = mid
+    return lo  # the side that does not exceed the target
+
+
+def _calibrated_gain(case: str, env_kwargs: Mapping[str, Any] | None) -> float:
+    """``b`` of an NM case, from ``baselines.calibrate`` when it offers one, else our bisection."""
+    try:
+        from baselines import calibrate  # written by the baselines owners; optional
+    except ImportError:
+        calibrate = None
+    fn = getattr(calibrate, "calibrate_nm_gain", None) if calibrate is not None else None
+    if fn is not None:
+        try:
+            return float(fn(case, env_kwargs=dict(env_kwargs or {})))
+        except TypeError:
+            pass  # a different signature than we expect: fall back to ours
+    metric = NM_CASES[case]
+    return nm_gain_matching(metric, float(getattr(cs_metrics(env_kwargs), metric)), env_kwargs)
+
+
+def nm_case(case: str, env_kwargs: Mapping[str, Any] | None = None) -> tuple[float, EpisodeMetrics]:
+    """``(b, metrics)`` of the study's NM case ``"NM-1"``, ``"NM-2"`` or ``"NM-3"``.
+
+    Raises:
+        NmGymError: unknown case.
+    """
+    if case not in NM_CASES:
+        raise NmGymError(f"case must be one of {sorted(NM_CASES)}, got {case!r}")
+    b = _calibrated_gain(case, env_kwargs)
+    return b, nm_metrics(b, env_kwargs)
