@@ -105,22 +105,43 @@ class Pa10Kinematics:
         self._jac = np.zeros((6, self.n))
         self._jac_full = self._jac if self._full else np.zeros((6, model.nv))
         self._jdot_full = np.zeros((6, model.nv))
+        self._bind_views()
+
+    def _bind_views(self) -> None:
+        # Views into MjData's buffers, bound once: each ``data.x`` access builds a new
+        # array object, which costs more than the arithmetic on the step path.
+        d = self.data
+        self._qpos, self._qvel, self._qacc = d.qpos, d.qvel, d.qacc
+        self._xpos = d.site_xpos[self.site_id]
+        self._xmat = d.site_xmat[self.site_id].reshape(3, 3)
+        self._jacp, self._jacr = self._jac_full[:3], self._jac_full[3:]
+        self._jdotp, self._jdotr = self._jdot_full[:3], self._jdot_full[3:]
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        for key in ("_qpos", "_qvel", "_qacc", "_xpos", "_xmat", "_jacp", "_jacr", "_jdotp", "_jdotr"):
+            del state[key]  # views would unpickle as copies
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._bind_views()
 
     def set_qpos(self, q_active_rad: NDArray[np.float64]) -> None:
         """Set the active joint angles (Radians) and update kinematics."""
-        self.data.qpos[self.active] = q_active_rad
+        self._qpos[self.active] = q_active_rad
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_comPos(self.model, self.data)
 
     @property
     def tip_position(self) -> NDArray[np.float64]:
         """Tip (flange centre) position in the base frame (Metres); a view, copy to keep."""
-        return self.data.site_xpos[self.site_id]
+        return self._xpos
 
     @property
     def tip_rotation(self) -> NDArray[np.float64]:
         """Tip frame orientation ``R_base_tip`` (3, 3); a view."""
-        return self.data.site_xmat[self.site_id].reshape(3, 3)
+        return self._xmat
 
     @property
     def wrist_centre(self) -> NDArray[np.float64]:
@@ -132,10 +153,9 @@ class Pa10Kinematics:
 
         Returns an internal buffer, overwritten by the next call; copy it to keep it.
         """
-        full = self._jac_full
-        mujoco.mj_jacSite(self.model, self.data, full[:3], full[3:], self.site_id)
+        mujoco.mj_jacSite(self.model, self.data, self._jacp, self._jacr, self.site_id)
         if not self._full:
-            self._jac[:] = full[:, self.active]
+            self._jac[:] = self._jac_full[:, self.active]
         return self._jac
 
     def jacobian_dot_qdot(self, qdot_active_rad_s: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -144,11 +164,10 @@ class Pa10Kinematics:
         Writes the rates into ``data.qvel`` and computes the velocity stages, so
         inverse dynamics can follow.
         """
-        self.data.qvel[self.active] = qdot_active_rad_s
+        self._qvel[self.active] = qdot_active_rad_s
         mujoco.mj_comVel(self.model, self.data)
-        jd = self._jdot_full
-        mujoco.mj_jacDot(self.model, self.data, jd[:3], jd[3:], self.tip_position, self.body_id)
-        return jd @ self.data.qvel
+        mujoco.mj_jacDot(self.model, self.data, self._jdotp, self._jdotr, self._xpos, self.body_id)
+        return self._jdot_full @ self._qvel
 
 
 def orientation_error(rot_base_tip: NDArray[np.float64], rot_desired: NDArray[np.float64]) -> NDArray[np.float64]:

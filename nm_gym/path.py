@@ -9,9 +9,8 @@ singularity is the start point. The tip orientation is held at its initial value
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray

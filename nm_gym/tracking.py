@@ -37,6 +37,8 @@ from scipy.linalg.lapack import dgetrf, dgetrs
 from nm_gym.kinematics import Pa10Kinematics
 from nm_gym.path import CirclePath
 
+_mj_kinematics, _mj_com_pos, _mj_jac_site = mujoco.mj_kinematics, mujoco.mj_comPos, mujoco.mj_jacSite
+
 # (path rate qdot* [rad/s], path acceleration qddot* [rad/s^2]) at a time [s].
 RateFunction = Callable[[float], tuple[float, float]]
 
@@ -103,6 +105,7 @@ class PathTracker:
         self._lu = np.eye(kin.n)
         self._piv = np.zeros(kin.n, dtype=np.int32)
         self._err = (0.0,) * 6  # position (m) and orientation (rad) error, base frame
+        self._fast = isinstance(kin.active, slice)
         self._rne = np.zeros(kin.model.nv)
         armature = kin.model.dof_armature[kin.active]
         damping = kin.model.dof_damping[kin.active]
@@ -127,15 +130,23 @@ class PathTracker:
     def _rates(self, q: NDArray[np.float64], q_star: float, q_star_dot: float) -> NDArray[np.float64]:
         """Joint rates ``J^-1 v_ref`` at ``q``; keeps the LU of J and the errors."""
         kin = self.kin
-        kin.set_qpos(q)
-        jac = kin.jacobian()
+        if self._fast:  # the 6R: Pa10Kinematics.set_qpos + jacobian, inlined
+            kin._qpos[:] = q
+            m, d = kin.model, kin.data
+            _mj_kinematics(m, d)
+            _mj_com_pos(m, d)
+            _mj_jac_site(m, d, kin._jacp, kin._jacr, kin.site_id)
+            jac = kin._jac
+        else:
+            kin.set_qpos(q)
+            jac = kin.jacobian()
         c, s = math.cos(q_star), math.sin(q_star)
         (cx, cy, cz), (ax, ay, az), (bx, by, bz) = self._circle
-        x, y, z = kin.tip_position.tolist()
+        x, y, z = kin._xpos.tolist()
         ex, ey, ez = cx + c * ax + s * bx - x, cy + c * ay + s * by - y, cz + c * az + s * bz - z
         # Orientation error, base frame: 0.5 sum_i r_i x rd_i = 0.5 vee(M^T - M), M = R Rd^T
         # (small-angle form: exact axis, magnitude sin(angle)).
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = kin.tip_rotation.ravel().tolist()
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = kin._xmat.tolist()
         (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = self._rd
         m01 = r00 * d10 + r01 * d11 + r02 * d12
         m02 = r00 * d20 + r01 * d21 + r02 * d22
@@ -226,7 +237,7 @@ class PathTracker:
         friction are added as ``mj_inverse`` would. The arm has no constraints.
         """
         kin = self.kin
-        kin.data.qacc[kin.active] = qddot
+        kin._qacc[kin.active] = qddot
         mujoco.mj_rne(kin.model, kin.data, 1, self._rne)
         tau = np.array(self._rne[kin.active])
         if self._armature is not None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import pickle
 
 import numpy as np
 import pytest
@@ -258,3 +259,18 @@ def test_jacobian_dot_qdot_matches_finite_differences(which: str, variants: dict
         expected = (j_plus - j_minus) / (2.0 * _FD_STEP_RAD) @ qdot
         k.set_qpos(q)
         np.testing.assert_allclose(k.jacobian_dot_qdot(qdot), expected, rtol=0, atol=_FD_TOL)
+
+
+def test_pickle_round_trip_keeps_working_views(kin: Pa10Kinematics) -> None:
+    """An unpickled Pa10Kinematics must read its own MjData, not stale copies of the old one."""
+    q = _random_poses(6, seed=11, n=1)[0]
+    kin.set_qpos(q)
+    expected_jac, expected_tip_m = kin.jacobian().copy(), kin.tip_position.copy()
+    clone = pickle.loads(pickle.dumps(kin))
+    clone.set_qpos(_Q_HOME_RAD)
+    clone.set_qpos(q)
+    np.testing.assert_array_equal(clone.jacobian(), expected_jac)
+    np.testing.assert_array_equal(clone.tip_position, expected_tip_m)
+    clone.set_qpos(_Q_HOME_RAD)
+    assert np.linalg.norm(clone.tip_position - expected_tip_m) > 1e-3  # the view follows set_qpos
+    np.testing.assert_array_equal(kin.tip_position, expected_tip_m)  # and the original is untouched

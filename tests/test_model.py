@@ -8,6 +8,7 @@ PA10_PARAMETERS.md); the reference inertias are the solid cylinders documented i
 from __future__ import annotations
 
 import itertools
+import re
 
 import mujoco
 import numpy as np
@@ -15,6 +16,7 @@ import pytest
 
 from nm_gym.model import (
     ACTIVE_JOINT_NAMES,
+    ASSETS_DIR,
     HOME_QPOS_DEG,
     JOINT_NAMES,
     MODEL_XML,
@@ -187,6 +189,21 @@ def test_inertials_match_documented_sources_and_cylinders(lock_s3: bool) -> None
     # The base and visual geoms carry no mass: the arm's mass is the seven links'.
     assert model.body_mass[model.body("base").id] == 0.0
     assert model.body_subtreemass[model.body("base").id] == pytest.approx(_MASS_KG.sum(), rel=1e-12)
+
+
+def test_readme_inertia_table_is_the_one_tested() -> None:
+    """The README's cylinder table (mass, r, L, axis, both moments) is the test's and the formulas'."""
+    text = (ASSETS_DIR / "README.md").read_text()
+    section = text.split("### Inertia tensors", 1)[1].split("###", 1)[0]
+    rows = [line.strip("|").split("|") for line in section.splitlines() if re.match(r"\|\s*\d\s*\|", line)]
+    assert len(rows) == 7
+    for cells in rows:
+        link, mass, radius, length, axis, axial, transverse = (c.strip() for c in cells)
+        r_m, l_m, axis_index = _CYLINDER_M[int(link)]
+        assert float(mass) == _MASS_KG[int(link) - 1]
+        assert (float(radius), float(length), "xyz".index(axis)) == (r_m, l_m, axis_index)
+        assert float(axial) == pytest.approx(float(mass) * r_m**2 / 2.0, rel=2e-6)
+        assert float(transverse) == pytest.approx(float(mass) * (3.0 * r_m**2 + l_m**2) / 12.0, rel=2e-6)
 
 
 @pytest.mark.parametrize("lock_s3", [False, True], ids=["7dof", "6R"])
