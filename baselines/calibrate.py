@@ -10,14 +10,15 @@ re-checked against the target; a miss raises :class:`CalibrationError`.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 from scipy.optimize import brentq
 
-from baselines.policies import NaturalMotion
-from baselines.rollout import EpisodeMetrics, rollout
+from baselines.policies import ConstantSpeed, NaturalMotion
+from baselines.rollout import EpisodeMetrics, make_env, rollout
 from nm_gym.errors import NmGymError
 
 # --match name -> EpisodeMetrics field (the study's NM-1, NM-2, NM-3).
@@ -26,6 +27,9 @@ MATCH_METRICS: dict[str, str] = {
     "peak-speed": "peak_joint_speed_rad_s",
     "peak-torque": "peak_joint_torque_nm",
 }
+# The study's NM cases -> the CS-1 metric each matches (study Sec. 4), and CS-1's rate.
+STUDY_CASE_MATCH: dict[str, str] = {"NM-1": "distance", "NM-2": "peak-speed", "NM-3": "peak-torque"}
+STUDY_CS_RATE_RAD_S = 0.279
 # The study's criterion for "same as CS-1" (relative).
 DEFAULT_TOLERANCE = 0.002
 # A first guess for b ((rad/s)/m^3) when the caller has none: 0.1 rad/s at det J = 0.01 m^3.
@@ -68,6 +72,16 @@ class Calibration:
     def relative_error(self) -> float:
         """``achieved / target - 1``."""
         return self.achieved / self.target - 1.0
+
+
+def _number_above(name: str, value: Any, low: float) -> float:
+    try:
+        out = float(value)
+    except (TypeError, ValueError) as exc:
+        raise NmGymError(f"{name} must be a number > {low}, got {value!r}") from exc
+    if not (math.isfinite(out) and out > low):
+        raise NmGymError(f"{name} must be a finite number > {low}, got {value!r}")
+    return out
 
 
 def initial_b_guess(env: gym.Env, rate_rad_s: float) -> float:
@@ -121,9 +135,15 @@ def calibrate_nm(
     """
     if match not in MATCH_METRICS:
         raise NmGymError(f"match must be one of {sorted(MATCH_METRICS)}, got {match!r}")
-    for name, value, low in (("target", target, 0.0), ("b_guess", b_guess, 0.0), ("tolerance", tolerance, 0.0), ("growth", growth, 1.0)):
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > low):
-            raise NmGymError(f"{name} must be a finite number > {low}, got {value!r}")
+    target, b_guess, tolerance, growth = (
+        _number_above(name, value, low)
+        for name, value, low in (
+            ("target", target, 0.0),
+            ("b_guess", b_guess, 0.0),
+            ("tolerance", tolerance, 0.0),
+            ("growth", growth, 1.0),
+        )
+    )
     field = MATCH_METRICS[match]
     runs: dict[float, EpisodeMetrics] = {}
 
@@ -178,3 +198,35 @@ def calibrate_nm(
         f"NM cannot match {field} = {target:.6g} within {tolerance:.2%}: b = {b:.6g} gives "
         f"{getattr(m, field):.6g}{' and hits a limit' if m.hit_limit else ''}"
     )
+
+
+def calibrate_nm_gain(
+    case: str,
+    env_kwargs: Mapping[str, Any] | None = None,
+    *,
+    cs_rate_rad_s: float = STUDY_CS_RATE_RAD_S,
+    tolerance: float = DEFAULT_TOLERANCE,
+) -> float:
+    """``b`` ((rad/s)/m^3) of the study's case ``"NM-1"``, ``"NM-2"`` or ``"NM-3"`` in a fresh env.
+
+    Runs CS at ``cs_rate_rad_s`` and calibrates NM against it (:func:`calibrate_nm`).
+
+    Args:
+        case: the NM case; see :data:`STUDY_CASE_MATCH` for the metric it matches.
+        env_kwargs: env keyword arguments (``None``: the study's settings).
+        cs_rate_rad_s: the CS rate of the reference run (rad/s).
+        tolerance: relative tolerance on the matched metric.
+
+    Raises:
+        NmGymError: unknown case or bad env kwargs; ``CalibrationError`` on a miss.
+    """
+    if case not in STUDY_CASE_MATCH:
+        raise NmGymError(f"case must be one of {sorted(STUDY_CASE_MATCH)}, got {case!r}")
+    match = STUDY_CASE_MATCH[case]
+    env = make_env(env_kwargs)
+    try:
+        reference = rollout(env, ConstantSpeed.from_env(env, cs_rate_rad_s)).metrics
+        target = getattr(reference, MATCH_METRICS[match])
+        return calibrate_nm(env, match, target, b_guess=initial_b_guess(env, cs_rate_rad_s), tolerance=tolerance).b
+    finally:
+        env.close()

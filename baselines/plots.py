@@ -50,9 +50,13 @@ class ParetoPoint:
     color: str | None = None
 
     @classmethod
-    def from_metrics(cls, label: str, metrics: EpisodeMetrics, marker: str = "o", color: str | None = None) -> ParetoPoint:
+    def from_metrics(
+        cls, label: str, metrics: EpisodeMetrics, marker: str = "o", color: str | None = None
+    ) -> ParetoPoint:
         """A point from an episode's metrics (e.g. a trained agent's rollout)."""
-        return cls(label, metrics.distance_m, metrics.peak_joint_speed_rad_s, metrics.peak_joint_torque_nm, marker, color)
+        return cls(
+            label, metrics.distance_m, metrics.peak_joint_speed_rad_s, metrics.peak_joint_torque_nm, marker, color
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form."""
@@ -113,10 +117,12 @@ def plot_path(
     Returns:
         The written path.
     """
-    fig = Figure(figsize=(6.5, 6.5), layout="constrained")
+    fig = Figure(figsize=(6.5, 7.5), layout="constrained")
     ax = fig.subplots()
     circle = path.sample(361)
-    ax.plot(circle[:, 0], circle[:, 1], color="0.6", linewidth=5, alpha=0.5, label=f"desired circle (r = {path.radius_m} m)")
+    ax.plot(
+        circle[:, 0], circle[:, 1], color="0.6", linewidth=5, alpha=0.5, label=f"desired circle (r = {path.radius_m} m)"
+    )
     styles = iter(("--", ":", "-."))
     for label, tip in tips_m.items():
         err = (max_tracking_error_m or {}).get(label)
@@ -124,14 +130,17 @@ def plot_path(
         ax.plot(tip[:, 0], tip[:, 1], next(styles, "--"), linewidth=1.5, label=text)
     start = path.position(0.0)
     p, c = path.singular_point_m, path.centre_m
-    ax.plot(*c[:2], "k+", markersize=10, label="centre")
+    ax.plot(*c[:2], "k+", markersize=10, mew=2, label="centre")
     ax.plot(*start[:2], "go", label="start (q* = 0)")
-    ax.plot(*p[:2], "rx", markersize=10, mew=2, label=f"P, singular point ({np.linalg.norm(p - start):.3f} m from start)")
+    ax.plot(
+        *p[:2], "rx", markersize=10, mew=2, label=f"P, singular point ({np.linalg.norm(p - start):.3f} m from start)"
+    )
     ax.plot(0.0, 0.0, "k.", label="S1 axis")
     ax.set(xlabel="x [m] (base frame)", ylabel="y [m] (base frame)", title="Tip path, top view")
     ax.set_aspect("equal")
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize="small", loc="best")
+    # Below the axes: inside, it would hide the centre marker.
+    fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncol=2, fontsize="small")
     return _save(fig, out_path)
 
 
@@ -158,13 +167,18 @@ def plot_pareto(
         done = sweep.completed()
         label, color = _FAMILY_STYLE.get(sweep.rule, (sweep.rule, None))
         dist = [m.distance_m for m in done.metrics]
-        for ax, x in ((ax_tau, [m.peak_joint_torque_nm for m in done.metrics]), (ax_qd, [m.peak_joint_speed_rad_s for m in done.metrics])):
+        for ax, x in (
+            (ax_tau, [m.peak_joint_torque_nm for m in done.metrics]),
+            (ax_qd, [m.peak_joint_speed_rad_s for m in done.metrics]),
+        ):
             ax.plot(x, dist, ".-", color=color, label=label, alpha=0.8)
     for pt in (*points, *extra_points):
         for ax, x in ((ax_tau, pt.peak_joint_torque_nm), (ax_qd, pt.peak_joint_speed_rad_s)):
             ax.plot(x, pt.distance_m, pt.marker, color=pt.color or "k", markersize=8, zorder=3)
             ax.annotate(pt.label, (x, pt.distance_m), textcoords="offset points", xytext=(6, -10), fontsize="small")
-    ax_tau.set(xlabel="peak joint torque [N m]", ylabel="distance along the path [m]", title="distance vs peak joint torque")
+    ax_tau.set(
+        xlabel="peak joint torque [N m]", ylabel="distance along the path [m]", title="distance vs peak joint torque"
+    )
     ax_qd.set(xlabel="peak joint speed [rad/s]", title="distance vs peak joint speed")
     for ax in (ax_tau, ax_qd):
         ax.grid(True, alpha=0.3)
@@ -177,7 +191,9 @@ def pareto_data(sweeps: Sequence[Sweep], points: Sequence[ParetoPoint]) -> dict[
     return {"sweeps": [s.to_dict() for s in sweeps], "points": [p.to_dict() for p in points]}
 
 
-def plot_pareto_from_json(json_path: str | Path, out_path: str | Path, extra_points: Sequence[ParetoPoint] = ()) -> Path:
+def plot_pareto_from_json(
+    json_path: str | Path, out_path: str | Path, extra_points: Sequence[ParetoPoint] = ()
+) -> Path:
     """Redraw a saved Pareto plot (``results/pareto.json``) with extra points, without rerunning."""
     data = json.loads(Path(json_path).read_text())
     sweeps = [Sweep.from_dict(s) for s in data["sweeps"]]

@@ -54,7 +54,9 @@ class _ScriptedPolicy:
         NmGymError: ``max_path_rate`` is not a positive finite number.
     """
 
-    def __init__(self, max_path_rate: float = DEFAULT_MAX_PATH_RATE_RAD_S, signed_rate: bool = DEFAULT_SIGNED_RATE) -> None:
+    def __init__(
+        self, max_path_rate: float = DEFAULT_MAX_PATH_RATE_RAD_S, signed_rate: bool = DEFAULT_SIGNED_RATE
+    ) -> None:
         self.max_path_rate = _finite("max_path_rate", max_path_rate)
         if self.max_path_rate <= 0.0:
             raise NmGymError(f"max_path_rate must be > 0, got {max_path_rate!r}")

@@ -30,11 +30,19 @@ from typing import Any
 
 import numpy as np
 
-from baselines.calibrate import DEFAULT_TOLERANCE, MATCH_METRICS, Calibration, calibrate_nm, initial_b_guess
-from baselines.evaluate import parse_env_kwargs
+from baselines.calibrate import (
+    DEFAULT_TOLERANCE,
+    MATCH_METRICS,
+    STUDY_CASE_MATCH,
+    STUDY_CS_RATE_RAD_S,
+    Calibration,
+    CalibrationError,
+    calibrate_nm,
+    initial_b_guess,
+)
 from baselines.plots import ParetoPoint, pareto_data, plot_pareto, plot_path, plot_time_series
 from baselines.policies import ConstantSpeed, NaturalMotion
-from baselines.rollout import Episode, EpisodeMetrics, make_env, rollout
+from baselines.rollout import Episode, EpisodeMetrics, make_env, parse_env_kwargs, rollout
 from baselines.sweep import Sweep, run_sweep
 from nm_gym.errors import NmGymError
 from nm_gym.path import CirclePath
@@ -42,17 +50,63 @@ from nm_gym.path import CirclePath
 # The study's Table 1 (PAPER.md). Its b is in its own det J scaling ("rad/s m^-1") and
 # its last column ("total mechanical power") in its own unit: compare ratios only.
 STUDY_CASES: dict[str, dict[str, Any]] = {
-    "CS-1": {"rule": "cs", "rate_rad_s": 0.279, "b": None, "distance_m": 2.51, "peak_joint_speed_rad_s": 0.803, "peak_joint_torque_nm": 0.750, "power_study_unit": 486.7},
-    "NM-1": {"rule": "nm", "rate_rad_s": None, "b": 1.36, "distance_m": 2.51, "peak_joint_speed_rad_s": 0.268, "peak_joint_torque_nm": 0.258, "power_study_unit": 222.8},
-    "NM-2": {"rule": "nm", "rate_rad_s": None, "b": 4.11, "distance_m": 7.63, "peak_joint_speed_rad_s": 0.803, "peak_joint_torque_nm": 2.269, "power_study_unit": 5939.3},
-    "NM-3": {"rule": "nm", "rate_rad_s": None, "b": 2.33, "distance_m": 4.18, "peak_joint_speed_rad_s": 0.460, "peak_joint_torque_nm": 0.750, "power_study_unit": 1100.2},
+    "CS-1": {
+        "rule": "cs",
+        "rate_rad_s": 0.279,
+        "b": None,
+        "distance_m": 2.51,
+        "peak_joint_speed_rad_s": 0.803,
+        "peak_joint_torque_nm": 0.750,
+        "power_study_unit": 486.7,
+    },
+    "NM-1": {
+        "rule": "nm",
+        "rate_rad_s": None,
+        "b": 1.36,
+        "distance_m": 2.51,
+        "peak_joint_speed_rad_s": 0.268,
+        "peak_joint_torque_nm": 0.258,
+        "power_study_unit": 222.8,
+    },
+    "NM-2": {
+        "rule": "nm",
+        "rate_rad_s": None,
+        "b": 4.11,
+        "distance_m": 7.63,
+        "peak_joint_speed_rad_s": 0.803,
+        "peak_joint_torque_nm": 2.269,
+        "power_study_unit": 5939.3,
+    },
+    "NM-3": {
+        "rule": "nm",
+        "rate_rad_s": None,
+        "b": 2.33,
+        "distance_m": 4.18,
+        "peak_joint_speed_rad_s": 0.460,
+        "peak_joint_torque_nm": 0.750,
+        "power_study_unit": 1100.2,
+    },
 }
-# NM case -> the CS-1 metric it matches (study Sec. 4).
-CASE_MATCH: dict[str, str] = {"NM-1": "distance", "NM-2": "peak-speed", "NM-3": "peak-torque"}
-CASE_MARKERS: dict[str, tuple[str, str]] = {"CS-1": ("s", "tab:blue"), "NM-1": ("o", "tab:red"), "NM-2": ("^", "tab:red"), "NM-3": ("D", "tab:red")}
+CASE_MATCH = STUDY_CASE_MATCH
+CASE_MARKERS: dict[str, tuple[str, str]] = {
+    "CS-1": ("s", "tab:blue"),
+    "NM-1": ("o", "tab:red"),
+    "NM-2": ("^", "tab:red"),
+    "NM-3": ("D", "tab:red"),
+}
 
 # Table 1 case keys (the JSON schema of results/table1.json).
-CASE_KEYS = ("rule", "rate_rad_s", "b", "distance_m", "peak_joint_speed_rad_s", "peak_joint_torque_nm", "work_j", "max_tracking_error_m", "min_abs_det_j")
+CASE_KEYS = (
+    "rule",
+    "rate_rad_s",
+    "b",
+    "distance_m",
+    "peak_joint_speed_rad_s",
+    "peak_joint_torque_nm",
+    "work_j",
+    "max_tracking_error_m",
+    "min_abs_det_j",
+)
 
 
 @dataclass
@@ -72,7 +126,7 @@ class ReproduceSettings:
 
     out_dir: Path = Path("results")
     env_kwargs: dict[str, Any] = field(default_factory=dict)
-    cs_rate_rad_s: float = 0.279
+    cs_rate_rad_s: float = STUDY_CS_RATE_RAD_S
     tolerance: float = DEFAULT_TOLERANCE
     sweep_points: int = 10
     cs_sweep_rate_factors: tuple[float, float] = (0.25, 1.2)
@@ -215,7 +269,9 @@ def run_reproduction(settings: ReproduceSettings, log: Callable[[str], None] = p
         log(f"CS-1: qdot* = {rate} rad/s")
         cs1 = rollout(env, ConstantSpeed.from_env(env, rate), record_tip=True)
         m = cs1.metrics
-        log(f"  distance {m.distance_m:.4f} m, peak speed {m.peak_joint_speed_rad_s:.4f} rad/s ({m.peak_joint_speed_joint}), peak torque {m.peak_joint_torque_nm:.4f} N m ({m.peak_joint_torque_joint})")
+        log(
+            f"  distance {m.distance_m:.4f} m, peak speed {m.peak_joint_speed_rad_s:.4f} rad/s ({m.peak_joint_speed_joint}), peak torque {m.peak_joint_torque_nm:.4f} N m ({m.peak_joint_torque_joint})"
+        )
         cases: dict[str, CaseResult] = {"CS-1": CaseResult("CS-1", "cs", rate, None, m)}
 
         # First guesses: NM starting at CS's rate, then power laws through the runs so far.
@@ -225,7 +281,9 @@ def run_reproduction(settings: ReproduceSettings, log: Callable[[str], None] = p
             target = getattr(m, field_name)
             log(f"{name}: calibrating b so that {field_name} = {target:.6g} (CS-1), first guess b = {b_guess:.4g}")
             cal = calibrate_nm(env, match, target, b_guess=b_guess, tolerance=settings.tolerance, progress=log)
-            log(f"  b = {cal.b:.6g} (rad/s)/m^3: {field_name} = {cal.achieved:.6g} ({cal.relative_error:+.2e} relative, {cal.n_runs} runs)")
+            log(
+                f"  b = {cal.b:.6g} (rad/s)/m^3: {field_name} = {cal.achieved:.6g} ({cal.relative_error:+.2e} relative, {cal.n_runs} runs)"
+            )
             cases[name] = CaseResult(name, "nm", None, cal.b, cal.metrics, cal)
             nm1 = cases["NM-1"]
             if name == "NM-1":
@@ -233,7 +291,9 @@ def run_reproduction(settings: ReproduceSettings, log: Callable[[str], None] = p
             elif name == "NM-2":
                 # Peak torque ~ b^p with p from NM-1 and NM-2.
                 nm2 = cases["NM-2"]
-                p = math.log(nm2.metrics.peak_joint_torque_nm / nm1.metrics.peak_joint_torque_nm) / math.log(nm2.b / nm1.b)
+                p = math.log(nm2.metrics.peak_joint_torque_nm / nm1.metrics.peak_joint_torque_nm) / math.log(
+                    nm2.b / nm1.b
+                )
                 b_guess = nm1.b * (m.peak_joint_torque_nm / nm1.metrics.peak_joint_torque_nm) ** (1.0 / p)
 
         log("NM-1: recording the figure run")
@@ -275,7 +335,11 @@ def format_table(rep: Reproduction) -> str:
     ]
     for name, case in rep.cases.items():
         s, m = STUDY_CASES[name], case.metrics
-        rule = f"qdot* = {case.rate_rad_s:g} rad/s" if case.rule == "cs" else f"qdot* = b det J, {CASE_MATCH[name]} as CS-1"
+        rule = (
+            f"qdot* = {case.rate_rad_s:g} rad/s"
+            if case.rule == "cs"
+            else f"qdot* = b det J, {CASE_MATCH[name]} as CS-1"
+        )
         lines.append(
             f"| {name} | {rule} | {_fmt(case.b, 3)} | {_fmt(s['b'], 2)} | {m.distance_m:.3f} | {s['distance_m']:.2f} | "
             f"{m.peak_joint_speed_rad_s:.3f} ({m.peak_joint_speed_joint}) | {s['peak_joint_speed_rad_s']:.3f} | "
@@ -295,11 +359,19 @@ def format_table(rep: Reproduction) -> str:
     ]
     for name, r in rep.ratios().items():
         lines.append(f"| {name} | {r['ours']:.3f} | {r['study']:.3f} | {r['ours'] / r['study']:.3f} |")
-    lines += ["", "## Calibrations (NM against CS-1)", "", "| case | matched | target | achieved | relative error | runs |", "|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "## Calibrations (NM against CS-1)",
+        "",
+        "| case | matched | target | achieved | relative error | runs |",
+        "|---|---|---|---|---|---|",
+    ]
     for name, case in rep.cases.items():
         cal = case.calibration
         if cal is not None:
-            lines.append(f"| {name} | {MATCH_METRICS[cal.match]} | {cal.target:.6g} | {cal.achieved:.6g} | {cal.relative_error:+.2e} | {cal.n_runs} |")
+            lines.append(
+                f"| {name} | {MATCH_METRICS[cal.match]} | {cal.target:.6g} | {cal.achieved:.6g} | {cal.relative_error:+.2e} | {cal.n_runs} |"
+            )
     env_text = json.dumps(rep.settings.env_kwargs) if rep.settings.env_kwargs else "defaults (the study's settings)"
     lines += ["", f"Environment: {env_text}.", ""]
     return "\n".join(lines)
@@ -324,9 +396,19 @@ def write_results(rep: Reproduction) -> list[Path]:
         if cs1 is None or nm1 is None:
             raise NmGymError("the CS-1 and NM-1 episodes must be recorded (record_tip=True) to draw the figures")
         b1 = rep.cases["NM-1"].b
-        written.append(plot_time_series(cs1, f"CS-1: qdot* = {rep.cases['CS-1'].rate_rad_s} rad/s", out / "fig2_cs1.png"))
-        written.append(plot_time_series(nm1, f"NM-1: qdot* = b det J, b = {b1:.4g} (rad/s)/m$^3$ (same distance as CS-1)", out / "fig3_nm1.png"))
-        tips = {name: ep.series.tip_position_m for name, ep in rep.episodes.items() if ep.series is not None and ep.series.tip_position_m is not None}
+        written.append(
+            plot_time_series(cs1, f"CS-1: qdot* = {rep.cases['CS-1'].rate_rad_s} rad/s", out / "fig2_cs1.png")
+        )
+        written.append(
+            plot_time_series(
+                nm1, f"NM-1: qdot* = b det J, b = {b1:.4g} (rad/s)/m$^3$ (same distance as CS-1)", out / "fig3_nm1.png"
+            )
+        )
+        tips = {
+            name: ep.series.tip_position_m
+            for name, ep in rep.episodes.items()
+            if ep.series is not None and ep.series.tip_position_m is not None
+        }
         errors = {name: ep.metrics.max_tracking_error_m for name, ep in rep.episodes.items()}
         written.append(plot_path(rep.circle, tips, out / "path.png", errors))
         written.append(plot_pareto(rep.sweeps, points, out / "pareto.png"))
@@ -337,8 +419,12 @@ def write_results(rep: Reproduction) -> list[Path]:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m baselines.reproduce", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("results"), help="output directory (default: results/)")
-    parser.add_argument("--env-kwargs", default=None, help="JSON object of env keyword arguments (default: the study's settings)")
-    parser.add_argument("--sweep-points", type=int, default=ReproduceSettings.sweep_points, help="runs per family for the Pareto plot")
+    parser.add_argument(
+        "--env-kwargs", default=None, help="JSON object of env keyword arguments (default: the study's settings)"
+    )
+    parser.add_argument(
+        "--sweep-points", type=int, default=ReproduceSettings.sweep_points, help="runs per family for the Pareto plot"
+    )
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     return parser
 
@@ -350,11 +436,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     clock = _Clock()
     try:
         env_kwargs = parse_env_kwargs(args.env_kwargs)
-        settings = ReproduceSettings(out_dir=args.out, env_kwargs=env_kwargs, sweep_points=args.sweep_points, figures=not args.no_figures)
+        settings = ReproduceSettings(
+            out_dir=args.out, env_kwargs=env_kwargs, sweep_points=args.sweep_points, figures=not args.no_figures
+        )
         make_env(env_kwargs).close()  # reject bad env kwargs before any work
     except NmGymError as exc:
         parser.error(str(exc))
-    rep = run_reproduction(settings, log=clock)
+    try:
+        rep = run_reproduction(settings, log=clock)
+    except CalibrationError as exc:
+        print(f"{parser.prog}: calibration failed: {exc}", file=sys.stderr)
+        return 1
     clock("writing results and figures")
     written = write_results(rep)
     print()

@@ -8,6 +8,7 @@ come from ``info`` at reset and after every step, which is what the figures plot
 from __future__ import annotations
 
 import inspect
+import json
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol
@@ -59,6 +60,25 @@ def make_env(env_kwargs: Mapping[str, Any] | None = None) -> gym.Env:
     except (TypeError, ValueError) as exc:
         # e.g. width="wide": the env's int() conversion, not a project check.
         raise NmGymError(f"invalid env keyword argument value in {kwargs!r}: {exc}") from exc
+
+
+def parse_env_kwargs(text: str | None) -> dict[str, Any]:
+    """Env keyword arguments from a JSON object (``None`` or empty: ``{}``).
+
+    Only the JSON is checked here; :func:`make_env` checks names and values.
+
+    Raises:
+        NmGymError: not valid JSON, or not a JSON object.
+    """
+    if text is None or not text.strip():
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise NmGymError(f"env kwargs are not valid JSON ({exc}): {text!r}") from exc
+    if not isinstance(value, dict):
+        raise NmGymError(f"env kwargs must be a JSON object of keyword arguments, got {text!r}")
+    return value
 
 
 @dataclass(frozen=True)
@@ -187,7 +207,7 @@ class _Recorder:
             self.tips.append(np.array(self.kin.tip_position, dtype=np.float64))  # a view: copy
 
     def series(self) -> TimeSeries:
-        t, v, rate, qdot, tau, det = zip(*self.rows)
+        t, v, rate, qdot, tau, det = zip(*self.rows, strict=True)
         return TimeSeries(
             time_s=np.array(t),
             path_speed_m_s=np.array(v),

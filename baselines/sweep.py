@@ -40,12 +40,12 @@ class Sweep:
 
     def completed(self) -> Sweep:
         """The runs that ran their whole duration (no limit crossed)."""
-        keep = [(v, m) for v, m in zip(self.values, self.metrics) if m.completed]
+        keep = [(v, m) for v, m in zip(self.values, self.metrics, strict=True) if m.completed]
         return Sweep(self.rule, tuple(v for v, _ in keep), tuple(m for _, m in keep))
 
     def merged(self, extra: Mapping[float, EpisodeMetrics]) -> Sweep:
         """This sweep with more (value, metrics) runs added, e.g. the calibrated cases."""
-        runs = dict(zip(self.values, self.metrics))
+        runs = dict(zip(self.values, self.metrics, strict=True))
         runs.update(extra)
         values = tuple(sorted(runs))
         return Sweep(self.rule, values, tuple(runs[v] for v in values))
@@ -62,7 +62,11 @@ class Sweep:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Sweep:
         """Inverse of :meth:`to_dict`."""
-        return cls(str(data["rule"]), tuple(float(v) for v in data["values"]), tuple(EpisodeMetrics(**m) for m in data["metrics"]))
+        return cls(
+            str(data["rule"]),
+            tuple(float(v) for v in data["values"]),
+            tuple(EpisodeMetrics(**m) for m in data["metrics"]),
+        )
 
 
 def run_sweep(

@@ -9,10 +9,15 @@ and the joints move at ``qdot = J^-1 v_ref``. The path rate ``qdot*(t)`` is supp
 the caller as a function of time (the environment passes its ramped, interpolated
 command, so ``qddot*`` is bounded and torques stay free of impulses).
 
-Integration: every inner step of ``h`` seconds is a classical fourth-order Runge-Kutta
-step of ``q`` (the closed loop above is the ODE) and a Simpson step of ``q*``. After
-each inner step the tracker *samples* the motion: joint rates; joint accelerations from
-the exact time derivative of ``v_ref``, using ``d(x_d - x)/dt = -kp (x_d - x)``,
+Integration: the closed loop above is the ODE ``qdot = f(q, t)``, and its exact time
+derivative ``qddot = g(q, t)`` is known (below, the same quantity the torques need).
+Every inner step of ``h`` seconds is an explicit two-derivative Runge-Kutta step of
+order 4 (Chan and Tsai, "On explicit two-derivative Runge-Kutta methods", Numer.
+Algorithms 53, 2010): ``Y = q + h/2 f + h^2/8 g``, ``q+ = q + h f + h^2/6 (g + 2 g(Y))``;
+two evaluations of J per step where classical RK4 needs four, and more accurate on
+this problem. ``q*`` takes a Simpson step. After each inner step the tracker *samples*
+the motion: joint rates; joint accelerations from the exact time derivative of
+``v_ref``, using ``d(x_d - x)/dt = -kp (x_d - x)``,
 
     qddot = J^-1 (a_ref - Jdot qdot),
     a_ref = [dt_v*/dq* qdot*^2 + t_v* qddot* - kp^2 (x_d - x);  -kp^2 e_o],
@@ -28,6 +33,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from operator import mul, ne
 
 import mujoco
 import numpy as np
@@ -183,13 +189,16 @@ class PathTracker:
 
     def _det_from_lu(self) -> float:
         """det J from the latest LU factors (product of U's diagonal, sign of the pivots)."""
-        swaps = sum(i != p for i, p in enumerate(self._piv.tolist()))
+        swaps = sum(map(ne, range(self.kin.n), self._piv.tolist()))
         det = math.prod(self._lu.diagonal().tolist())
         return -det if swaps % 2 else det
 
-    def _sample(self, time_s: float, q: NDArray[np.float64], qdot: NDArray[np.float64], q_star: float, q_star_dot: float, q_star_ddot: float) -> None:
-        """Accelerations, torques and errors at the pose `_rates` was last called at."""
-        kin, kp2 = self.kin, self.kp * self.kp
+    def _accel(self, qdot: NDArray[np.float64], q_star: float, q_star_dot: float, q_star_ddot: float) -> NDArray[np.float64]:
+        """Joint accelerations ``J^-1 (a_ref - Jdot qdot)`` at the pose `_rates` was last called at.
+
+        Also leaves ``qdot`` and the velocity stages in ``kin.data`` for inverse dynamics.
+        """
+        kp2 = self.kp * self.kp
         c, s = math.cos(q_star), math.sin(q_star)
         _, (ax, ay, az), (bx, by, bz) = self._circle
         ex, ey, ez, ox, oy, oz = self._err
@@ -205,21 +214,26 @@ class PathTracker:
             -kp2 * oy,
             -kp2 * oz,
         )
-        a_ref -= kin.jacobian_dot_qdot(qdot)  # also sets qvel and the velocity stages
-        qddot, _ = dgetrs(self._lu, self._piv, a_ref)
+        a_ref -= self.kin.jacobian_dot_qdot(qdot)
+        return dgetrs(self._lu, self._piv, a_ref)[0]
+
+    def _sample(self, time_s: float, q: NDArray[np.float64], qdot: NDArray[np.float64], q_star: float, q_star_dot: float, q_star_ddot: float) -> None:
+        """Accelerations, torques, errors and metrics at the pose `_rates` was last called at."""
+        qddot = self._accel(qdot, q_star, q_star_dot, q_star_ddot)
+        ex, ey, ez = self._err[:3]
         tau = self._inverse_dynamics(qddot, qdot)
         qdot_l, tau_l = qdot.tolist(), tau.tolist()
-        power = sum(abs(a * b) for a, b in zip(tau_l, qdot_l))
+        power = sum(map(abs, map(mul, tau_l, qdot_l)))
         err = math.sqrt(ex * ex + ey * ey + ez * ez)
         det_j = self._det_from_lu()
 
         m = self.metrics
         m.work_j += 0.5 * (time_s - self.time_s) * (power + self.power_w)
-        speeds = [abs(v) for v in qdot_l]
+        speeds = list(map(abs, qdot_l))
         peak = max(speeds)
         if peak > m.peak_joint_speed_rad_s:
             m.peak_joint_speed_rad_s, m.peak_joint_speed_joint = peak, speeds.index(peak)
-        m.joint_peak_speeds_rad_s = [a if a > b else b for a, b in zip(speeds, m.joint_peak_speeds_rad_s)]
+        m.joint_peak_speeds_rad_s = list(map(max, speeds, m.joint_peak_speeds_rad_s))
         self._fold_torque(tau_l)
         if err > m.max_tracking_error_m:
             m.max_tracking_error_m = err
@@ -248,29 +262,34 @@ class PathTracker:
 
     def _fold_torque(self, tau_l: list[float]) -> None:
         m = self.metrics
-        torques = [abs(v) for v in tau_l]
+        torques = list(map(abs, tau_l))
         peak = max(torques)
         if peak > m.peak_joint_torque_nm:
             m.peak_joint_torque_nm, m.peak_joint_torque_joint = peak, torques.index(peak)
-        m.joint_peak_torques_nm = [a if a > b else b for a, b in zip(torques, m.joint_peak_torques_nm)]
+        m.joint_peak_torques_nm = list(map(max, torques, m.joint_peak_torques_nm))
 
-    def _boundary_sample(self, q_star_ddot: float) -> None:
+    def _boundary_sample(self, q_star_ddot: float) -> NDArray[np.float64]:
         """Torques just after a control-step boundary, where the caller's qddot* may jump.
 
         q, qdot and qdot* are continuous there; only ``t_v* qddot*`` in ``a_ref`` changes,
         so ``qddot`` moves by ``J^-1 [t_v*; 0] (qddot*+ - qddot*-)``, reusing the last LU.
         The torque peak sees this sample and the next work interval starts from its power.
+
+        Returns:
+            ``qddot`` just after the boundary (rad/s^2).
         """
         jump = q_star_ddot - self.q_star_ddot_rad_s2
         if jump == 0.0:
-            return
+            return self.qddot_rad_s2
         c, s = math.cos(self.q_star_rad), math.sin(self.q_star_rad)
         _, (ax, ay, az), (bx, by, bz) = self._circle
         ua, ub = -s * jump, c * jump
         dq, _ = dgetrs(self._lu, self._piv, (ua * ax + ub * bx, ua * ay + ub * by, ua * az + ub * bz, 0.0, 0.0, 0.0))
-        tau_l = self._inverse_dynamics(self.qddot_rad_s2 + dq, self.qdot_rad_s).tolist()
-        self.power_w = sum(abs(a * b) for a, b in zip(tau_l, self.qdot_rad_s.tolist()))
+        qddot = self.qddot_rad_s2 + dq
+        tau_l = self._inverse_dynamics(qddot, self.qdot_rad_s).tolist()
+        self.power_w = sum(map(abs, map(mul, tau_l, self.qdot_rad_s.tolist())))
         self._fold_torque(tau_l)
+        return qddot
 
     # -- public -------------------------------------------------------------------------------
     def reset(self, q0_rad: NDArray[np.float64], q_star0_rad: float = 0.0) -> None:
@@ -297,19 +316,21 @@ class PathTracker:
         """
         h = duration_s / n_substeps
         t0 = self.time_s
-        self._boundary_sample(rate(t0)[1])
-        q, s, sd, k1 = self.q_rad, self.q_star_rad, self.q_star_dot_rad_s, self.qdot_rad_s
+        g1 = self._boundary_sample(rate(t0)[1])
+        q, s, sd, f1 = self.q_rad, self.q_star_rad, self.q_star_dot_rad_s, self.qdot_rad_s
         for k in range(1, n_substeps + 1):
             t_end = t0 + k * h
-            sd_mid, _ = rate(t_end - 0.5 * h)
+            sd_mid, sdd_mid = rate(t_end - 0.5 * h)
             sd_end, sdd_end = rate(t_end)
             s_mid = s + 0.25 * h * (sd + sd_mid)  # trapezoid over the first half-step
             s_end = s + h / 6.0 * (sd + 4.0 * sd_mid + sd_end)  # Simpson
-            k2 = self._rates(q + 0.5 * h * k1, s_mid, sd_mid)
-            k3 = self._rates(q + 0.5 * h * k2, s_mid, sd_mid)
-            k4 = self._rates(q + h * k3, s_end, sd_end)
-            q = q + h / 6.0 * (k1 + 2.0 * (k2 + k3) + k4)
+            # Two-derivative RK, order 4: f = qdot and g = qddot at the start and at
+            # Y = q + h/2 f + h^2/8 g; then q + h f + h^2/6 (g + 2 g(Y)).
+            f_mid = self._rates(q + (0.5 * h) * f1 + (0.125 * h * h) * g1, s_mid, sd_mid)
+            g_mid = self._accel(f_mid, s_mid, sd_mid, sdd_mid)
+            q = q + h * f1 + (h * h / 6.0) * (g1 + 2.0 * g_mid)
             s, sd = s_end, sd_end
-            k1 = self._rates(q, s, sd)
-            self._check(k1, sd)  # a blow-up in any stage shows here too, as inf or NaN
-            self._sample(t_end, q, k1, s, sd, sdd_end)
+            f1 = self._rates(q, s, sd)
+            self._check(f1, sd)  # a blow-up in the stage shows here too, as inf or NaN
+            self._sample(t_end, q, f1, s, sd, sdd_end)
+            g1 = self.qddot_rad_s2

@@ -55,6 +55,7 @@ def test_make_by_both_ids_and_make_vec() -> None:
     assert obs.shape == (2, len(OBSERVATION_FIELDS))
     obs, reward, terminated, truncated, _ = envs.step(np.zeros((2, 1), dtype=np.float32))
     assert obs.shape == (2, len(OBSERVATION_FIELDS)) and reward.shape == (2,)
+    assert not terminated.any() and not truncated.any()
     envs.close()
 
 

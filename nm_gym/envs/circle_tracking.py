@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from itertools import pairwise
+from operator import gt
 from typing import Any
 
 import gymnasium as gym
@@ -240,7 +242,7 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self.kp = _non_negative("kp", kp)
         self.control_dt = _positive("control_dt", control_dt)
         steps = self.duration / self.control_dt
-        self.max_steps = int(round(steps))
+        self.max_steps = round(steps)
         if self.max_steps < 1 or abs(steps - self.max_steps) > 1e-9 * steps:
             raise NmGymError(f"duration ({duration!r} s) must be a whole number of control_dt ({control_dt!r} s)")
         if isinstance(n_substeps, bool) or not isinstance(n_substeps, (int, np.integer)) or n_substeps < 1:
@@ -423,12 +425,9 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
         flags = {
             "singular": singular,
-            "joint_speed_limit": self._speed_limits is not None
-            and any(p > lim for p, lim in zip(m.joint_peak_speeds_rad_s, self._speed_limits)),
-            "joint_torque_limit": self._torque_limits is not None
-            and any(p > lim for p, lim in zip(m.joint_peak_torques_nm, self._torque_limits)),
-            "joint_position_limit": self.position_limits
-            and any(not lo <= q <= hi for q, (lo, hi) in zip(tr.q_rad.tolist(), self._joint_range)),
+            "joint_speed_limit": self._exceeds(m.peak_joint_speed_rad_s, m.joint_peak_speeds_rad_s, self._speed_limits),
+            "joint_torque_limit": self._exceeds(m.peak_joint_torque_nm, m.joint_peak_torques_nm, self._torque_limits),
+            "joint_position_limit": self.position_limits and self._outside_range(tr.q_rad.tolist()),
         }
         violated = flags["singular"] or flags["joint_speed_limit"] or flags["joint_torque_limit"] or flags["joint_position_limit"]
         terminated = violated or self._step >= self.max_steps
@@ -438,6 +437,19 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         info.update(self._metrics_info())
         info.update(flags)
         return self._get_obs(), reward, terminated, False, info
+
+    @staticmethod
+    def _exceeds(peak: float, joint_peaks: list[float], limits: list[float] | None) -> bool:
+        """Whether a per-joint running peak passed its limit (cheap when below them all)."""
+        if limits is None or peak <= min(limits):
+            return False
+        return any(map(gt, joint_peaks, limits))
+
+    def _outside_range(self, q: list[float]) -> bool:
+        for value, (lo, hi) in zip(q, self._joint_range):
+            if value < lo or value > hi:
+                return True
+        return False
 
     def _get_rew(self, before: tuple[float, float, float, float], violated: bool) -> tuple[float, dict[str, float]]:
         """Reward and its terms for one step, from increments of the episode quantities."""
@@ -469,7 +481,7 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._renderer.update_scene(data, camera="overview")
         scene = self._renderer.scene
         points = self.path.sample(121)
-        for a, b in zip(points[:-1], points[1:]):
+        for a, b in pairwise(points):
             if scene.ngeom >= scene.maxgeom:
                 break
             geom = scene.geoms[scene.ngeom]

@@ -1,0 +1,295 @@
+"""Tests of baselines/: scripted policies, rollout, calibration, the evaluate CLI and the reproduction.
+
+The reproduction runs once (module fixture, into a tmp directory); its figures are
+checked against the study's Table 1 within the tolerances of the issue. Unit tests of
+the calibration and rollout use a short episode so they stay fast.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from baselines import (
+    CalibrationError,
+    ConstantSpeed,
+    NaturalMotion,
+    ParetoPoint,
+    calibrate_nm,
+    calibrate_nm_gain,
+    make_env,
+    parse_env_kwargs,
+    plot_pareto_from_json,
+    reproduce,
+    rollout,
+)
+from baselines.calibrate import MATCH_METRICS
+from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, OBS_INDEX, OBSERVATION_FIELDS
+from nm_gym.errors import NmGymError
+
+REPO = Path(__file__).resolve().parents[1]
+# A 20 s episode (400 steps) keeps unit tests quick; the physics is the same.
+SHORT_ENV = {"duration": 20.0, "ramp_time": 5.0}
+TOLERANCE = 0.002
+FIGURES = ("fig2_cs1.png", "fig3_nm1.png", "path.png", "pareto.png")
+
+
+@pytest.fixture(scope="module")
+def reproduction(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("results")
+    assert reproduce.main(["--out", str(out)]) == 0
+    return out, json.loads((out / "table1.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def short_env():
+    env = make_env(SHORT_ENV)
+    yield env
+    env.close()
+
+
+def _random_obs(rng: np.random.Generator, n: int) -> np.ndarray:
+    obs = rng.uniform(-1.0, 1.0, size=(n, len(OBSERVATION_FIELDS))).astype(np.float32)
+    obs[:, OBS_INDEX["det_j_scaled"]] = rng.uniform(-3.0, 8.0, size=n)  # det J in [-0.03, 0.08] m^3
+    return obs
+
+
+# -- policies -----------------------------------------------------------------------------------
+@pytest.mark.parametrize("signed_rate", [False, True])
+def test_nm_policy_is_b_det_j_from_the_observation(signed_rate: bool) -> None:
+    env = make_env({"signed_rate": signed_rate, "max_path_rate": 2.0})
+    base = env.unwrapped
+    b = 7.5
+    policy = NaturalMotion.from_env(env, b)
+    assert (policy.max_path_rate, policy.signed_rate) == (2.0, signed_rate)
+    obs = _random_obs(np.random.default_rng(0), 16)
+    det_j = obs[:, OBS_INDEX["det_j_scaled"]].astype(np.float64) * DET_J_SCALE_M3
+    actions, state = policy.predict(obs, state=None, episode_start=np.ones(16, bool), deterministic=True)
+    assert state is None
+    assert actions.shape == (16, 1) and actions.dtype == np.float32
+    expected = np.array([base.rate_to_action(b * d) for d in det_j])
+    np.testing.assert_allclose(actions, expected, atol=1e-6)
+    # Inside the commandable range the env maps the action back to b det J.
+    lo = -base.max_path_rate if signed_rate else 0.0
+    inside = (b * det_j > lo) & (b * det_j < base.max_path_rate)
+    assert inside.sum() >= 8
+    rates = np.array([base.action_to_rate(a) for a in actions])
+    np.testing.assert_allclose(rates[inside], b * det_j[inside], rtol=1e-5, atol=1e-6)
+    if not signed_rate:  # past the singularity (det J < 0) the unsigned rate stops at 0
+        np.testing.assert_array_equal(rates[det_j < 0], 0.0)
+    # Single observation: shape (1,), same value as in the batch.
+    single, _ = policy.predict(obs[3])
+    assert single.shape == (1,)
+    np.testing.assert_array_equal(single, actions[3])
+    env.close()
+
+
+def test_cs_policy_is_constant_and_matches_env_mapping() -> None:
+    env = make_env()
+    policy = ConstantSpeed.from_env(env, 0.279)
+    obs = _random_obs(np.random.default_rng(1), 5)
+    actions, _ = policy.predict(obs)
+    assert actions.shape == (5, 1)
+    np.testing.assert_array_equal(actions, np.repeat(env.unwrapped.rate_to_action(0.279)[None], 5, axis=0))
+    assert env.unwrapped.action_to_rate(policy(obs[0])) == pytest.approx(0.279, rel=1e-6)
+    env.close()
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: ConstantSpeed(-0.1),
+        lambda: ConstantSpeed(5.0),  # above max_path_rate 4
+        lambda: ConstantSpeed(float("nan")),
+        lambda: NaturalMotion(-1.0),  # unsigned rates cannot go backwards
+        lambda: NaturalMotion(1.0, max_path_rate=0.0),
+    ],
+)
+def test_policies_reject_bad_parameters(make) -> None:
+    with pytest.raises(NmGymError):
+        make()
+
+
+def test_policies_reject_bad_observation_shape() -> None:
+    with pytest.raises(NmGymError, match="shape"):
+        NaturalMotion(1.0).predict(np.zeros(22))
+
+
+# -- rollout ------------------------------------------------------------------------------------
+def test_rollout_series_start_at_reset_and_match_metrics(short_env) -> None:
+    ep = rollout(short_env, ConstantSpeed.from_env(short_env, 0.3), record_tip=True)
+    m, s = ep.metrics, ep.series
+    assert s is not None and m.completed
+    n = m.n_steps + 1
+    assert s.time_s.shape == (n,) and s.time_s[0] == 0.0 and s.time_s[-1] == pytest.approx(20.0)
+    assert s.joint_speed_rad_s.shape == (n, 6) and s.joint_torque_nm.shape == (n, 6)
+    assert s.det_j_m3.shape == (n,) and s.tip_position_m.shape == (n, 3)
+    assert np.max(np.abs(s.joint_speed_rad_s)) == pytest.approx(m.peak_joint_speed_rad_s)
+    assert np.max(np.abs(s.joint_torque_nm)) == pytest.approx(m.peak_joint_torque_nm)
+    assert np.min(np.abs(s.det_j_m3)) == pytest.approx(m.min_abs_det_j)
+    # Distance = integral of the path speed (trapezoid, 20 Hz samples).
+    assert np.trapezoid(s.path_speed_m_s, s.time_s) == pytest.approx(m.distance_m, rel=1e-3)
+    # The recorded tip stays on the circle (radius 0.2 m about the centre, in its plane).
+    centre = short_env.unwrapped.path.centre_m
+    np.testing.assert_allclose(np.linalg.norm(s.tip_position_m - centre, axis=1), 0.2, atol=1e-4)
+    # Without the flag, no series and the same metrics (deterministic env).
+    again = rollout(short_env, ConstantSpeed.from_env(short_env, 0.3))
+    assert again.series is None and again.metrics == m
+
+
+def test_make_env_rejects_unknown_and_invalid_kwargs() -> None:
+    with pytest.raises(NmGymError, match="unknown env keyword"):
+        make_env({"radiuss": 0.2})
+    with pytest.raises(NmGymError, match="radius"):
+        make_env({"radius": -1.0})
+    with pytest.raises(NmGymError, match="JSON"):
+        parse_env_kwargs("{radius: 1")
+    with pytest.raises(NmGymError, match="object"):
+        parse_env_kwargs("[1, 2]")
+
+
+# -- calibration --------------------------------------------------------------------------------
+@pytest.mark.parametrize("match", ["distance", "peak-torque"])
+def test_calibration_hits_target_from_a_far_guess(short_env, match: str) -> None:
+    target = getattr(rollout(short_env, ConstantSpeed.from_env(short_env, 0.3)).metrics, MATCH_METRICS[match])
+    cal = calibrate_nm(short_env, match, target, b_guess=0.5, tolerance=TOLERANCE)  # far below: the bracket must grow
+    assert abs(cal.relative_error) <= TOLERANCE
+    # The reported metrics are those of a fresh NM run at the calibrated b.
+    check = rollout(short_env, NaturalMotion.from_env(short_env, cal.b)).metrics
+    assert abs(getattr(check, MATCH_METRICS[match]) / target - 1.0) <= TOLERANCE
+
+
+def test_calibration_rejects_bad_arguments(short_env) -> None:
+    with pytest.raises(NmGymError, match="match"):
+        calibrate_nm(short_env, "work", 1.0)
+    with pytest.raises(NmGymError, match="target"):
+        calibrate_nm(short_env, "distance", -1.0)
+
+
+def test_calibration_error_when_target_cannot_be_bracketed(short_env) -> None:
+    with pytest.raises(CalibrationError, match="could not bracket"):
+        calibrate_nm(short_env, "distance", 1e4, b_guess=1.0, growth=2.0, max_expansions=3)
+
+
+def test_calibrate_nm_gain_for_a_study_case(short_env) -> None:
+    b = calibrate_nm_gain("NM-1", SHORT_ENV, cs_rate_rad_s=0.3)
+    reference = rollout(short_env, ConstantSpeed.from_env(short_env, 0.3)).metrics
+    nm = rollout(short_env, NaturalMotion.from_env(short_env, b)).metrics
+    assert abs(nm.distance_m / reference.distance_m - 1.0) <= TOLERANCE
+    with pytest.raises(NmGymError, match="case"):
+        calibrate_nm_gain("NM-4")
+
+
+def test_package_exports_resolve() -> None:
+    import baselines
+
+    for name in baselines.__all__:
+        assert getattr(baselines, name) is not None, name
+    assert callable(baselines.rollout) and callable(baselines.plot_pareto)
+
+
+# -- the reproduction ---------------------------------------------------------------------------
+def test_table1_json_schema(reproduction) -> None:
+    _, data = reproduction
+    assert {"cases", "study"} <= set(data)
+    assert set(data["cases"]) == {"CS-1", "NM-1", "NM-2", "NM-3"}
+    for name, case in data["cases"].items():
+        assert set(reproduce.CASE_KEYS) <= set(case), name
+        for key in reproduce.CASE_KEYS[3:]:
+            assert isinstance(case[key], float) and math.isfinite(case[key]), (name, key)
+        if name == "CS-1":
+            assert case["rule"] == "cs" and case["rate_rad_s"] == 0.279 and case["b"] is None
+        else:
+            assert case["rule"] == "nm" and case["rate_rad_s"] is None and case["b"] > 0.0
+    assert data["study"] == json.loads(json.dumps(reproduce.STUDY_CASES))
+    assert data["study"]["NM-2"]["b"] == 4.11 and data["study"]["CS-1"]["power_study_unit"] == 486.7
+    for ratio in data["ratios"].values():
+        assert set(ratio) == {"ours", "study"}
+    assert (reproduction[0] / "table1.md").read_text().startswith("## Table 1")
+
+
+def test_reproduction_calibrations_hit_cs1(reproduction) -> None:
+    cases = reproduction[1]["cases"]
+    cs = cases["CS-1"]
+    for name, key in (("NM-1", "distance_m"), ("NM-2", "peak_joint_speed_rad_s"), ("NM-3", "peak_joint_torque_nm")):
+        assert abs(cases[name][key] / cs[key] - 1.0) <= TOLERANCE, name
+
+
+def test_cs1_kinematics_match_the_study(reproduction) -> None:
+    cs = reproduction[1]["cases"]["CS-1"]
+    assert cs["distance_m"] == pytest.approx(2.51, rel=0.005)
+    assert cs["peak_joint_speed_rad_s"] == pytest.approx(0.803, rel=0.03)
+    assert cs["peak_joint_speed_joint"] == "S1"
+
+
+def test_nm_ratios_match_the_study(reproduction) -> None:
+    cases = reproduction[1]["cases"]
+    cs = cases["CS-1"]
+    assert cases["NM-1"]["peak_joint_speed_rad_s"] / cs["peak_joint_speed_rad_s"] == pytest.approx(0.33, rel=0.15)
+    assert cases["NM-2"]["distance_m"] / cs["distance_m"] == pytest.approx(3.04, rel=0.10)
+
+
+def test_figures_are_written(reproduction, tmp_path: Path) -> None:
+    out, _ = reproduction
+    for name in FIGURES:
+        data = (out / name).read_bytes()
+        assert len(data) > 10_000 and data.startswith(b"\x89PNG\r\n\x1a\n"), name
+    # A later issue can add labelled points to the Pareto plot from the saved data.
+    extra = ParetoPoint("agent", 3.0, 0.5, 0.6, marker="*", color="tab:green")
+    redrawn = plot_pareto_from_json(out / "pareto.json", tmp_path / "pareto_extra.png", [extra])
+    assert redrawn.stat().st_size > 10_000
+
+
+# -- the evaluate command line ------------------------------------------------------------------
+def _evaluate(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "baselines.evaluate", *args], cwd=REPO, capture_output=True, text=True, timeout=120
+    )
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--policy", "pid"], "invalid choice"),
+        (["--policy", "cs"], "--rate"),
+        (["--policy", "nm"], "--b"),
+        (["--policy", "nm", "--match", "distance"], "--rate"),
+        (["--policy", "cs", "--rate", "-0.1"], "--rate"),
+        (["--policy", "cs", "--rate", "0.2", "--env-kwargs", "{radius: 1"], "JSON"),
+        (["--policy", "cs", "--rate", "0.2", "--env-kwargs", '{"radiuss": 0.2}'], "radiuss"),
+        (["--policy", "cs", "--rate", "0.2", "--env-kwargs", '{"radius": -1}'], "radius"),
+    ],
+)
+def test_evaluate_rejects_bad_arguments(args: list[str], needle: str) -> None:
+    proc = _evaluate(*args)
+    assert proc.returncode == 2, proc.stderr
+    assert "error:" in proc.stderr and needle in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_evaluate_match_writes_json(tmp_path: Path) -> None:
+    path = tmp_path / "nm.json"
+    proc = _evaluate(
+        "--policy",
+        "nm",
+        "--match",
+        "distance",
+        "--rate",
+        "0.3",
+        "--env-kwargs",
+        json.dumps(SHORT_ENV),
+        "--json",
+        str(path),
+    )
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(path.read_text())
+    assert data["policy"] == "nm" and data["rate_rad_s"] == 0.3 and data["b"] > 0.0
+    assert data["env_kwargs"] == SHORT_ENV
+    reference = data["calibration"]["reference_cs"]["distance_m"]
+    assert abs(data["distance_m"] / reference - 1.0) <= TOLERANCE
