@@ -187,8 +187,8 @@ class Episode:
 
 
 class _Recorder:
-    def __init__(self, env: gym.Env, tip: bool) -> None:
-        self.kin = env.unwrapped.kin if tip else None
+    def __init__(self, tip: bool) -> None:
+        self.tip = tip
         self.rows: list[tuple[float, float, float, NDArray[np.float64], NDArray[np.float64], float]] = []
         self.tips: list[NDArray[np.float64]] = []
 
@@ -203,8 +203,8 @@ class _Recorder:
                 float(info["det_j"]),
             )
         )
-        if self.kin is not None:
-            self.tips.append(np.array(self.kin.tip_position, dtype=np.float64))  # a view: copy
+        if self.tip:
+            self.tips.append(np.array(info["tip_position_m"], dtype=np.float64))
 
     def series(self) -> TimeSeries:
         t, v, rate, qdot, tau, det = zip(*self.rows, strict=True)
@@ -215,7 +215,7 @@ class _Recorder:
             joint_speed_rad_s=np.array(qdot),
             joint_torque_nm=np.array(tau),
             det_j_m3=np.array(det),
-            tip_position_m=np.array(self.tips) if self.kin is not None else None,
+            tip_position_m=np.array(self.tips) if self.tip else None,
         )
 
 
@@ -242,7 +242,7 @@ def rollout(
         The episode's metrics and, if asked, its time series.
     """
     record_series = record_series or record_tip
-    recorder = _Recorder(env, record_tip) if record_series else None
+    recorder = _Recorder(record_tip) if record_series else None
     obs, info = env.reset(seed=seed)
     if recorder is not None:
         recorder.add(info)

@@ -17,6 +17,7 @@ import gymnasium as gym
 import numpy as np
 
 import nm_gym
+from nm_gym.envs.circle_tracking import PA10CircleTrackingEnv
 
 
 def steps_per_second(env: gym.Env, action: np.ndarray, n_steps: int) -> float:
@@ -46,10 +47,12 @@ def main(argv: list[str] | None = None) -> None:
             "Reacher-v5": gym.make("Reacher-v5"),
         }
     ours = envs[nm_gym.ENV_ID].unwrapped
+    if not isinstance(ours, PA10CircleTrackingEnv):
+        raise TypeError(f"{nm_gym.ENV_ID} made {type(ours).__name__}")
     actions = {
         nm_gym.ENV_ID: ours.rate_to_action(0.279),  # the study's CS-1
-        "Pusher-v5": np.zeros(envs["Pusher-v5"].action_space.shape, dtype=np.float32),
-        "Reacher-v5": np.zeros(envs["Reacher-v5"].action_space.shape, dtype=np.float32),
+        "Pusher-v5": np.zeros(7, dtype=np.float32),
+        "Reacher-v5": np.zeros(2, dtype=np.float32),
     }
     rates: dict[str, list[float]] = {name: [] for name in envs}
     for _ in range(args.rounds):

@@ -312,3 +312,16 @@ def test_rgb_array_render() -> None:
     assert frame is not None and frame.shape == (120, 160, 3) and frame.dtype == np.uint8
     assert frame.std() > 5.0  # not a blank image
     env.close()
+
+
+def test_documented_info_keys_match_the_code() -> None:
+    doc = inspect.getdoc(PA10CircleTrackingEnv) or ""
+    section = doc.split("## Info", 1)[1].split("\n## ", 1)[0]
+    documented = set(re.findall(r"``(\w+)``", section.split("| key |")[0]))
+    for row in re.findall(r"^\| ([\w, ]+) \|", section, flags=re.MULTILINE):
+        documented.update(k.strip() for k in row.split(",") if k.strip() != "key")
+    env = PA10CircleTrackingEnv(duration=1.0, ramp=False)
+    _, reset_info = env.reset(seed=0)
+    _, _, _, _, step_info = env.step(env.rate_to_action(0.1))
+    assert set(step_info) == documented
+    assert set(reset_info) == documented - {k for k in documented if k.startswith("reward_")}

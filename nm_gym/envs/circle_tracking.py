@@ -149,6 +149,27 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     work - w_speed peak|qdot|``. A limit termination also charges ``violation_penalty``
     once (default 0). Every term is in ``info``.
 
+    ## Info
+    Every ``reset`` and ``step`` returns (``step`` adds the reward terms
+    ``reward_distance``, ``reward_torque``, ``reward_work``, ``reward_speed``,
+    ``reward_violation``, which sum to the reward):
+
+    | key | unit | meaning |
+    |---|---|---|
+    | time_s | s | time of the latest sample |
+    | q_star_rad, path_rate_rad_s | rad, rad/s | path position q* and rate qdot* (after the ramp) |
+    | path_speed_m_s | m/s | radius * qdot*, the tip's speed along the path |
+    | command_rad_s | rad/s | the policy's command c (before the ramp) |
+    | det_j | m^3 | det J now |
+    | tip_position_m | m | tip position (3,), base frame |
+    | joint_speed_rad_s, joint_torque_nm | rad/s, N m | (6,) arrays, S1 S2 E1 E2 W1 W2 |
+    | distance_m | m | radius * (q* advanced) |
+    | peak_joint_speed_rad_s, peak_joint_speed_joint | rad/s | running peak over joints and time, and its joint |
+    | peak_joint_torque_nm, peak_joint_torque_joint | N m | the same for torque |
+    | work_j | J | integral of sum_i abs(tau_i qdot_i) |
+    | max_tracking_error_m, min_abs_det_j | m, m^3 | running max tip position error, running min abs(det J) |
+    | singular, joint_speed_limit, joint_torque_limit, joint_position_limit | bool | why a limit ended the episode |
+
     ## Starting state
     The study's pose ``initial_qpos_deg`` (S3 must be 0), at rest, q* = 0, plus a
     uniform perturbation of +-``initial_qpos_noise_deg`` on the active joints drawn
@@ -349,6 +370,7 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             "path_speed_m_s": self.radius * tr.q_star_dot_rad_s,
             "command_rad_s": self._command,
             "det_j": tr.det_j,
+            "tip_position_m": self.kin.tip_position.copy(),
             "joint_speed_rad_s": tr.qdot_rad_s,
             "joint_torque_nm": tr.tau_nm,
             "distance_m": self.radius * tr.q_star_rad,
