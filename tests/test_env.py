@@ -317,7 +317,7 @@ def test_rgb_array_render() -> None:
 def test_documented_info_keys_match_the_code() -> None:
     doc = inspect.getdoc(PA10CircleTrackingEnv) or ""
     section = doc.split("## Info", 1)[1].split("\n## ", 1)[0]
-    documented = set(re.findall(r"``(\w+)``", section.split("| key |")[0]))
+    documented = set(re.findall(r"``(reward_\w+)``", section.split("| key |")[0]))
     for row in re.findall(r"^\| ([\w, ]+) \|", section, flags=re.MULTILINE):
         documented.update(k.strip() for k in row.split(",") if k.strip() != "key")
     env = PA10CircleTrackingEnv(duration=1.0, ramp=False)
