@@ -167,7 +167,7 @@ class Pa10Kinematics:
         self._qvel[self.active] = qdot_active_rad_s
         mujoco.mj_comVel(self.model, self.data)
         mujoco.mj_jacDot(self.model, self.data, self._jdotp, self._jdotr, self._xpos, self.body_id)
-        return self._jdot_full @ self._qvel
+        return self._jdot_full.dot(self._qvel)  # .dot: less call overhead than @ at this size
 
 
 def orientation_error(rot_base_tip: NDArray[np.float64], rot_desired: NDArray[np.float64]) -> NDArray[np.float64]:

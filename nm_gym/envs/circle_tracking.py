@@ -37,7 +37,9 @@ _MM_PER_M = 1000.0
 # (name, unit, bound): the observation, field by field. The bound is the Box's
 # high (low = -high); values are clipped into it.
 OBSERVATION_FIELDS: tuple[tuple[str, str, float], ...] = (
-    *((f"q_{n}", "rad", math.pi * 1.5) for n in ACTIVE_JOINT_NAMES),
+    # Joint angles pass their limits by at most one step's motion before the position-limit
+    # termination; the env raises this bound if singular_joint_speed * control_dt needs it.
+    *((f"q_{n}", "rad", math.pi * 3.0) for n in ACTIVE_JOINT_NAMES),
     *((f"qdot_{n}", "rad/s", 100.0) for n in ACTIVE_JOINT_NAMES),
     ("cos_q_star", "1", 1.0),
     ("sin_q_star", "1", 1.0),
@@ -317,7 +319,17 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._joint_range = [tuple(r) for r in self.joint_range_rad.tolist()]
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
-        self._obs_high = np.array([b for _, _, b in OBSERVATION_FIELDS], dtype=np.float32)
+        high = np.array([b for _, _, b in OBSERVATION_FIELDS], dtype=np.float64)
+        # Bounds that hold by construction: rates never pass the singular bound (a step that
+        # would is cut at its last good sample), nor laps what max_path_rate allows.
+        high[: OBS_INDEX["q_W2"] + 1] = max(
+            3.0 * math.pi, float(np.abs(self.joint_range_rad).max()) + self.singular_joint_speed * self.control_dt
+        )
+        high[OBS_INDEX["qdot_S1"] : OBS_INDEX["qdot_W2"] + 1] = max(100.0, self.singular_joint_speed)
+        high[OBS_INDEX["peak_joint_speed"]] = max(1e3, self.singular_joint_speed)
+        high[OBS_INDEX["laps"]] = max(1e3, self.max_path_rate * self.duration / (2.0 * math.pi) + 1.0)
+        self._obs_high = high.astype(np.float32)
+        self._unbounded_obs = [OBS_INDEX[k] for k in ("peak_joint_torque", "tracking_error", "work")]
         self.observation_space = spaces.Box(-self._obs_high, self._obs_high, dtype=np.float32)
 
         self.path = path
@@ -355,9 +367,11 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             m.work_j,
         ]
         obs = np.array(tr.q_rad.tolist() + tr.qdot_rad_s.tolist() + tail, dtype=np.float32)
-        # Only a diverging run gets near the bounds; clip then, so obs stays in the space.
-        if not (np.abs(obs) <= self._obs_high).all():
-            obs = np.clip(np.nan_to_num(obs), -self._obs_high, self._obs_high)
+        # The Box bounds hold every field by construction (see __init__) except these three
+        # running quantities, which only a diverging run could push past them.
+        for i in self._unbounded_obs:
+            if not abs(obs[i]) <= self._obs_high[i]:
+                obs[i] = np.clip(np.nan_to_num(obs[i]), -self._obs_high[i], self._obs_high[i])
         return obs
 
     def _metrics_info(self) -> dict[str, Any]:
@@ -445,19 +459,19 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._command = command
         self._step += 1
 
-        flags = {
-            "singular": singular,
-            "joint_speed_limit": self._exceeds(m.peak_joint_speed_rad_s, m.joint_peak_speeds_rad_s, self._speed_limits),
-            "joint_torque_limit": self._exceeds(m.peak_joint_torque_nm, m.joint_peak_torques_nm, self._torque_limits),
-            "joint_position_limit": self.position_limits and self._outside_range(tr.q_rad.tolist()),
-        }
-        violated = flags["singular"] or flags["joint_speed_limit"] or flags["joint_torque_limit"] or flags["joint_position_limit"]
+        speed_limit = self._exceeds(m.peak_joint_speed_rad_s, m.joint_peak_speeds_rad_s, self._speed_limits)
+        torque_limit = self._exceeds(m.peak_joint_torque_nm, m.joint_peak_torques_nm, self._torque_limits)
+        position_limit = self.position_limits and self._outside_range(tr.q_rad.tolist())
+        violated = singular or speed_limit or torque_limit or position_limit
         terminated = violated or self._step >= self.max_steps
         self._done = terminated
 
         reward, info = self._get_rew(before, violated)
         info.update(self._metrics_info())
-        info.update(flags)
+        info["singular"] = singular
+        info["joint_speed_limit"] = speed_limit
+        info["joint_torque_limit"] = torque_limit
+        info["joint_position_limit"] = position_limit
         return self._get_obs(), reward, terminated, False, info
 
     @staticmethod
