@@ -14,14 +14,13 @@ multiplies every command by ``rho(t)`` itself, so neither policy ramps.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, OBS_INDEX, OBSERVATION_FIELDS
-from nm_gym.errors import NmGymError
+from nm_gym.errors import NmGymError, check_finite
 
 # The env's default action mapping (PA10CircleTrackingEnv kwargs).
 DEFAULT_MAX_PATH_RATE_RAD_S = 4.0
@@ -29,16 +28,6 @@ DEFAULT_SIGNED_RATE = False
 
 _OBS_DIM = len(OBSERVATION_FIELDS)
 _DET_J_INDEX = OBS_INDEX["det_j_scaled"]
-
-
-def _finite(name: str, value: Any) -> float:
-    try:
-        out = float(value)
-    except (TypeError, ValueError) as exc:
-        raise NmGymError(f"{name} must be a number, got {value!r}") from exc
-    if not math.isfinite(out):
-        raise NmGymError(f"{name} must be finite, got {value!r}")
-    return out
 
 
 class _ScriptedPolicy:
@@ -57,7 +46,7 @@ class _ScriptedPolicy:
     def __init__(
         self, max_path_rate: float = DEFAULT_MAX_PATH_RATE_RAD_S, signed_rate: bool = DEFAULT_SIGNED_RATE
     ) -> None:
-        self.max_path_rate = _finite("max_path_rate", max_path_rate)
+        self.max_path_rate = check_finite("max_path_rate", max_path_rate)
         if self.max_path_rate <= 0.0:
             raise NmGymError(f"max_path_rate must be > 0, got {max_path_rate!r}")
         self.signed_rate = bool(signed_rate)
@@ -139,7 +128,7 @@ class ConstantSpeed(_ScriptedPolicy):
         signed_rate: bool = DEFAULT_SIGNED_RATE,
     ) -> None:
         super().__init__(max_path_rate, signed_rate)
-        rate = _finite("rate_rad_s", rate_rad_s)
+        rate = check_finite("rate_rad_s", rate_rad_s)
         if not self.min_path_rate <= rate <= self.max_path_rate:
             raise NmGymError(
                 f"rate_rad_s must lie in [{self.min_path_rate}, {self.max_path_rate}] rad/s "
@@ -183,7 +172,7 @@ class NaturalMotion(_ScriptedPolicy):
         signed_rate: bool = DEFAULT_SIGNED_RATE,
     ) -> None:
         super().__init__(max_path_rate, signed_rate)
-        gain = _finite("b", b)
+        gain = check_finite("b", b)
         if gain < 0.0 and not self.signed_rate:
             raise NmGymError(f"b must be >= 0 when signed_rate=False (no backward motion), got {b!r}")
         self.b = gain

@@ -13,7 +13,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
 
-from nm_gym.errors import NmGymError, UnreachablePathError
+from nm_gym.errors import NmGymError, UnreachablePathError, check_finite, check_non_negative, check_positive
 from nm_gym.kinematics import Pa10Kinematics
 from nm_gym.model import (
     ACTIVE_JOINT_NAMES,
@@ -56,30 +56,6 @@ OBSERVATION_FIELDS: tuple[tuple[str, str, float], ...] = (
 OBS_INDEX: dict[str, int] = {name: i for i, (name, _, _) in enumerate(OBSERVATION_FIELDS)}
 
 LIMIT_FLAGS = ("singular", "joint_speed_limit", "joint_torque_limit", "joint_position_limit")
-
-
-def _finite(name: str, value: Any) -> float:
-    try:
-        out = float(value)
-    except (TypeError, ValueError) as exc:
-        raise NmGymError(f"{name} must be a number, got {value!r}") from exc
-    if not math.isfinite(out):
-        raise NmGymError(f"{name} must be finite, got {value!r}")
-    return out
-
-
-def _positive(name: str, value: Any) -> float:
-    out = _finite(name, value)
-    if out <= 0.0:
-        raise NmGymError(f"{name} must be > 0, got {value!r}")
-    return out
-
-
-def _non_negative(name: str, value: Any) -> float:
-    out = _finite(name, value)
-    if out < 0.0:
-        raise NmGymError(f"{name} must be >= 0, got {value!r}")
-    return out
 
 
 def _per_joint_limits(name: str, value: ArrayLike | str | None, defaults: NDArray[np.float64]) -> NDArray[np.float64] | None:
@@ -256,14 +232,14 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         width: int = 640,
         height: int = 480,
     ) -> None:
-        self.radius = _positive("radius", radius)
-        self.duration = _positive("duration", duration)
-        self.ramp_time = _non_negative("ramp_time", ramp_time)
+        self.radius = check_positive("radius", radius)
+        self.duration = check_positive("duration", duration)
+        self.ramp_time = check_non_negative("ramp_time", ramp_time)
         self.ramp = bool(ramp)
         if self.ramp and 2.0 * self.ramp_time > self.duration:
             raise NmGymError(f"2 * ramp_time ({ramp_time!r} s) must not exceed duration ({duration!r} s)")
-        self.kp = _non_negative("kp", kp)
-        self.control_dt = _positive("control_dt", control_dt)
+        self.kp = check_non_negative("kp", kp)
+        self.control_dt = check_positive("control_dt", control_dt)
         steps = self.duration / self.control_dt
         self.max_steps = round(steps)
         if self.max_steps < 1 or abs(steps - self.max_steps) > 1e-9 * steps:
@@ -271,15 +247,15 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         if isinstance(n_substeps, bool) or not isinstance(n_substeps, (int, np.integer)) or n_substeps < 1:
             raise NmGymError(f"n_substeps must be a positive integer, got {n_substeps!r}")
         self.n_substeps = int(n_substeps)
-        self.max_path_rate = _positive("max_path_rate", max_path_rate)
+        self.max_path_rate = check_positive("max_path_rate", max_path_rate)
         self.signed_rate = bool(signed_rate)
-        self.w_distance = _finite("w_distance", w_distance)
-        self.w_torque = _finite("w_torque", w_torque)
-        self.w_work = _finite("w_work", w_work)
-        self.w_speed = _finite("w_speed", w_speed)
-        self.violation_penalty = _finite("violation_penalty", violation_penalty)
-        self.singular_joint_speed = _positive("singular_joint_speed", singular_joint_speed)
-        self.initial_qpos_noise_deg = _non_negative("initial_qpos_noise_deg", initial_qpos_noise_deg)
+        self.w_distance = check_finite("w_distance", w_distance)
+        self.w_torque = check_finite("w_torque", w_torque)
+        self.w_work = check_finite("w_work", w_work)
+        self.w_speed = check_finite("w_speed", w_speed)
+        self.violation_penalty = check_finite("violation_penalty", violation_penalty)
+        self.singular_joint_speed = check_positive("singular_joint_speed", singular_joint_speed)
+        self.initial_qpos_noise_deg = check_non_negative("initial_qpos_noise_deg", initial_qpos_noise_deg)
         self.position_limits = bool(position_limits)
         self.speed_limits = _per_joint_limits("joint_speed_limits", joint_speed_limits, JOINT_SPEED_LIMITS_RAD_S)
         self.torque_limits = _per_joint_limits("joint_torque_limits", joint_torque_limits, JOINT_TORQUE_LIMITS_NM)
