@@ -44,6 +44,7 @@ from nm_gym.kinematics import Pa10Kinematics
 from nm_gym.path import CirclePath
 
 _mj_kinematics, _mj_com_pos, _mj_jac_site = mujoco.mj_kinematics, mujoco.mj_comPos, mujoco.mj_jacSite
+_add_scl = mujoco.mju_addScl
 
 # (path rate qdot* [rad/s], path acceleration qddot* [rad/s^2]) at a time [s].
 RateFunction = Callable[[float], tuple[float, float]]
@@ -317,6 +318,7 @@ class PathTracker:
         h = duration_s / n_substeps
         t0 = self.time_s
         g1 = self._boundary_sample(rate(t0)[1])
+        n = self.kin.n
         q, s, sd, f1 = self.q_rad, self.q_star_rad, self.q_star_dot_rad_s, self.qdot_rad_s
         for k in range(1, n_substeps + 1):
             t_end = t0 + k * h
@@ -326,9 +328,17 @@ class PathTracker:
             s_end = s + h / 6.0 * (sd + 4.0 * sd_mid + sd_end)  # Simpson
             # Two-derivative RK, order 4: f = qdot and g = qddot at the start and at
             # Y = q + h/2 f + h^2/8 g; then q + h f + h^2/6 (g + 2 g(Y)).
-            f_mid = self._rates(q + (0.5 * h) * f1 + (0.125 * h * h) * g1, s_mid, sd_mid)
+            # (mju_addScl: res = a + scale * b in one C call; cheaper than numpy at this size.)
+            y = np.empty(n)
+            _add_scl(y, q, f1, 0.5 * h)
+            _add_scl(y, y, g1, 0.125 * h * h)
+            f_mid = self._rates(y, s_mid, sd_mid)
             g_mid = self._accel(f_mid, s_mid, sd_mid, sdd_mid)
-            q = q + h * f1 + (h * h / 6.0) * (g1 + 2.0 * g_mid)
+            _add_scl(g_mid, g1, g_mid, 2.0)  # g_mid is ours: reuse it as g + 2 g(Y)
+            q_next = np.empty(n)
+            _add_scl(q_next, q, f1, h)
+            _add_scl(q_next, q_next, g_mid, h * h / 6.0)
+            q = q_next
             s, sd = s_end, sd_end
             f1 = self._rates(q, s, sd)
             self._check(f1, sd)  # a blow-up in the stage shows here too, as inf or NaN
