@@ -22,6 +22,18 @@ from nm_gym.errors import NmGymError
 
 SETUP_NAMES = ("default", "matched-torque", "matched-speed")
 
+# Observation fields the agent does not see by default. The joint rates and the last
+# command respond to the agent's own command within the step (qdot = J^-1 t* qdot*), an
+# algebraic feedback loop: with them, the deterministic policies settled into a limit
+# cycle of +-command_step per step whose path accelerations alone used 0.3-0.6 N m of
+# the 0.73 N m cap near P. The tracking error is a numerical by-product (~1e-3 mm)
+# that changes with the integrator.
+DEFAULT_DROP_OBS_FIELDS = (
+    "tracking_error",
+    *(f"qdot_{n}" for n in ("S1", "S2", "E1", "E2", "W1", "W2")),
+    "last_command",
+)
+
 
 @dataclass
 class TrainConfig:
@@ -34,6 +46,22 @@ class TrainConfig:
         env_id: Gymnasium id of the env.
         env_kwargs: keyword arguments of the env on top of the set-up's (the resolved
             kwargs, caps included, are what ``config.json`` stores).
+        command_step_rad_s: action interface. > 0: the action changes the path-rate
+            command by at most this much per control step (rad/s; see
+            :class:`train.wrappers.IncrementalCommand`, which bounds the path
+            acceleration); 0: the action is the env's own (absolute) command.
+        command_mode: with ``command_step_rad_s`` > 0, ``"increment"`` (the action is
+            the change of the command) or ``"target"`` (the action picks a log-scale
+            target that the command follows at the bounded rate; see
+            :class:`train.wrappers.RateLimitedTarget`).
+        initial_command_rad_s: with ``command_step_rad_s`` > 0, the command after
+            reset (rad/s); 0.15 is about half CS-1's rate: starting at CS-1's 0.279
+            puts every early episode on the cap at the first pass of P (CS-1 defines
+            the cap there), and PPO's first updates then learn only to slow down;
+            starting at 0 with the increment mode traps the command at the clip.
+        drop_obs_fields: observation fields the agent does not see
+            (:class:`train.wrappers.DropObservationFields`); default
+            :data:`DEFAULT_DROP_OBS_FIELDS`.
         seed: seed of torch/numpy/random (``set_random_seed``) and of the envs (env ``i``
             gets ``seed + i``; the eval env ``seed + 10_000``).
         total_timesteps: env steps to train for (over all envs; a resumed run counts
@@ -53,6 +81,8 @@ class TrainConfig:
         progress_bar: show SB3's tqdm/rich progress bar.
         tensorboard: write TensorBoard logs to ``<run>/tb``.
         device: torch device.
+        torch_threads: torch intra-op threads; 1 is far faster for these small networks
+            on a shared CPU (measured: 800 vs 90 steps/s with 2 threads on 2 busy cores).
         verbose: SB3 verbosity.
         learning_rate: optimiser step size.
         gamma: discount factor (also VecNormalize's return discount).
@@ -69,6 +99,10 @@ class TrainConfig:
     setup: str = "matched-torque"
     env_id: str = nm_gym.ENV_ID
     env_kwargs: dict[str, Any] = field(default_factory=dict)
+    command_step_rad_s: float = 0.01
+    command_mode: str = "target"
+    initial_command_rad_s: float = 0.15
+    drop_obs_fields: list[str] = field(default_factory=lambda: list(DEFAULT_DROP_OBS_FIELDS))
     seed: int = 0
     total_timesteps: int = 200_000
     n_envs: int = 2
@@ -85,6 +119,7 @@ class TrainConfig:
     progress_bar: bool = True
     tensorboard: bool = True
     device: str = "cpu"
+    torch_threads: int = 1
     verbose: int = 0
     learning_rate: float = 3e-4
     gamma: float = 0.99
@@ -110,6 +145,8 @@ class TrainConfig:
         for name in ("eval_freq", "checkpoint_freq"):
             if getattr(self, name) < 0:
                 raise NmGymError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.command_step_rad_s < 0.0:
+            raise NmGymError(f"command_step_rad_s must be >= 0, got {self.command_step_rad_s!r}")
         if not 0.0 < self.gamma <= 1.0:
             raise NmGymError(f"gamma must lie in (0, 1], got {self.gamma!r}")
 
@@ -152,6 +189,9 @@ class PPOConfig(TrainConfig):
     """
 
     algo: str = "ppo"
+    gamma: float = 0.995
+    batch_size: int = 400
+    log_std_init: float = -2.0
     n_steps: int = 1200
     n_epochs: int = 10
     gae_lambda: float = 0.95
@@ -194,6 +234,7 @@ class SACConfig(TrainConfig):
         gradient_steps: gradient steps per update (-1: as many as env steps).
         ent_coef: entropy coefficient, a number or ``"auto"`` / ``"auto_<init>"``.
         target_entropy: ``"auto"`` or a number.
+        save_replay_buffer: checkpoints include the replay buffer (so a resume keeps it).
     """
 
     algo: str = "sac"
@@ -207,6 +248,7 @@ class SACConfig(TrainConfig):
     gradient_steps: int = 8
     ent_coef: str = "auto"
     target_entropy: str = "auto"
+    save_replay_buffer: bool = True
 
     def policy_kwargs(self) -> dict[str, Any]:
         kwargs = super().policy_kwargs()

@@ -48,15 +48,24 @@ NM_CASES: dict[str, str] = {
     "NM-3": "peak_joint_torque_nm",
 }
 
-# det J scale up to which the reference env's action range must reach: NM commands above
-# max_path_rate would saturate, so the reference env gets a generous range.
-_REFERENCE_MAX_PATH_RATE_RAD_S = 20.0
+# The env's default max_path_rate (rad/s).
+_DEFAULT_MAX_PATH_RATE_RAD_S = 4.0
 
 
 def reference_env_kwargs(env_kwargs: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """Env kwargs of a reference run: the physics of ``env_kwargs``, no limits, wide action range."""
+    """Env kwargs of a reference run: the physics and action range of ``env_kwargs``, no limits.
+
+    The action range (``max_path_rate``) is kept because actions are float32: CS-1's
+    action, and so its peak torque, differs in the 7th digit between ranges, and a cap
+    measured in another range could reject CS-1 itself. Only the signed range is
+    dropped (NM commands are positive along the circle).
+    """
     kwargs = {k: v for k, v in (env_kwargs or {}).items() if k in PHYSICS_KWARGS}
-    kwargs.update(joint_speed_limits=None, joint_torque_limits=None, max_path_rate=_REFERENCE_MAX_PATH_RATE_RAD_S)
+    kwargs.update(
+        joint_speed_limits=None,
+        joint_torque_limits=None,
+        max_path_rate=float((env_kwargs or {}).get("max_path_rate", _DEFAULT_MAX_PATH_RATE_RAD_S)),
+    )
     return kwargs
 
 
@@ -153,7 +162,7 @@ def _calibrated_gain(case: str, env_kwargs: Mapping[str, Any] | None) -> float:
     fn = getattr(calibrate, "calibrate_nm_gain", None) if calibrate is not None else None
     if fn is not None:
         try:
-            return float(fn(case, env_kwargs=dict(env_kwargs or {})))
+            return float(fn(case, env_kwargs=reference_env_kwargs(env_kwargs)))
         except TypeError:
             pass  # a different signature than we expect: fall back to ours
     metric = NM_CASES[case]

@@ -21,10 +21,13 @@ from nm_gym.errors import NmGymError
 from train.config import SETUP_NAMES
 from train.references import cs_metrics
 
-# Path rate (rad/s) that the action +1 stands for in the matched set-ups. CS-1 is
-# 0.279 rad/s and the fastest NM-3 command ~0.8 rad/s; 2 rad/s leaves room for a
-# faster profile while keeping CS-1 at action -0.72 (4 rad/s would put it at -0.86).
-MATCHED_MAX_PATH_RATE_RAD_S = 2.0
+# Largest path-rate command (rad/s) in the matched set-ups: the env's default, 4 rad/s.
+# The env multiplies the command by the ramp factor rho(t) in the first and last 15 s,
+# so a wide range lets a policy keep its speed deep into the ramps (the time-optimal
+# plan peaks at 1.11 rad/s, reached under the ramp only with c = 1.11 / rho). The
+# coarse resolution of an absolute action (CS-1 at -0.86) does not matter with the
+# incremental command of train.wrappers, which the matched runs use.
+MATCHED_MAX_PATH_RATE_RAD_S = 4.0
 
 # The env defaults the bound below needs when env_kwargs does not set them.
 _DEFAULT_RADIUS_M = 0.2

@@ -1,0 +1,128 @@
+"""Load a trained agent (model + VecNormalize stats + config) and act with SB3's ``predict``.
+
+A saved agent is a directory (a run directory, or a shipped one under ``train/agents/``)
+holding ``model.zip``, ``vecnormalize.pkl`` and ``config.json``; the env it acts in is
+the config's env (resolved kwargs) behind the config's action wrapper. The observation
+normalisation is applied inside :meth:`LoadedAgent.predict`, so a :class:`LoadedAgent`
+plugs into :func:`baselines.rollout.rollout` like a scripted policy.
+"""
+
+from __future__ import annotations
+
+import pickle
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.vec_env import VecNormalize
+
+from baselines.rollout import EpisodeMetrics, rollout
+from nm_gym.errors import NmGymError
+from train.config import TrainConfig, load_config
+from train.core import ALGOS, make_env
+
+AGENTS_DIR = Path(__file__).resolve().parent / "agents"
+# The agent shipped for the matched-torque comparison (train/agents/<name>/).
+SHIPPED_AGENT = "ppo_matched_torque"
+
+
+@dataclass
+class LoadedAgent:
+    """A trained model with its observation normalisation and config.
+
+    Attributes:
+        model: the SB3 model.
+        vec_normalize: the VecNormalize stats it was trained with (``None``: none).
+        config: the run's config (resolved env kwargs, action wrapper).
+        path: the directory it was loaded from.
+    """
+
+    model: BaseAlgorithm
+    vec_normalize: VecNormalize | None
+    config: TrainConfig
+    path: Path
+
+    def normalize_obs(self, observation: Any) -> np.ndarray:
+        """The observation as the policy sees it (normalised and clipped as in training)."""
+        obs = np.asarray(observation, dtype=np.float32)
+        if self.vec_normalize is None:
+            return obs
+        return self.vec_normalize.normalize_obs(obs)
+
+    def predict(
+        self,
+        observation: Any,
+        state: Any = None,
+        episode_start: Any = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]:
+        """SB3 ``predict`` on the raw env observation (one (23,) or a batch (n, 23))."""
+        return self.model.predict(self.normalize_obs(observation), state, episode_start, deterministic)
+
+    def make_env(self, **env_kwargs: Any) -> gym.Env:
+        """The env the agent acts in: its config's env kwargs (``env_kwargs`` on top) and wrapper."""
+        config = self.config
+        if env_kwargs:
+            config = type(config)(**{**config.to_dict(), "env_kwargs": {**config.env_kwargs, **env_kwargs}})
+        return make_env(config)
+
+    def evaluate(self, seed: int = 0, **env_kwargs: Any) -> EpisodeMetrics:
+        """Metrics of one deterministic episode in :meth:`make_env`."""
+        env = self.make_env(**env_kwargs)
+        try:
+            return rollout(env, self, seed=seed).metrics
+        finally:
+            env.close()
+
+
+def load_vec_normalize(path: str | Path) -> VecNormalize:
+    """VecNormalize stats saved by ``VecNormalize.save``, frozen for inference (no env attached)."""
+    with open(path, "rb") as f:
+        vec_normalize = pickle.load(f)
+    if not isinstance(vec_normalize, VecNormalize):
+        raise NmGymError(f"{str(path)!r} does not hold VecNormalize stats (got {type(vec_normalize).__name__})")
+    vec_normalize.training = False
+    vec_normalize.norm_reward = False
+    return vec_normalize
+
+
+def resolve_agent_dir(name_or_path: str | Path) -> Path:
+    """A directory from a path, or the name of a shipped agent under :data:`AGENTS_DIR`."""
+    path = Path(name_or_path)
+    if path.is_dir():
+        return path
+    shipped = AGENTS_DIR / str(name_or_path)
+    if shipped.is_dir():
+        return shipped
+    raise NmGymError(f"no agent directory {str(name_or_path)!r} (nor {str(shipped)!r})")
+
+
+def load_agent(name_or_path: str | Path = SHIPPED_AGENT, model_file: str = "model.zip") -> LoadedAgent:
+    """Load ``model_file``, its VecNormalize stats and ``config.json``.
+
+    The stats of ``model.zip`` are ``vecnormalize.pkl``; of ``<x>_model.zip``,
+    ``<x>_vecnormalize.pkl`` (``best_model.zip`` -> ``best_vecnormalize.pkl``).
+
+    Args:
+        name_or_path: an agent or run directory, or a shipped agent's name.
+        model_file: the model zip inside it.
+
+    Raises:
+        NmGymError: a file is missing.
+    """
+    folder = resolve_agent_dir(name_or_path)
+    zip_path = folder / model_file
+    config_path = folder / "config.json"
+    for p in (zip_path, config_path):
+        if not p.is_file():
+            raise NmGymError(f"agent file {str(p)!r} is missing")
+    config = load_config(config_path)
+    stats_path = folder / (model_file.replace("model.zip", "vecnormalize.pkl") if model_file.endswith("_model.zip") else "vecnormalize.pkl")
+    vec_normalize = load_vec_normalize(stats_path) if stats_path.is_file() else None
+    if vec_normalize is None and config.norm_obs:
+        raise NmGymError(f"agent {str(folder)!r} was trained with norm_obs but {stats_path.name} is missing")
+    model = ALGOS[config.algo].load(str(zip_path), device="cpu")
+    return LoadedAgent(model, vec_normalize, config, folder)

@@ -1,0 +1,441 @@
+"""Training loop shared by ``train.ppo``, ``train.sac`` and ``train.run``.
+
+A run lives in ``<runs_dir>/<env>__<algo>__<seed>__<unix time>/`` (the env id with
+``/`` replaced by ``-``)::
+
+    config.json           the resolved TrainConfig (set-up caps included)
+    model.zip             final model          vecnormalize.pkl       its VecNormalize stats
+    best_model.zip        best eval return     best_vecnormalize.pkl  its stats
+    best_safe_model.zip   farthest eval that kept every limit (+ best_safe_vecnormalize.pkl, best_safe.json)
+    checkpoints/          model_<n>_steps.zip + model_vecnormalize_<n>_steps.pkl (+ SAC replay buffer)
+    monitor/<i>.monitor.csv   training episodes with the episode metrics (Monitor info_keywords)
+    eval/evaluations.npz  EvalCallback's log     eval/metrics.json  episode metrics per evaluation
+    tb/                   TensorBoard logs     summary.json  wall time, steps, last evaluation
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.utils import set_random_seed
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
+
+import nm_gym  # noqa: F401  # registers the env
+from nm_gym.envs.circle_tracking import LIMIT_FLAGS
+from nm_gym.errors import NmGymError
+from train.config import TrainConfig, load_config, make_config
+from train.setups import setup_env_kwargs
+from train.wrappers import wrap_env
+
+ALGOS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC}
+
+# Episode figures the Monitor records (and the callbacks log); the env's info keys.
+EPISODE_METRICS = ("distance_m", "peak_joint_speed_rad_s", "peak_joint_torque_nm", "work_j", "max_tracking_error_m", "min_abs_det_j")
+INFO_KEYWORDS = (*EPISODE_METRICS, *LIMIT_FLAGS)
+
+# The eval env's seed offset from the run's seed (training env i uses seed + i).
+EVAL_SEED_OFFSET = 10_000
+
+
+def run_dir_name(config: TrainConfig) -> str:
+    """``<env>__<algo>__<seed>__<unix time>`` (CleanRL's run name), env id with ``/`` -> ``-``."""
+    return f"{config.env_id.replace('/', '-')}__{config.algo}__{config.seed}__{int(time.time())}"
+
+
+def _new_run_dir(config: TrainConfig) -> Path:
+    base = Path(config.runs_dir) / (config.run_name or run_dir_name(config))
+    path, i = base, 1
+    while path.exists():  # two runs started in the same second
+        path = base.with_name(f"{base.name}_{i}")
+        i += 1
+    path.mkdir(parents=True)
+    return path
+
+
+def resolve_config(config: TrainConfig) -> TrainConfig:
+    """A copy of ``config`` whose ``env_kwargs`` are the set-up's, resolved (caps measured)."""
+    return make_config(config.algo, {"env_kwargs": setup_env_kwargs(config.setup, config.env_kwargs)}, base=config)
+
+
+def make_env(config: TrainConfig) -> gym.Env:
+    """One env as the agent of ``config`` sees it: the (resolved) env kwargs and its action wrapper."""
+    return wrap_env(gym.make(config.env_id, **config.env_kwargs), config.command_step_rad_s, config.drop_obs_fields, config.initial_command_rad_s, config.command_mode)
+
+
+def make_env_fn(config: TrainConfig, monitor_file: str | None) -> Callable[[], gym.Env]:
+    """A thunk that builds one Monitor-wrapped env (episode metrics as ``info_keywords``)."""
+
+    def _init() -> gym.Env:
+        return Monitor(make_env(config), filename=monitor_file, info_keywords=INFO_KEYWORDS)
+
+    return _init
+
+
+def make_vec_env(config: TrainConfig, n_envs: int, monitor_dir: Path | None, prefix: str = "") -> VecEnv:
+    """``n_envs`` Monitor-wrapped envs with the config's (resolved) env kwargs, not yet normalised."""
+    if monitor_dir is not None:
+        monitor_dir.mkdir(parents=True, exist_ok=True)
+    fns = [
+        make_env_fn(config, None if monitor_dir is None else str(monitor_dir / f"{prefix}{i}"))
+        for i in range(n_envs)
+    ]
+    if config.vec_env == "subproc" and n_envs > 1:
+        return SubprocVecEnv(fns)
+    return DummyVecEnv(fns)
+
+
+def normalize(venv: VecEnv, config: TrainConfig, training: bool) -> VecNormalize:
+    """Wrap ``venv`` in VecNormalize (the eval env: frozen stats, raw rewards)."""
+    return VecNormalize(
+        venv,
+        training=training,
+        norm_obs=config.norm_obs,
+        norm_reward=config.norm_reward and training,
+        clip_obs=config.clip_obs,
+        clip_reward=config.clip_reward,
+        gamma=config.gamma,
+    )
+
+
+class SaveVecNormalizeCallback(BaseCallback):
+    """Save the training VecNormalize stats to ``path`` (as ``callback_on_new_best``)."""
+
+    def __init__(self, path: Path) -> None:
+        super().__init__()
+        self.path = path
+
+    def _on_step(self) -> bool:
+        vec_normalize = self.model.get_vec_normalize_env()
+        if vec_normalize is not None:
+            vec_normalize.save(str(self.path))
+        return True
+
+
+class MetricsEvalCallback(EvalCallback):
+    """EvalCallback that also logs the episode metrics (``eval/distance_m`` ...) and saves them.
+
+    The metrics come from the Monitor's episode info of each eval episode and go to the
+    logger (TensorBoard) and to ``metrics_path`` (JSON list, one entry per evaluation).
+    """
+
+    def __init__(self, *args: Any, metrics_path: Path | None = None, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.metrics_path = metrics_path
+        self.evaluations_metrics: list[dict[str, Any]] = []
+        self._episodes: list[dict[str, Any]] = []
+        self.best_safe_distance_m = -np.inf
+
+    def _log_success_callback(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
+        super()._log_success_callback(locals_, globals_)
+        info = locals_["info"]
+        if locals_["done"] and "episode" in info:
+            episode = info["episode"]
+            self._episodes.append({k: float(episode[k]) for k in INFO_KEYWORDS if k in episode})
+            for key in EPISODE_METRICS:
+                if key in episode:
+                    self.logger.record_mean(f"eval/{key}", float(episode[key]))
+
+    def _on_step(self) -> bool:
+        self._episodes = []
+        result = super()._on_step()
+        if self._episodes:
+            entry = {"timesteps": int(self.num_timesteps), "episodes": self._episodes}
+            self.evaluations_metrics.append(entry)
+            if self.metrics_path is not None:
+                self.metrics_path.write_text(json.dumps(self.evaluations_metrics, indent=1) + "\n")
+            self._maybe_save_safe()
+        return result
+
+    def _maybe_save_safe(self) -> None:
+        """Keep the farthest evaluation in which no episode hit a limit (``best_safe_model.zip``).
+
+        The best *reward* can belong to an episode cut by the cap when the penalty is
+        small; the shipped agent must keep the cap, so it is chosen by this criterion.
+        """
+        if self.best_model_save_path is None or any(any(ep.get(f, 0.0) for f in LIMIT_FLAGS) for ep in self._episodes):
+            return
+        distance = float(np.mean([ep["distance_m"] for ep in self._episodes]))
+        if distance <= self.best_safe_distance_m:
+            return
+        self.best_safe_distance_m = distance
+        folder = Path(self.best_model_save_path)
+        self.model.save(str(folder / "best_safe_model.zip"))
+        vec_normalize = self.model.get_vec_normalize_env()
+        if vec_normalize is not None:
+            vec_normalize.save(str(folder / "best_safe_vecnormalize.pkl"))
+        (folder / "best_safe.json").write_text(json.dumps({"timesteps": int(self.num_timesteps), "episodes": self._episodes}, indent=1) + "\n")
+
+
+class EpisodeMetricsCallback(BaseCallback):
+    """Log the training episodes' metrics (``rollout/ep_distance_m`` ...) to the logger."""
+
+    def _on_step(self) -> bool:
+        for info in self.locals.get("infos", ()):
+            episode = info.get("episode")
+            if episode is None:
+                continue
+            for key in EPISODE_METRICS:
+                if key in episode:
+                    self.logger.record_mean(f"rollout/ep_{key}", float(episode[key]))
+            self.logger.record_mean("rollout/ep_limit_hit", float(any(episode.get(f, False) for f in LIMIT_FLAGS)))
+        return True
+
+
+@dataclass
+class RunResult:
+    """What a finished run reports.
+
+    Attributes:
+        run_dir: the run directory.
+        model: the trained model (its env is the training VecNormalize).
+        wall_time_s: wall time of ``learn`` (Seconds).
+        timesteps: env steps the model has seen (including a checkpoint's).
+        steps_per_s: env steps per second of wall time in this run.
+        last_eval: metrics of the last evaluation episode (empty if none ran).
+    """
+
+    run_dir: Path
+    model: BaseAlgorithm
+    wall_time_s: float
+    timesteps: int
+    steps_per_s: float
+    last_eval: dict[str, Any]
+
+
+def _callbacks(config: TrainConfig, run_dir: Path, eval_env: VecEnv | None) -> tuple[list[BaseCallback], MetricsEvalCallback | None]:
+    callbacks: list[BaseCallback] = [EpisodeMetricsCallback()]
+    if config.checkpoint_freq > 0:
+        callbacks.append(
+            CheckpointCallback(
+                save_freq=max(config.checkpoint_freq // config.n_envs, 1),
+                save_path=str(run_dir / "checkpoints"),
+                name_prefix="model",
+                save_vecnormalize=True,
+                save_replay_buffer=bool(getattr(config, "save_replay_buffer", False)),
+            )
+        )
+    eval_cb = None
+    if eval_env is not None:
+        (run_dir / "eval").mkdir(exist_ok=True)
+        eval_cb = MetricsEvalCallback(
+            eval_env,
+            callback_on_new_best=SaveVecNormalizeCallback(run_dir / "best_vecnormalize.pkl"),
+            n_eval_episodes=config.n_eval_episodes,
+            eval_freq=max(config.eval_freq // config.n_envs, 1),
+            log_path=str(run_dir / "eval"),
+            best_model_save_path=str(run_dir),
+            deterministic=True,
+            verbose=config.verbose,
+            metrics_path=run_dir / "eval" / "metrics.json",
+        )
+        callbacks.append(eval_cb)
+    return callbacks, eval_cb
+
+
+def _learn(
+    config: TrainConfig,
+    run_dir: Path,
+    model: BaseAlgorithm,
+    venv: VecNormalize,
+    reset_num_timesteps: bool,
+) -> RunResult:
+    eval_env = None
+    if config.eval_freq > 0:
+        eval_env = normalize(make_vec_env(config, 1, run_dir / "eval", prefix="monitor_"), config, training=False)
+        eval_env.seed(config.seed + EVAL_SEED_OFFSET)
+    callbacks, eval_cb = _callbacks(config, run_dir, eval_env)
+    remaining = config.total_timesteps - (0 if reset_num_timesteps else model.num_timesteps)
+    start_steps = 0 if reset_num_timesteps else model.num_timesteps
+    t0 = time.perf_counter()
+    if remaining > 0:
+        model.learn(
+            total_timesteps=remaining,
+            callback=CallbackList(callbacks),
+            progress_bar=config.progress_bar,
+            reset_num_timesteps=reset_num_timesteps,
+            tb_log_name=config.algo,
+        )
+    wall_time_s = time.perf_counter() - t0
+    model.save(str(run_dir / "model.zip"))
+    venv.save(str(run_dir / "vecnormalize.pkl"))
+    last_eval: dict[str, Any] = {}
+    if eval_cb is not None and eval_cb.evaluations_metrics:
+        last_eval = eval_cb.evaluations_metrics[-1]["episodes"][-1]
+    steps = int(model.num_timesteps)
+    result = RunResult(run_dir, model, wall_time_s, steps, (steps - start_steps) / max(wall_time_s, 1e-9), last_eval)
+    summary = {
+        "wall_time_s": wall_time_s,
+        "timesteps": steps,
+        "timesteps_this_run": steps - start_steps,
+        "steps_per_s": result.steps_per_s,
+        "last_eval": last_eval,
+        "best_mean_reward": None if eval_cb is None else float(eval_cb.best_mean_reward),
+    }
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    venv.close()
+    if eval_env is not None:
+        eval_env.close()
+    print(
+        f"run {run_dir}: {steps - start_steps} steps in {wall_time_s:.1f} s wall time "
+        f"({result.steps_per_s:.0f} steps/s; model at {steps} steps)"
+    )
+    if last_eval:
+        print("last evaluation: " + ", ".join(f"{k}={v:.4g}" for k, v in last_eval.items()))
+    return result
+
+
+def train(config: TrainConfig) -> RunResult:
+    """Train a new model as ``config`` says; returns when done (files in the run dir).
+
+    Args:
+        config: the run's settings (its set-up's env kwargs are resolved here).
+
+    Returns:
+        The run's directory, model and timings.
+    """
+    config.validate()
+    config = resolve_config(config)
+    run_dir = _new_run_dir(config)
+    config.save(run_dir / "config.json")
+    torch.set_num_threads(config.torch_threads)
+    set_random_seed(config.seed)
+    venv = normalize(make_vec_env(config, config.n_envs, run_dir / "monitor"), config, training=True)
+    algo_cls = ALGOS[config.algo]
+    model = algo_cls(
+        "MlpPolicy",
+        venv,
+        policy_kwargs=config.policy_kwargs(),
+        seed=config.seed,
+        device=config.device,
+        verbose=config.verbose,
+        tensorboard_log=str(run_dir / "tb") if config.tensorboard else None,
+        **config.algo_kwargs(),
+    )
+    return _learn(config, run_dir, model, venv, reset_num_timesteps=True)
+
+
+_CHECKPOINT_RE = re.compile(r"^(?P<prefix>.+)_(?P<steps>\d+)_steps\.zip$")
+
+
+def checkpoint_files(checkpoint: str | Path) -> tuple[Path, Path, Path | None, Path]:
+    """``(model zip, vecnormalize pkl, replay buffer pkl or None, config.json)`` of a checkpoint.
+
+    Accepts a CheckpointCallback file (``checkpoints/model_<n>_steps.zip``), a run's
+    ``model.zip`` or ``best_model.zip``, or a shipped agent's ``model.zip``.
+
+    Raises:
+        NmGymError: a file is missing.
+    """
+    zip_path = Path(checkpoint)
+    if not zip_path.is_file():
+        raise NmGymError(f"checkpoint {str(checkpoint)!r} does not exist")
+    folder = zip_path.parent
+    match = _CHECKPOINT_RE.match(zip_path.name)
+    replay: Path | None = None
+    if match:
+        prefix, steps = match["prefix"], match["steps"]
+        vecnorm = folder / f"{prefix}_vecnormalize_{steps}_steps.pkl"
+        replay = folder / f"{prefix}_replay_buffer_{steps}_steps.pkl"
+    elif zip_path.name in ("best_model.zip", "best_safe_model.zip"):
+        vecnorm = folder / zip_path.name.replace("model.zip", "vecnormalize.pkl")
+    else:
+        vecnorm = folder / "vecnormalize.pkl"
+    if not vecnorm.is_file():
+        raise NmGymError(f"no VecNormalize stats next to {str(zip_path)!r} (looked for {vecnorm.name})")
+    config_path = next((p for p in (folder / "config.json", folder.parent / "config.json") if p.is_file()), None)
+    if config_path is None:
+        raise NmGymError(f"no config.json in {str(folder)!r} or its parent")
+    return zip_path, vecnorm, (replay if replay is not None and replay.is_file() else None), config_path
+
+
+def resume(checkpoint: str | Path, overrides: dict[str, Any] | None = None) -> RunResult:
+    """Continue training from a checkpoint in a new run directory.
+
+    The saved config (with ``overrides`` applied, e.g. a larger ``total_timesteps``)
+    is used; the model, its VecNormalize stats and (SAC) replay buffer are loaded, and
+    the step count carries on, so ``total_timesteps`` counts the checkpoint's steps.
+
+    Args:
+        checkpoint: see :func:`checkpoint_files`.
+        overrides: config fields to change (``env_kwargs`` and ``algo`` cannot).
+
+    Raises:
+        NmGymError: missing files, or an override that would change the task.
+    """
+    zip_path, vecnorm_path, replay_path, config_path = checkpoint_files(checkpoint)
+    saved = load_config(config_path)
+    overrides = dict(overrides or {})
+    for name in ("algo", "env_kwargs", "setup", "env_id"):
+        if name in overrides and overrides[name] != getattr(saved, name):
+            raise NmGymError(f"cannot change {name} when resuming ({getattr(saved, name)!r} -> {overrides[name]!r})")
+    overrides["resume_from"] = str(zip_path)
+    overrides.setdefault("run_name", "")
+    config = make_config(saved.algo, overrides, base=saved)
+    run_dir = _new_run_dir(config)
+    config.save(run_dir / "config.json")
+    torch.set_num_threads(config.torch_threads)
+    set_random_seed(config.seed)
+    venv = VecNormalize.load(str(vecnorm_path), make_vec_env(config, config.n_envs, run_dir / "monitor"))
+    venv.training, venv.norm_reward = True, config.norm_reward
+    model = ALGOS[config.algo].load(
+        str(zip_path),
+        env=venv,
+        device=config.device,
+        tensorboard_log=str(run_dir / "tb") if config.tensorboard else None,
+        verbose=config.verbose,
+    )
+    model.set_random_seed(config.seed + int(model.num_timesteps))  # fresh noise, reproducible
+    if replay_path is not None and hasattr(model, "load_replay_buffer"):
+        model.load_replay_buffer(str(replay_path))
+    return _learn(config, run_dir, model, venv, reset_num_timesteps=False)
+
+
+def main(algo: str | None, argv: list[str] | None = None) -> RunResult:
+    """Command-line entry: parse ``argv`` into a config of ``algo`` and train or resume.
+
+    Args:
+        algo: ``"ppo"`` / ``"sac"``, or ``None`` to read ``--algo`` from ``argv``.
+        argv: arguments (``None``: ``sys.argv[1:]``).
+    """
+    import argparse
+    import sys
+
+    from train.config import parse_overrides
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    if algo is None:
+        pre = argparse.ArgumentParser(add_help=False)
+        pre.add_argument("--algo", choices=sorted(ALGOS), default=None)
+        known, args = pre.parse_known_args(args)
+        if known.algo is None:
+            if "--resume" in args:
+                # the checkpoint's config names the algorithm
+                path = args[args.index("--resume") + 1]
+                known.algo = load_config(checkpoint_files(path)[3]).algo
+            elif "-h" in args or "--help" in args:
+                pre.exit(0, "usage: python -m train.run --algo ppo|sac [options]  (--algo ppo --help lists the options)\n")
+            else:
+                pre.error("--algo ppo|sac is required")
+        algo = known.algo
+    overrides, resume_path = parse_overrides(algo, args)
+    if resume_path is not None:
+        return resume(resume_path, overrides)
+    return train(make_config(algo, overrides))
+
+
+def episode_metrics_from_info(info: dict[str, Any]) -> dict[str, float]:
+    """The :data:`EPISODE_METRICS` of an env ``info`` as floats."""
+    return {k: float(np.asarray(info[k])) for k in EPISODE_METRICS}
