@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 from baselines.calibrate import (
@@ -45,6 +46,7 @@ from baselines.policies import ConstantSpeed, NaturalMotion
 from baselines.rollout import Episode, EpisodeMetrics, make_env, parse_env_kwargs, rollout
 from baselines.sweep import Sweep, run_sweep
 from nm_gym.errors import NmGymError
+from nm_gym.model import JOINT_SPEED_LIMITS_RAD_S, limits_of
 from nm_gym.path import CirclePath
 
 # The study's Table 1 (PAPER.md). Its b is in its own det J scaling ("rad/s m^-1") and
@@ -122,6 +124,11 @@ class ReproduceSettings:
         cs_sweep_rate_factors: the CS sweep spans these multiples of ``cs_rate_rad_s``.
         nm_sweep_b_factors: the NM sweep spans (low x b(NM-1), high x b(NM-2)).
         figures: write the PNG figures.
+        time_optimal: add TO-3, the time-optimal profile under CS-1's peak torque (and the
+            PA-10's joint speed limits), planned by toppra and measured in the env with
+            the ramps off (adds about 10-20 s).
+        learned_json: add the learned agent's row from this file (written by
+            ``python -m train.evaluate``) when it exists.
     """
 
     out_dir: Path = Path("results")
@@ -132,6 +139,8 @@ class ReproduceSettings:
     cs_sweep_rate_factors: tuple[float, float] = (0.25, 1.2)
     nm_sweep_b_factors: tuple[float, float] = (0.25, 1.2)
     figures: bool = True
+    time_optimal: bool = True
+    learned_json: Path | None = Path("results/learned.json")
 
     def __post_init__(self) -> None:
         self.out_dir = Path(self.out_dir)
@@ -148,6 +157,7 @@ class ReproduceSettings:
         """JSON-ready form."""
         out = asdict(self)
         out["out_dir"] = str(self.out_dir)
+        out["learned_json"] = None if self.learned_json is None else str(self.learned_json)
         return out
 
 
@@ -189,6 +199,7 @@ class Reproduction:
     sweeps: list[Sweep]
     episodes: dict[str, Episode]  # recorded runs (time series) for the figures
     circle: CirclePath  # the env's path, for path.png
+    extra: dict[str, dict[str, Any]] = field(default_factory=dict)  # TO-3, learned: beyond the study
     written: list[Path] = field(default_factory=list)
 
     def ratios(self) -> dict[str, dict[str, float]]:
@@ -215,6 +226,7 @@ class Reproduction:
                 if c.calibration is not None
             },
             "env_kwargs": self.settings.env_kwargs,
+            "beyond_the_study": self.extra,
         }
 
 
@@ -316,9 +328,73 @@ def run_reproduction(settings: ReproduceSettings, log: Callable[[str], None] = p
             dropped = len(sweep.values) - len(sweep.completed().values)
             if dropped:
                 log(f"  {sweep.rule} family: {dropped} run(s) cut short by a limit, left out of the Pareto lines")
-        return Reproduction(settings, cases, sweeps, episodes, env.unwrapped.path)
+        extra: dict[str, dict[str, Any]] = {}
+        if settings.time_optimal:
+            extra["TO-3"] = time_optimal_case(env, m.peak_joint_torque_nm, log)
+        learned = load_learned(settings.learned_json, settings.env_kwargs, log)
+        if learned is not None:
+            extra["learned"] = learned
+        return Reproduction(settings, cases, sweeps, episodes, env.unwrapped.path, extra)
     finally:
         env.close()
+
+
+def time_optimal_case(env: gym.Env, torque_cap_nm: float, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """TO-3: the farthest profile in the episode's duration under CS-1's peak torque.
+
+    Planned by :class:`~baselines.time_optimal.TimeOptimal` (toppra) with the torque cap
+    on every joint and the PA-10's joint speed limits, then executed in the env with the
+    ramps off; returns the measured figures (``table1.json`` keys) and the planned ones.
+    """
+    from baselines.time_optimal import Caps, TimeOptimal, run_plan
+
+    base = env.unwrapped
+    caps = Caps(limits_of(JOINT_SPEED_LIMITS_RAD_S), torque_cap_nm, base.max_path_rate)
+    log(f"TO-3: time-optimal profile under a {torque_cap_nm:.4f} N m torque cap (toppra, ramps off)")
+    planner = TimeOptimal.from_env(base)
+    plan = planner.ceiling_plan(base.duration, caps)
+    env_kwargs = {**dict(getattr(base.spec, "kwargs", None) or {}), **caps.env_limits()}
+    info = run_plan(plan, env_kwargs)
+    log(
+        f"  planned {plan.distance_m:.4f} m; measured {info['distance_m']:.4f} m at {info['peak_joint_torque_nm']:.4f} N m"
+    )
+    return {
+        "rule": "time-optimal",
+        "rate_rad_s": None,
+        "b": None,
+        **{k: info[k] for k in CASE_KEYS[3:]},
+        "peak_joint_speed_joint": info["peak_joint_speed_joint"],
+        "peak_joint_torque_joint": info["peak_joint_torque_joint"],
+        "ramp": False,
+        "planned": plan.summary(),
+        "source": "python -m baselines.reproduce (toppra plan, run in the env)",
+    }
+
+
+def load_learned(
+    path: Path | None, env_kwargs: Mapping[str, Any], log: Callable[[str], None] = print
+) -> dict[str, Any] | None:
+    """The learned agent's row from ``results/learned.json`` (``python -m train.evaluate``).
+
+    Only the study's settings are compared with it (the agent was evaluated there).
+    """
+    if path is None or env_kwargs or not Path(path).is_file():
+        return None
+    data = json.loads(Path(path).read_text())
+    row = data.get("learned")
+    if not isinstance(row, dict) or not all(k in row for k in CASE_KEYS[3:]):
+        log(f"  {path}: no learned metrics in the expected layout, left out")
+        return None
+    log(f"learned agent: from {path} (python -m train.evaluate)")
+    return {
+        "rule": "learned",
+        "rate_rad_s": None,
+        "b": None,
+        **{k: row[k] for k in CASE_KEYS[3:]},
+        "agent": row.get("name"),
+        "cap": data.get("cap"),
+        "source": f"{path} (python -m train.evaluate)",
+    }
 
 
 def _fmt(value: float | None, digits: int = 3) -> str:
@@ -372,6 +448,34 @@ def format_table(rep: Reproduction) -> str:
             lines.append(
                 f"| {name} | {MATCH_METRICS[cal.match]} | {cal.target:.6g} | {cal.achieved:.6g} | {cal.relative_error:+.2e} | {cal.n_runs} |"
             )
+    if rep.extra:
+        nm3 = rep.cases["NM-3"].metrics.distance_m
+        lines += [
+            "",
+            "## Beyond the study: the time-optimal ceiling and the learned agent",
+            "",
+            "| case | rule | distance [m] | vs NM-3 | peak joint speed [rad/s] | peak joint torque [N m] | work [J] | source |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        rules = {
+            "time-optimal": "toppra, CS-1's peak torque as cap, ramps off",
+            "learned": "trained agent, CS-1's peak torque as cap, ramps on",
+        }
+        for name, row in rep.extra.items():
+            speed_joint = f" ({row['peak_joint_speed_joint']})" if "peak_joint_speed_joint" in row else ""
+            torque_joint = f" ({row['peak_joint_torque_joint']})" if "peak_joint_torque_joint" in row else ""
+            lines.append(
+                f"| {name} | {rules.get(row['rule'], row['rule'])} | {row['distance_m']:.3f} | {row['distance_m'] / nm3:.2f} | "
+                f"{row['peak_joint_speed_rad_s']:.3f}{speed_joint} | {row['peak_joint_torque_nm']:.3f}{torque_joint} | "
+                f"{row['work_j']:.3f} | {row['source']} |"
+            )
+        if "TO-3" in rep.extra:
+            planned = rep.extra["TO-3"]["planned"]
+            lines.append("")
+            lines.append(
+                f"TO-3 as planned: {planned['distance_m']:.3f} m in {planned['duration_s']:.2f} s, peak torque "
+                f"{planned['peak_joint_torque_nm']:.4f} N m, peak joint speed {planned['peak_joint_speed_rad_s']:.3f} rad/s."
+            )
     env_text = json.dumps(rep.settings.env_kwargs) if rep.settings.env_kwargs else "defaults (the study's settings)"
     lines += ["", f"Environment: {env_text}.", ""]
     return "\n".join(lines)
@@ -390,6 +494,10 @@ def write_results(rep: Reproduction) -> list[Path]:
     written[1].write_text(format_table(rep))
     written[2].write_text(json.dumps(rep.settings.to_dict(), indent=2) + "\n")
     points = [ParetoPoint.from_metrics(name, c.metrics, *CASE_MARKERS[name]) for name, c in rep.cases.items()]
+    # pareto.json keeps the baselines' points (TO-3 included); train.evaluate redraws it
+    # with the learned agent added.
+    points += extra_points({k: v for k, v in rep.extra.items() if v["rule"] != "learned"})
+    learned = extra_points({k: v for k, v in rep.extra.items() if v["rule"] == "learned"})
     written[3].write_text(json.dumps(pareto_data(rep.sweeps, points), indent=2) + "\n")
     if rep.settings.figures:
         cs1, nm1 = rep.episodes["CS-1"].series, rep.episodes["NM-1"].series
@@ -411,9 +519,26 @@ def write_results(rep: Reproduction) -> list[Path]:
         }
         errors = {name: ep.metrics.max_tracking_error_m for name, ep in rep.episodes.items()}
         written.append(plot_path(rep.circle, tips, out / "path.png", errors))
-        written.append(plot_pareto(rep.sweeps, points, out / "pareto.png"))
+        written.append(plot_pareto(rep.sweeps, points, out / "pareto.png", learned))
     rep.written = written
     return written
+
+
+EXTRA_MARKERS: dict[str, tuple[str, str]] = {"time-optimal": ("*", "tab:green"), "learned": ("P", "tab:purple")}
+
+
+def extra_points(extra: Mapping[str, Mapping[str, Any]]) -> list[ParetoPoint]:
+    """Pareto points of the rows beyond the study (TO-3, learned)."""
+    return [
+        ParetoPoint(
+            name,
+            row["distance_m"],
+            row["peak_joint_speed_rad_s"],
+            row["peak_joint_torque_nm"],
+            *EXTRA_MARKERS[row["rule"]],
+        )
+        for name, row in extra.items()
+    ]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -426,6 +551,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--sweep-points", type=int, default=ReproduceSettings.sweep_points, help="runs per family for the Pareto plot"
     )
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    parser.add_argument(
+        "--no-time-optimal", action="store_true", help="skip TO-3, the time-optimal ceiling (toppra, about 10-20 s)"
+    )
+    parser.add_argument(
+        "--learned-json",
+        type=Path,
+        default=Path("results/learned.json"),
+        help="the learned agent's row, written by python -m train.evaluate (default: results/learned.json; skipped if absent)",
+    )
     return parser
 
 
@@ -437,7 +571,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         env_kwargs = parse_env_kwargs(args.env_kwargs)
         settings = ReproduceSettings(
-            out_dir=args.out, env_kwargs=env_kwargs, sweep_points=args.sweep_points, figures=not args.no_figures
+            out_dir=args.out,
+            env_kwargs=env_kwargs,
+            sweep_points=args.sweep_points,
+            figures=not args.no_figures,
+            time_optimal=not args.no_time_optimal,
+            learned_json=args.learned_json,
         )
         make_env(env_kwargs).close()  # reject bad env kwargs before any work
     except NmGymError as exc:

@@ -43,7 +43,8 @@ FIGURES = ("fig2_cs1.png", "fig3_nm1.png", "path.png", "pareto.png")
 @pytest.fixture(scope="module")
 def reproduction(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("results")
-    assert reproduce.main(["--out", str(out)]) == 0
+    # No learned row: the tests must not depend on whatever results/learned.json holds.
+    assert reproduce.main(["--out", str(out), "--learned-json", str(out / "absent.json")]) == 0
     return out, json.loads((out / "table1.json").read_text())
 
 
@@ -233,6 +234,27 @@ def test_nm_ratios_match_the_study(reproduction) -> None:
     cs = cases["CS-1"]
     assert cases["NM-1"]["peak_joint_speed_rad_s"] / cs["peak_joint_speed_rad_s"] == pytest.approx(0.33, rel=0.15)
     assert cases["NM-2"]["distance_m"] / cs["distance_m"] == pytest.approx(3.04, rel=0.10)
+
+
+def test_time_optimal_row_beats_nm3_within_the_cap(reproduction) -> None:
+    data = reproduction[1]
+    to3, cases = data["beyond_the_study"]["TO-3"], data["cases"]
+    assert set(reproduce.CASE_KEYS) <= set(to3)
+    assert to3["distance_m"] > cases["NM-3"]["distance_m"]
+    assert to3["peak_joint_torque_nm"] <= 1.02 * cases["CS-1"]["peak_joint_torque_nm"]
+    assert to3["distance_m"] == pytest.approx(to3["planned"]["distance_m"], rel=0.01)
+    assert "learned" not in data["beyond_the_study"]
+
+
+def test_learned_row_is_read_from_train_evaluate_json(tmp_path: Path) -> None:
+    row = dict.fromkeys(reproduce.CASE_KEYS[3:], 1.5) | {"name": "agent"}
+    path = tmp_path / "learned.json"
+    path.write_text(json.dumps({"learned": row, "cap": None}))
+    loaded = reproduce.load_learned(path, {}, log=lambda _: None)
+    assert loaded is not None and loaded["distance_m"] == 1.5 and loaded["rule"] == "learned"
+    assert reproduce.load_learned(path, {"kp": 10.0}, log=lambda _: None) is None  # other physics
+    path.write_text(json.dumps({"learned": {"distance_m": 1.0}}))
+    assert reproduce.load_learned(path, {}, log=lambda _: None) is None
 
 
 def test_figures_are_written(reproduction, tmp_path: Path) -> None:
