@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import nm_gym
-from baselines.policies import ConstantSpeed
+from baselines.policies import ConstantSpeed, NaturalMotion
 from baselines.rollout import rollout
 from nm_gym.errors import NmGymError
 from train.agent import AGENTS_DIR, SHIPPED_AGENT, load_agent
@@ -18,7 +18,7 @@ from train.config import PPOConfig, SACConfig, load_config, make_config, parse_o
 from train.core import checkpoint_files, main
 from train.references import cs_metrics, nm_case
 from train.setups import matched_torque_env_kwargs, max_distance_bound_m, setup_env_kwargs
-from train.wrappers import IncrementalCommand, RateLimitedTarget
+from train.wrappers import IncrementalCommand, NaturalMotionResidual, RateLimitedTarget, wrap_env
 
 # Tiny budgets: every callback fires at least once.
 _SMOKE = {
@@ -92,6 +92,75 @@ def test_rate_limited_target_follows_log_scale_target_at_bounded_rate() -> None:
     assert env.command_rad_s == pytest.approx(0.2)
 
 
+def test_nm_residual_zero_action_is_natural_motion() -> None:
+    kwargs = matched_torque_env_kwargs()
+    b = 0.9 * nm_case("NM-3", kwargs)[0]
+    env = NaturalMotionResidual(gym.make(nm_gym.ENV_ID, **kwargs), b)
+    ref = gym.make(nm_gym.ENV_ID, **kwargs)
+    nm = NaturalMotion.from_env(ref, b)
+    obs, _ = env.reset(seed=0)
+    ref_obs, _ = ref.reset(seed=0)
+    assert env.observation_space.shape == (25,) and env.observation_space.contains(obs)
+    for _ in range(30):  # the zero action sends NM's exact action, step after step
+        np.testing.assert_array_equal(obs[:23], ref_obs)
+        assert obs[23] == 0.0 and obs[24] == 1.0
+        expected = nm(ref_obs)
+        obs, *_ = env.step(np.zeros(1, dtype=np.float32))
+        ref_obs, *_ = ref.step(expected)
+        assert env.unwrapped._command == ref.unwrapped._command
+    # The action moves the log gain by at most log_step per step, inside its range.
+    for a, want in ((1.0, 0.02), (5.0, 0.04), (-0.5, 0.03)):
+        obs, *_ = env.step(np.array([a], dtype=np.float32))
+        assert env.log_gain == pytest.approx(want) and obs[23] == pytest.approx(want)
+        assert env.command_rad_s == pytest.approx(b * float(obs[15]) * 0.01 * np.exp(want), rel=1e-3)
+    env.reset(seed=0)
+    assert env.log_gain == 0.0
+    for _ in range(200):
+        env.step(np.array([-1.0], dtype=np.float32))
+    assert env.log_gain == pytest.approx(np.log(0.25))
+    # Behind DropObservationFields the appended fields stay.
+    wrapped = wrap_env(gym.make(nm_gym.ENV_ID, **kwargs), 0.01, ["tracking_error"], command_mode="nm-residual", nm_gain_rad_s_m3=b)
+    assert wrapped.observation_space.shape == (24,) and wrapped.reset(seed=0)[0][-1] == 1.0
+    with pytest.raises(NmGymError):
+        env.step(np.array([np.nan], dtype=np.float32))
+    # Target form: a constant action settles on its target gain, at most log_step per step,
+    # or a smoothing fraction of the distance.
+    tgt = NaturalMotionResidual(gym.make(nm_gym.ENV_ID, **kwargs), b, target=True)
+    tgt.reset(seed=0)
+    assert tgt.target_log_gain(1.0) == pytest.approx(np.log(8.0)) and tgt.target_log_gain(-1.0) == pytest.approx(np.log(0.25))
+    tgt.step(np.array([0.5], dtype=np.float32))
+    assert tgt.log_gain == pytest.approx(0.02)
+    for _ in range(100):
+        tgt.step(np.array([0.5], dtype=np.float32))
+    assert tgt.log_gain == pytest.approx(0.5 * np.log(8.0))
+    smooth = NaturalMotionResidual(gym.make(nm_gym.ENV_ID, **kwargs), b, log_step=1.0, target=True, smoothing=0.1)
+    smooth.reset(seed=0)
+    smooth.step(np.array([1.0], dtype=np.float32))
+    assert smooth.log_gain == pytest.approx(0.1 * np.log(8.0))
+
+
+def test_nm_residual_smoke_train_and_save_load(tmp_path: Path) -> None:
+    result = _train("ppo", tmp_path, "--command-mode", "nm-residual", "--nm-gain-fraction", "0.8")
+    config = load_config(result.run_dir / "config.json")
+    # The gain is resolved from NM-3's calibration and stored.
+    assert config.command_mode == "nm-residual"
+    assert config.nm_gain_rad_s_m3 == pytest.approx(0.8 * nm_case("NM-3", config.env_kwargs)[0])
+    assert (result.run_dir / "best_safe_model.zip").is_file()  # NM at 0.8 b keeps the cap
+    agent = load_agent(result.run_dir)
+    env = agent.make_env()
+    obs, _ = env.reset(seed=0)
+    observations = [obs]
+    for _ in range(20):
+        obs, *_ = env.step(np.array([0.5], dtype=np.float32))
+        observations.append(obs)
+    batch = np.array(observations)
+    expected, _ = result.model.predict(agent.normalize_obs(batch), deterministic=True)
+    np.testing.assert_array_equal(agent.predict(batch)[0], expected)
+    ckpt = sorted((result.run_dir / "checkpoints").glob("model_*_steps.zip"))[0]
+    resumed = main(None, ["--resume", str(ckpt), "--total-timesteps", "384", "--runs-dir", str(tmp_path / "resumed")])
+    assert load_config(resumed.run_dir / "config.json").nm_gain_rad_s_m3 == config.nm_gain_rad_s_m3
+
+
 @pytest.mark.parametrize("algo", ["ppo", "sac"])
 def test_smoke_train_writes_run(algo: str, tmp_path: Path) -> None:
     result = _train(algo, tmp_path)
@@ -152,4 +221,4 @@ def test_shipped_agent_keeps_the_cap_and_beats_nm3() -> None:
     assert metrics.completed, metrics
     assert metrics.peak_joint_torque_nm <= cap
     assert nm3.peak_joint_torque_nm <= cap * (1.0 + 2e-3)  # baselines' calibration tolerance
-    assert metrics.distance_m > nm3.distance_m
+    assert metrics.distance_m > 1.15 * nm3.distance_m  # the residual-NM agent: 1.18 x NM-3

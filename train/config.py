@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import typing
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -21,6 +22,7 @@ import nm_gym
 from nm_gym.errors import NmGymError
 
 SETUP_NAMES = ("default", "matched-torque", "matched-speed")
+COMMAND_MODES = ("increment", "target", "nm-residual", "nm-residual-target")
 
 # Observation fields the agent does not see by default. The joint rates and the last
 # command respond to the agent's own command within the step (qdot = J^-1 t* qdot*), an
@@ -53,7 +55,28 @@ class TrainConfig:
         command_mode: with ``command_step_rad_s`` > 0, ``"increment"`` (the action is
             the change of the command) or ``"target"`` (the action picks a log-scale
             target that the command follows at the bounded rate; see
-            :class:`train.wrappers.RateLimitedTarget`).
+            :class:`train.wrappers.RateLimitedTarget`); or ``"nm-residual"``: the
+            agent learns a correction of natural motion's speed profile, the command
+            is ``c = b det J e^l`` and the action changes the log gain ``l`` by at
+            most ``log_gain_step`` per step (:class:`train.wrappers.NaturalMotionResidual`;
+            ``command_step_rad_s`` and ``initial_command_rad_s`` are then unused);
+            ``"nm-residual-target"``: the same, the action picking a target of ``l``
+            that ``l`` follows at ``log_gain_step`` per step.
+        nm_gain_rad_s_m3: ``"nm-residual"``: NM's gain ``b`` ((rad/s)/m^3); 0 (the
+            default) resolves it when training starts as ``nm_gain_fraction`` x NM-3's
+            calibrated ``b`` in the run's resolved env kwargs
+            (:func:`train.references.nm_case`); ``config.json`` stores the number.
+        nm_gain_fraction: ``"nm-residual"``: the fraction of NM-3's ``b`` used when
+            ``nm_gain_rad_s_m3`` is 0 (0.9: the zero action is NM a little below the
+            cap, ~0.81 of its peak torque).
+        log_gain_step: ``"nm-residual"``: the largest change of ``l`` per control step.
+        log_gain_min, log_gain_max: ``"nm-residual"``: the range of ``l`` (default
+            ln 0.25 .. ln 8).
+        log_gain_smoothing: ``"nm-residual-target"``: ``l`` moves by this fraction of
+            its distance to the target per step (then the ``log_gain_step`` limit);
+            1: the plain rate limit (see :class:`train.wrappers.NaturalMotionResidual`).
+        observe_log_gain: ``"nm-residual*"``: append ``l`` and ``exp(l)`` to the
+            observation (the increment form needs them; the target form can do without).
         initial_command_rad_s: with ``command_step_rad_s`` > 0, the command after
             reset (rad/s); 0.15 is about half CS-1's rate: starting at CS-1's 0.279
             puts every early episode on the cap at the first pass of P (CS-1 defines
@@ -102,6 +125,13 @@ class TrainConfig:
     command_step_rad_s: float = 0.01
     command_mode: str = "target"
     initial_command_rad_s: float = 0.15
+    nm_gain_rad_s_m3: float = 0.0
+    nm_gain_fraction: float = 0.9
+    log_gain_step: float = 0.02
+    log_gain_min: float = math.log(0.25)
+    log_gain_max: float = math.log(8.0)
+    log_gain_smoothing: float = 1.0
+    observe_log_gain: bool = True
     drop_obs_fields: list[str] = field(default_factory=lambda: list(DEFAULT_DROP_OBS_FIELDS))
     seed: int = 0
     total_timesteps: int = 200_000
@@ -135,6 +165,15 @@ class TrainConfig:
         """Raise :class:`NmGymError` on an inconsistent setting, naming it."""
         if self.setup not in SETUP_NAMES:
             raise NmGymError(f"setup must be one of {SETUP_NAMES}, got {self.setup!r}")
+        if self.command_mode not in COMMAND_MODES:
+            raise NmGymError(f"command_mode must be one of {COMMAND_MODES}, got {self.command_mode!r}")
+        if self.command_mode.startswith("nm-residual"):
+            if self.nm_gain_rad_s_m3 < 0.0 or self.nm_gain_fraction <= 0.0 or self.log_gain_step <= 0.0:
+                raise NmGymError("nm-residual needs nm_gain_rad_s_m3 >= 0, nm_gain_fraction > 0 and log_gain_step > 0")
+            if not 0.0 < self.log_gain_smoothing <= 1.0:
+                raise NmGymError(f"log_gain_smoothing must lie in (0, 1], got {self.log_gain_smoothing!r}")
+            if not self.log_gain_min <= 0.0 <= self.log_gain_max:
+                raise NmGymError(f"need log_gain_min <= 0 <= log_gain_max, got {self.log_gain_min!r}, {self.log_gain_max!r}")
         if self.vec_env not in ("dummy", "subproc"):
             raise NmGymError(f'vec_env must be "dummy" or "subproc", got {self.vec_env!r}')
         if self.activation not in ("tanh", "relu"):

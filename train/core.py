@@ -66,13 +66,37 @@ def _new_run_dir(config: TrainConfig) -> Path:
 
 
 def resolve_config(config: TrainConfig) -> TrainConfig:
-    """A copy of ``config`` whose ``env_kwargs`` are the set-up's, resolved (caps measured)."""
-    return make_config(config.algo, {"env_kwargs": setup_env_kwargs(config.setup, config.env_kwargs)}, base=config)
+    """A copy of ``config`` whose ``env_kwargs`` are the set-up's, resolved (caps measured).
+
+    ``"nm-residual"`` with ``nm_gain_rad_s_m3`` 0 also gets its gain: ``nm_gain_fraction``
+    x NM-3's calibrated ``b`` in the resolved env kwargs.
+    """
+    env_kwargs = setup_env_kwargs(config.setup, config.env_kwargs)
+    overrides: dict[str, Any] = {"env_kwargs": env_kwargs}
+    if config.command_mode.startswith("nm-residual") and config.nm_gain_rad_s_m3 <= 0.0:
+        from train.references import nm_case
+
+        overrides["nm_gain_rad_s_m3"] = config.nm_gain_fraction * nm_case("NM-3", env_kwargs)[0]
+    return make_config(config.algo, overrides, base=config)
 
 
 def make_env(config: TrainConfig) -> gym.Env:
     """One env as the agent of ``config`` sees it: the (resolved) env kwargs and its action wrapper."""
-    return wrap_env(gym.make(config.env_id, **config.env_kwargs), config.command_step_rad_s, config.drop_obs_fields, config.initial_command_rad_s, config.command_mode)
+    if config.command_mode.startswith("nm-residual") and config.nm_gain_rad_s_m3 <= 0.0:
+        raise NmGymError("nm-residual needs a resolved nm_gain_rad_s_m3 (see resolve_config)")
+    return wrap_env(
+        gym.make(config.env_id, **config.env_kwargs),
+        config.command_step_rad_s,
+        config.drop_obs_fields,
+        config.initial_command_rad_s,
+        config.command_mode,
+        nm_gain_rad_s_m3=config.nm_gain_rad_s_m3,
+        log_gain_step=config.log_gain_step,
+        log_gain_min=config.log_gain_min,
+        log_gain_max=config.log_gain_max,
+        log_gain_smoothing=config.log_gain_smoothing,
+        observe_log_gain=config.observe_log_gain,
+    )
 
 
 def make_env_fn(config: TrainConfig, monitor_file: str | None) -> Callable[[], gym.Env]:

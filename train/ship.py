@@ -1,6 +1,6 @@
 """Copy a trained model from a run into ``train/agents/<name>/`` (small, self-contained).
 
-``python -m train.ship RUN_DIR [--name ppo_matched_torque] [--model-file best_safe_model.zip]``
+``python -m train.ship RUN_DIR [--name ppo_matched_torque_nm_residual] [--model-file best_safe_model.zip]``
 
 Writes ``model.zip``, ``vecnormalize.pkl`` (the stats of that model), ``config.json``,
 ``summary.json`` (the run's wall time and steps, the chosen model's evaluation) and

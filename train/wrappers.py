@@ -9,11 +9,14 @@ Step-wise independent exploration noise therefore breaks the cap within a few st
 and a policy whose output jitters by 1e-3 costs a large share of the torque budget.
 :class:`IncrementalCommand` makes the action a bounded *change* of the command, so the
 path acceleration (and the torque it causes) is bounded by construction and
-exploration noise becomes a random walk of the speed.
+exploration noise becomes a random walk of the speed. :class:`NaturalMotionResidual`
+goes further: the command is natural motion's ``b det J`` times a rate-limited gain
+``e^l`` that the agent steers, so the zero action is NM itself.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -21,7 +24,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
-from nm_gym.envs.circle_tracking import OBS_INDEX
+from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, OBS_INDEX
 from nm_gym.errors import NmGymError
 
 
@@ -123,6 +126,126 @@ class RateLimitedTarget(IncrementalCommand):
         return self.env.step(self.env.unwrapped.rate_to_action(self.command_rad_s))
 
 
+class NaturalMotionResidual(gym.Wrapper):
+    """The agent learns a correction of natural motion's speed profile: ``c = b det J e^l``.
+
+    The wrapper keeps a log gain ``l`` (0 on reset). Action ``a`` in [-1, 1] changes it,
+    ``l <- clip(l + log_step * a, log_min, log_max)``, and the path-rate command sent to
+    the env (before its start/stop ramp) is ``c = b * det J * exp(l)``, with det J from
+    the latest observation (``det_j_scaled * DET_J_SCALE_M3``, m^3), mapped by the env's
+    ``rate_to_action`` (so a negative det J commands 0, as NM does with
+    ``signed_rate=False``). The zero action is therefore natural motion with gain ``b``
+    exactly (:class:`baselines.policies.NaturalMotion`), a safe start when ``b`` is a
+    little below NM-3's calibrated gain, and the command stays smooth: det J is smooth
+    along the path and ``l`` moves by at most ``log_step`` per control step.
+
+    With ``target=True`` the action picks a target log gain instead, ``a * log_max``
+    for ``a >= 0`` and ``|a| * log_min`` below, and ``l`` moves towards it by at most
+    ``log_step`` per step (as :class:`RateLimitedTarget` does for the command): a
+    constant action is a constant gain, so a policy can express the correction as a
+    direct function of the state (e.g. of det J) instead of stabilising an integrator.
+    The zero action is NM in both forms.
+
+    The observation is the env's with ``l`` and ``exp(l)`` appended (the policy sees the
+    state it integrates); the env's own observation must be the full 23-field one (wrap
+    this wrapper, not the other way round, in :class:`DropObservationFields`).
+
+    Args:
+        env: the nm_gym env (possibly wrapped, 23-field observation), ``signed_rate`` False.
+        b_rad_s_m3: the natural-motion gain ``b`` ((rad/s)/m^3, > 0).
+        log_step: the largest change of ``l`` per control step.
+        log_min, log_max: the range of ``l`` (``log_min <= 0 <= log_max``).
+        target: the action is a target of ``l`` (rate-limited), not its change.
+        smoothing: ``target=True``: ``l`` moves by ``smoothing * (target - l)`` per step
+            (a first-order low-pass, then the ``log_step`` limit); 1 (the default) is
+            the plain rate limit. Below 1, per-step exploration noise of the target
+            averages out within ~1/smoothing steps instead of accumulating in ``l``
+            as a random walk.
+        observe: append ``l`` and ``exp(l)`` to the observation. The target form does
+            not need them (the policy can be a feedforward profile of pose, det J and
+            time), and observing its own state is the feedback loop that made earlier
+            policies dither (see train/README.md).
+
+    Raises:
+        NmGymError: bad arguments, a signed-rate env, or a non-finite action.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        b_rad_s_m3: float,
+        log_step: float = 0.02,
+        log_min: float = math.log(0.25),
+        log_max: float = math.log(8.0),
+        target: bool = False,
+        smoothing: float = 1.0,
+        observe: bool = True,
+    ) -> None:
+        super().__init__(env)
+        self.observe = bool(observe)
+        self.target = bool(target)
+        self.smoothing = float(smoothing)
+        if not 0.0 < self.smoothing <= 1.0:
+            raise NmGymError(f"smoothing must lie in (0, 1], got {smoothing!r}")
+        if env.unwrapped.signed_rate:
+            raise NmGymError("NaturalMotionResidual needs signed_rate=False")
+        b, step, lo, hi = float(b_rad_s_m3), float(log_step), float(log_min), float(log_max)
+        if not (np.isfinite(b) and b > 0.0):
+            raise NmGymError(f"b_rad_s_m3 must be positive and finite, got {b_rad_s_m3!r}")
+        if not (np.isfinite(step) and step > 0.0):
+            raise NmGymError(f"log_step must be positive and finite, got {log_step!r}")
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo <= 0.0 <= hi):
+            raise NmGymError(f"need finite log_min <= 0 <= log_max, got {log_min!r}, {log_max!r}")
+        space = env.observation_space
+        if space.shape != (len(OBS_INDEX),):
+            raise NmGymError(f"NaturalMotionResidual needs the env's {len(OBS_INDEX)}-field observation, got shape {space.shape}")
+        self.b_rad_s_m3, self.log_step, self.log_min, self.log_max = b, step, lo, hi
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        extra_lo = np.array([lo, math.exp(lo)], dtype=np.float32)
+        extra_hi = np.array([hi, math.exp(hi)], dtype=np.float32)
+        if self.observe:
+            self.observation_space = gym.spaces.Box(
+                np.concatenate([space.low, extra_lo]), np.concatenate([space.high, extra_hi]), dtype=space.dtype
+            )
+        self.log_gain = 0.0
+        self.command_rad_s = 0.0
+        self._det_j_m3 = 0.0
+
+    def _observation(self, observation: NDArray[np.float32]) -> NDArray[np.float32]:
+        self._det_j_m3 = float(np.float64(observation[OBS_INDEX["det_j_scaled"]]) * DET_J_SCALE_M3)
+        if not self.observe:
+            return observation
+        extra = np.array([self.log_gain, math.exp(self.log_gain)], dtype=np.float32)
+        return np.concatenate([np.asarray(observation, dtype=np.float32), extra])
+
+    def reset(self, **kwargs: Any) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        self.log_gain = 0.0
+        self.command_rad_s = 0.0
+        obs, info = self.env.reset(**kwargs)
+        return self._observation(obs), info
+
+    def nm_action(self) -> NDArray[np.float32]:
+        """The env action of the current command ``b det J e^l`` (det J of the latest observation)."""
+        self.command_rad_s = self.b_rad_s_m3 * self._det_j_m3 * math.exp(self.log_gain)
+        return self.env.unwrapped.rate_to_action(self.command_rad_s)
+
+    def target_log_gain(self, action: float) -> float:
+        """``target=True``: the target of ``l`` of an action in [-1, 1] (``a log_max`` / ``|a| log_min``)."""
+        return action * self.log_max if action >= 0.0 else -action * self.log_min
+
+    def step(self, action: Any) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.size != 1 or not np.isfinite(a[0]):
+            raise NmGymError(f"action must be one finite number, got {action!r}")
+        x = float(np.clip(a[0], -1.0, 1.0))
+        if self.target:
+            change = self.smoothing * (self.target_log_gain(x) - self.log_gain)
+            x = min(max(change / self.log_step, -1.0), 1.0)
+        self.log_gain = min(max(self.log_gain + self.log_step * x, self.log_min), self.log_max)
+        obs, reward, terminated, truncated, info = self.env.step(self.nm_action())
+        return self._observation(obs), reward, terminated, truncated, info
+
+
 class DropObservationFields(gym.ObservationWrapper):
     """Remove named fields (:data:`OBSERVATION_FIELDS` names) from the observation.
 
@@ -132,8 +255,11 @@ class DropObservationFields(gym.ObservationWrapper):
     agent trained before the change broke the cap after it. A policy should not lean
     on it.
 
+    Fields appended after the env's 23 (e.g. :class:`NaturalMotionResidual`'s log gain)
+    are kept.
+
     Args:
-        env: the nm_gym env (possibly wrapped), with the 23-field observation.
+        env: the nm_gym env (possibly wrapped), with the 23-field observation first.
         names: fields to drop.
 
     Raises:
@@ -145,12 +271,16 @@ class DropObservationFields(gym.ObservationWrapper):
         unknown = sorted(set(names) - set(OBS_INDEX))
         if unknown:
             raise NmGymError(f"unknown observation field(s) {unknown}; known: {list(OBS_INDEX)}")
-        self.keep = np.array([i for name, i in OBS_INDEX.items() if name not in set(names)], dtype=np.intp)
         space = env.observation_space
+        extra = list(range(len(OBS_INDEX), space.shape[0]))
+        self.keep = np.array([i for name, i in OBS_INDEX.items() if name not in set(names)] + extra, dtype=np.intp)
         self.observation_space = gym.spaces.Box(space.low[self.keep], space.high[self.keep], dtype=space.dtype)
 
     def observation(self, observation: NDArray[np.float32]) -> NDArray[np.float32]:
         return observation[self.keep]
+
+
+COMMAND_MODES = ("increment", "target", "nm-residual", "nm-residual-target")
 
 
 def wrap_env(
@@ -159,22 +289,38 @@ def wrap_env(
     drop_obs_fields: Sequence[str] = (),
     initial_command_rad_s: float = 0.0,
     command_mode: str = "increment",
+    nm_gain_rad_s_m3: float = 0.0,
+    log_gain_step: float = 0.02,
+    log_gain_min: float = math.log(0.25),
+    log_gain_max: float = math.log(8.0),
+    log_gain_smoothing: float = 1.0,
+    observe_log_gain: bool = True,
 ) -> gym.Env:
     """``env`` with the training interface.
 
     Args:
         env: the nm_gym env.
-        command_step_rad_s: > 0: :class:`IncrementalCommand` with this step; 0: the env's action.
+        command_step_rad_s: > 0: :class:`IncrementalCommand` with this step; 0: the env's
+            action (ignored by ``"nm-residual"``).
         drop_obs_fields: observation fields removed by :class:`DropObservationFields`.
-        initial_command_rad_s: the command after reset.
-        command_mode: ``"increment"`` (:class:`IncrementalCommand`) or ``"target"``
-            (:class:`RateLimitedTarget`), when ``command_step_rad_s`` > 0.
+        initial_command_rad_s: the command after reset (``"increment"`` / ``"target"``).
+        command_mode: ``"increment"`` (:class:`IncrementalCommand`), ``"target"``
+            (:class:`RateLimitedTarget`), when ``command_step_rad_s`` > 0; or
+            ``"nm-residual"`` / ``"nm-residual-target"`` (:class:`NaturalMotionResidual`,
+            the action the change / the rate-limited target of the log gain).
+        nm_gain_rad_s_m3, log_gain_step, log_gain_min, log_gain_max, log_gain_smoothing:
+            ``b``, ``log_step``, ``log_min``, ``log_max``, ``smoothing`` of
+            :class:`NaturalMotionResidual`; ``observe_log_gain`` its ``observe``.
     """
+    if command_mode not in COMMAND_MODES:
+        raise NmGymError(f"command_mode must be one of {COMMAND_MODES}, got {command_mode!r}")
+    if command_mode.startswith("nm-residual"):
+        target = command_mode == "nm-residual-target"
+        env = NaturalMotionResidual(env, nm_gain_rad_s_m3, log_gain_step, log_gain_min, log_gain_max, target=target, smoothing=log_gain_smoothing, observe=observe_log_gain)
+        return DropObservationFields(env, drop_obs_fields) if drop_obs_fields else env
     if drop_obs_fields:
         env = DropObservationFields(env, drop_obs_fields)
     if command_step_rad_s > 0.0:
-        cls = {"increment": IncrementalCommand, "target": RateLimitedTarget}.get(command_mode)
-        if cls is None:
-            raise NmGymError(f'command_mode must be "increment" or "target", got {command_mode!r}')
+        cls = {"increment": IncrementalCommand, "target": RateLimitedTarget}[command_mode]
         env = cls(env, command_step_rad_s, initial_command_rad_s)
     return env

@@ -46,9 +46,17 @@ def zoo_hyperparams(config: TrainConfig) -> dict[str, Any]:
         "monitor_kwargs": f"dict(info_keywords={tuple(INFO_KEYWORDS)!r})",
     }
     wrappers: list[Any] = []
+    if config.command_mode.startswith("nm-residual"):  # needs a resolved gain (train.core.resolve_config)
+        nm = {"b_rad_s_m3": config.nm_gain_rad_s_m3, "log_step": config.log_gain_step, "log_min": config.log_gain_min, "log_max": config.log_gain_max}
+        nm["target"] = config.command_mode == "nm-residual-target"
+        nm["smoothing"] = config.log_gain_smoothing
+        nm["observe"] = config.observe_log_gain
+        wrappers.append({"train.wrappers.NaturalMotionResidual": nm})
     if config.drop_obs_fields:
         wrappers.append({"train.wrappers.DropObservationFields": {"names": list(config.drop_obs_fields)}})
-    if config.command_step_rad_s > 0:
+    if config.command_mode.startswith("nm-residual"):
+        pass
+    elif config.command_step_rad_s > 0:
         cls = {"increment": "IncrementalCommand", "target": "RateLimitedTarget"}[config.command_mode]
         wrappers.append({f"train.wrappers.{cls}": {"command_step_rad_s": config.command_step_rad_s, "initial_command_rad_s": config.initial_command_rad_s}})
     if wrappers:
