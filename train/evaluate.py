@@ -217,7 +217,29 @@ def main(argv: Sequence[str] | None = None) -> Evaluation:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(learned_json(ev), indent=2, default=float) + "\n")
         print(f"wrote {out}")
+        pareto = add_to_pareto(ev, out.parent)
+        if pareto is not None:
+            print(f"wrote {pareto}")
     return ev
+
+
+def add_to_pareto(ev: Evaluation, results_dir: Path) -> Path | None:
+    """Redraw ``pareto.png`` from baselines' ``pareto.json`` with the agent's point added.
+
+    Only when the agent ran in the study's physics (the plot's families ran there) and
+    ``python -m baselines.reproduce`` has written ``pareto.json`` into ``results_dir``.
+    """
+    from baselines.plots import ParetoPoint, plot_pareto_from_json
+    from baselines.reproduce import EXTRA_MARKERS
+
+    data = results_dir / "pareto.json"
+    if not data.is_file() or not _is_study_physics(ev.env_kwargs):
+        return None
+    m = ev.agent
+    point = ParetoPoint(
+        "learned", m["distance_m"], m["peak_joint_speed_rad_s"], m["peak_joint_torque_nm"], *EXTRA_MARKERS["learned"]
+    )
+    return plot_pareto_from_json(data, results_dir / "pareto.png", [point])
 
 
 if __name__ == "__main__":
