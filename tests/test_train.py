@@ -221,4 +221,4 @@ def test_shipped_agent_keeps_the_cap_and_beats_nm3() -> None:
     assert metrics.completed, metrics
     assert metrics.peak_joint_torque_nm <= cap
     assert nm3.peak_joint_torque_nm <= cap * (1.0 + 2e-3)  # baselines' calibration tolerance
-    assert metrics.distance_m > 1.15 * nm3.distance_m  # the residual-NM agent: 1.18 x NM-3
+    assert metrics.distance_m > 1.2 * nm3.distance_m  # the issue's bar; the shipped agent: 1.30 x NM-3

@@ -26,7 +26,7 @@ from train.core import ALGOS, make_env
 
 AGENTS_DIR = Path(__file__).resolve().parent / "agents"
 # The agent shipped for the matched-torque comparison (train/agents/<name>/).
-SHIPPED_AGENT = "ppo_matched_torque_nm_residual"  # previous default: "ppo_matched_torque" (kept)
+SHIPPED_AGENT = "ppo_matched_torque_nm_residual_seed3"  # earlier: "ppo_matched_torque_nm_residual" (seed 0), "ppo_matched_torque"
 
 
 @dataclass
