@@ -19,11 +19,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, OBS_INDEX, OBSERVATION_FIELDS
+from nm_gym.envs.circle_tracking import DEFAULT_MAX_PATH_RATE_RAD_S, DET_J_SCALE_M3, OBS_INDEX, OBSERVATION_FIELDS
 from nm_gym.errors import NmGymError, check_finite
 
 # The env's default action mapping (PA10CircleTrackingEnv kwargs).
-DEFAULT_MAX_PATH_RATE_RAD_S = 4.0
 DEFAULT_SIGNED_RATE = False
 
 _OBS_DIM = len(OBSERVATION_FIELDS)

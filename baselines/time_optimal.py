@@ -52,8 +52,16 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import CubicSpline
 from scipy.optimize import brentq
 
-import nm_gym
-from nm_gym.envs.circle_tracking import OBS_INDEX, OBSERVATION_FIELDS
+from baselines.calibrate import STUDY_CS_RATE_RAD_S
+from baselines.policies import ConstantSpeed
+from baselines.rollout import make_env, rollout
+from nm_gym.envs.circle_tracking import (
+    DEFAULT_CONTROL_DT_S,  # plans are aligned to the env's control step by default
+    DEFAULT_DURATION_S,
+    DEFAULT_MAX_PATH_RATE_RAD_S,
+    OBS_INDEX,
+    OBSERVATION_FIELDS,
+)
 from nm_gym.errors import NmGymError
 from nm_gym.kinematics import Pa10Kinematics
 from nm_gym.model import (
@@ -67,23 +75,15 @@ from nm_gym.model import (
 )
 from nm_gym.path import CirclePath, joint_path
 
-# The env's default command range (PA10CircleTrackingEnv kwarg max_path_rate, rad/s).
-DEFAULT_MAX_PATH_RATE_RAD_S = 4.0
-# The episode length of the study (Seconds).
-DEFAULT_DURATION_S = 60.0
 # IK samples per lap for the joint path (a step of 0.005 rad: Newton stays on its branch,
 # and the periodic cubic spline's q'' is accurate to ~1e-5 relative).
 DEFAULT_LAP_SAMPLES = 1257
-# The env's control step (Seconds): plans are aligned to it by default.
-DEFAULT_CONTROL_DT_S = 0.05
 DEFAULT_ALIGN_ITERATIONS = 3
 # Grid step of the solve that seeds the alignment (Radians).
 _ALIGN_SEED_STEP_RAD = 0.01
 _ALIGN_SEED_MAX_INTERVALS = 2000
 # toppra grid step along q* (Radians); 0.0025 rad of path angle is 0.5 mm of tip travel at r = 0.2 m.
 DEFAULT_GRID_STEP_RAD = 0.0025
-# The study's CS-1 path rate (rad/s).
-CS1_PATH_RATE_RAD_S = 0.279
 # Bisection tolerance of the policy's path rate (rad/s).
 _RATE_TOL_RAD_S = 1e-9
 # |q(2 pi) - q(0)| above this (Radians) means the joint path is not periodic.
@@ -840,8 +840,7 @@ def run_plan(
         the per-joint peaks ``joint_peak_speeds_rad_s``, ``joint_peak_torques_nm`` (6 each,
         S1 S2 E1 E2 W1 W2).
     """
-    kwargs = {**(env_kwargs or {}), "ramp": False}
-    env = gym.make(nm_gym.ENV_ID, **kwargs)
+    env = make_env({**(env_kwargs or {}), "ramp": False})
     try:
         policy = TimeOptimalPolicy.from_env(plan, env, lookahead)
         obs, info = env.reset()
@@ -862,28 +861,22 @@ def run_plan(
 
 
 def cs1_peak_torque_nm(env_kwargs: Mapping[str, Any] | None = None) -> float:
-    """The study's CS-1 peak joint torque (N m) in the env: constant ``qdot* = 0.279`` rad/s, default settings.
+    """The study's CS-1 peak joint torque (N m) in the env: constant ``qdot*`` of CS-1.
 
     Args:
         env_kwargs: env kwargs to change (default: none, the study's set-up with its ramps).
     """
-    env = gym.make(nm_gym.ENV_ID, **dict(env_kwargs or {}))
+    env = make_env(env_kwargs)
     try:
-        env.reset()
-        action = env.unwrapped.rate_to_action(CS1_PATH_RATE_RAD_S)
-        done = False
-        while not done:
-            _, _, terminated, truncated, info = env.step(action)
-            done = terminated or truncated
+        return rollout(env, ConstantSpeed.from_env(env, STUDY_CS_RATE_RAD_S)).metrics.peak_joint_torque_nm
     finally:
         env.close()
-    return float(info["peak_joint_torque_nm"])
 
 
 def main() -> None:
     """Print planned vs executed ceilings in 60 s for the PA-10 limits and the CS-1 torque cap."""
     cs1 = cs1_peak_torque_nm()
-    print(f"CS-1 peak joint torque in the env (qdot* = {CS1_PATH_RATE_RAD_S} rad/s, default settings): {cs1:.4f} N m")
+    print(f"CS-1 peak joint torque in the env (qdot* = {STUDY_CS_RATE_RAD_S} rad/s, default settings): {cs1:.4f} N m")
     no_limits = {"joint_speed_limits": None, "joint_torque_limits": None}
     for label, caps in (("PA-10 limits", Caps.pa10()), (f"CS-1 torque cap {cs1:.4f} N m", Caps(joint_torque_nm=cs1))):
         for control_dt in (None, DEFAULT_CONTROL_DT_S):

@@ -5,24 +5,25 @@ with ``b`` calibrated so that one figure matches CS-1's (NM-1: distance, NM-2: p
 joint speed, NM-3: peak joint torque). The runs use the baselines' policies and rollout
 (:mod:`baselines.policies`, :mod:`baselines.rollout`) in the env built from the
 *physics* of the given env kwargs, with every limit off, so a reference is never cut
-short by the very cap it defines. When ``baselines.calibrate`` exists its calibration
-is preferred; until then :func:`nm_gain_matching` bisects ``b`` itself.
+short by the very cap it defines. The NM gains come from
+:func:`baselines.calibrate.calibrate_nm_gain`.
 """
 
 from __future__ import annotations
 
 import functools
 import json
-import math
 from collections.abc import Mapping
 from typing import Any
 
+from baselines.calibrate import STUDY_CS_RATE_RAD_S, calibrate_nm_gain
 from baselines.policies import ConstantSpeed, NaturalMotion
 from baselines.rollout import EpisodeMetrics, make_env, rollout
+from nm_gym.envs.circle_tracking import DEFAULT_MAX_PATH_RATE_RAD_S
 from nm_gym.errors import NmGymError
 
 # The study's CS-1 (Table 1): a constant path rate of 0.279 rad/s, 2 laps in 60 s.
-CS1_PATH_RATE_RAD_S = 0.279
+CS1_PATH_RATE_RAD_S = STUDY_CS_RATE_RAD_S
 
 # Env kwargs that change the motion or the dynamics (and so a reference's figures);
 # reward weights, limits and the action mapping do not.
@@ -48,10 +49,6 @@ NM_CASES: dict[str, str] = {
     "NM-3": "peak_joint_torque_nm",
 }
 
-# The env's default max_path_rate (rad/s).
-_DEFAULT_MAX_PATH_RATE_RAD_S = 4.0
-
-
 def reference_env_kwargs(env_kwargs: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Env kwargs of a reference run: the physics and action range of ``env_kwargs``, no limits.
 
@@ -64,7 +61,7 @@ def reference_env_kwargs(env_kwargs: Mapping[str, Any] | None = None) -> dict[st
     kwargs.update(
         joint_speed_limits=None,
         joint_torque_limits=None,
-        max_path_rate=float((env_kwargs or {}).get("max_path_rate", _DEFAULT_MAX_PATH_RATE_RAD_S)),
+        max_path_rate=float((env_kwargs or {}).get("max_path_rate", DEFAULT_MAX_PATH_RATE_RAD_S)),
     )
     return kwargs
 
@@ -101,74 +98,6 @@ def nm_metrics(b: float, env_kwargs: Mapping[str, Any] | None = None) -> Episode
     return _nm_metrics(_key(env_kwargs), float(b))
 
 
-def nm_gain_matching(
-    metric: str,
-    target: float,
-    env_kwargs: Mapping[str, Any] | None = None,
-    rel_tol: float = 1e-7,
-) -> float:
-    """NM gain ``b`` ((rad/s)/m^3) at which ``metric`` of the NM run equals ``target``.
-
-    Every figure used here (distance, peak joint speed, peak joint torque) grows with
-    ``b``, so a bisection on log b finds it; the bracket starts from a power-law guess.
-
-    Args:
-        metric: an :class:`EpisodeMetrics` field, e.g. ``"peak_joint_torque_nm"``.
-        target: the value to match (the field's unit).
-        env_kwargs: the env kwargs whose physics to use.
-        rel_tol: stop when the bracket's ratio is below ``1 + rel_tol``.
-
-    Raises:
-        NmGymError: ``target`` not positive, or not bracketed in a factor of 1e4.
-    """
-    if not (math.isfinite(target) and target > 0.0):
-        raise NmGymError(f"target must be positive and finite, got {target!r}")
-    key = _key(env_kwargs)
-
-    def value(b: float) -> float:
-        return float(getattr(_nm_metrics(key, b), metric))
-
-    b0 = 10.0
-    v0 = value(b0)
-    # Peaks of speed grow like b, of torque like b^2 away from the ramps: a first guess.
-    power = 2.0 if metric == "peak_joint_torque_nm" else 1.0
-    guess = b0 * (target / v0) ** (1.0 / power)
-    lo, hi = guess / 2.0, guess * 2.0
-    for _ in range(20):
-        if value(lo) <= target:
-            break
-        lo /= 4.0
-    for _ in range(20):
-        if value(hi) >= target:
-            break
-        hi *= 4.0
-    if not value(lo) <= target <= value(hi):
-        raise NmGymError(f"could not bracket {metric} = {target!r} with b in [{lo!r}, {hi!r}]")
-    while hi / lo > 1.0 + rel_tol:
-        mid = math.sqrt(lo * hi)
-        if value(mid) > target:
-            hi = mid
-        else:
-            lo = mid
-    return lo  # the side that does not exceed the target
-
-
-def _calibrated_gain(case: str, env_kwargs: Mapping[str, Any] | None) -> float:
-    """``b`` of an NM case, from ``baselines.calibrate`` when it offers one, else our bisection."""
-    try:
-        from baselines import calibrate  # written by the baselines owners; optional
-    except ImportError:
-        calibrate = None
-    fn = getattr(calibrate, "calibrate_nm_gain", None) if calibrate is not None else None
-    if fn is not None:
-        try:
-            return float(fn(case, env_kwargs=reference_env_kwargs(env_kwargs)))
-        except TypeError:
-            pass  # a different signature than we expect: fall back to ours
-    metric = NM_CASES[case]
-    return nm_gain_matching(metric, float(getattr(cs_metrics(env_kwargs), metric)), env_kwargs)
-
-
 def nm_case(case: str, env_kwargs: Mapping[str, Any] | None = None) -> tuple[float, EpisodeMetrics]:
     """``(b, metrics)`` of the study's NM case ``"NM-1"``, ``"NM-2"`` or ``"NM-3"``.
 
@@ -177,5 +106,5 @@ def nm_case(case: str, env_kwargs: Mapping[str, Any] | None = None) -> tuple[flo
     """
     if case not in NM_CASES:
         raise NmGymError(f"case must be one of {sorted(NM_CASES)}, got {case!r}")
-    b = _calibrated_gain(case, env_kwargs)
+    b = calibrate_nm_gain(case, env_kwargs=reference_env_kwargs(env_kwargs))
     return b, nm_metrics(b, env_kwargs)

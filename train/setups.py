@@ -17,6 +17,12 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+from nm_gym.envs.circle_tracking import (
+    DEFAULT_DURATION_S,
+    DEFAULT_MAX_PATH_RATE_RAD_S,
+    DEFAULT_RADIUS_M,
+    DEFAULT_RAMP_TIME_S,
+)
 from nm_gym.errors import NmGymError
 from train.config import SETUP_NAMES
 from train.references import cs_metrics
@@ -27,12 +33,7 @@ from train.references import cs_metrics
 # plan peaks at 1.11 rad/s, reached under the ramp only with c = 1.11 / rho). The
 # coarse resolution of an absolute action (CS-1 at -0.86) does not matter with the
 # incremental command of train.wrappers, which the matched runs use.
-MATCHED_MAX_PATH_RATE_RAD_S = 4.0
-
-# The env defaults the bound below needs when env_kwargs does not set them.
-_DEFAULT_RADIUS_M = 0.2
-_DEFAULT_DURATION_S = 60.0
-_DEFAULT_RAMP_TIME_S = 15.0
+MATCHED_MAX_PATH_RATE_RAD_S = DEFAULT_MAX_PATH_RATE_RAD_S
 
 
 def max_distance_bound_m(env_kwargs: Mapping[str, Any]) -> float:
@@ -41,10 +42,10 @@ def max_distance_bound_m(env_kwargs: Mapping[str, Any]) -> float:
     With the quintic ramps (each covers half the distance of full speed over its time)
     that is ``radius * max_path_rate * (duration - ramp_time)``.
     """
-    radius = float(env_kwargs.get("radius", _DEFAULT_RADIUS_M))
-    rate = float(env_kwargs.get("max_path_rate", 4.0))
-    duration = float(env_kwargs.get("duration", _DEFAULT_DURATION_S))
-    ramp_time = float(env_kwargs.get("ramp_time", _DEFAULT_RAMP_TIME_S)) if env_kwargs.get("ramp", True) else 0.0
+    radius = float(env_kwargs.get("radius", DEFAULT_RADIUS_M))
+    rate = float(env_kwargs.get("max_path_rate", DEFAULT_MAX_PATH_RATE_RAD_S))
+    duration = float(env_kwargs.get("duration", DEFAULT_DURATION_S))
+    ramp_time = float(env_kwargs.get("ramp_time", DEFAULT_RAMP_TIME_S)) if env_kwargs.get("ramp", True) else 0.0
     return radius * rate * (duration - ramp_time)
 
 

@@ -28,6 +28,13 @@ from nm_gym.path import CirclePath, joint_path
 from nm_gym.ramp import quintic_ramp
 from nm_gym.tracking import PathTracker, SingularityError
 
+# Defaults of the keyword arguments that other modules need too (the study's settings).
+DEFAULT_RADIUS_M = 0.2
+DEFAULT_DURATION_S = 60.0
+DEFAULT_RAMP_TIME_S = 15.0
+DEFAULT_CONTROL_DT_S = 0.05
+DEFAULT_MAX_PATH_RATE_RAD_S = 4.0
+
 # det J of the 6x6 tip Jacobian is in m^3 (three rows in m/rad, three in rad/rad); the
 # observation divides it by this (about its value at the study's initial pose, 0.011).
 DET_J_SCALE_M3 = 0.01
@@ -205,16 +212,16 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     def __init__(
         self,
         *,
-        radius: float = 0.2,
-        duration: float = 60.0,
-        ramp_time: float = 15.0,
+        radius: float = DEFAULT_RADIUS_M,
+        duration: float = DEFAULT_DURATION_S,
+        ramp_time: float = DEFAULT_RAMP_TIME_S,
         ramp: bool = True,
         kp: float = 15.0,
         initial_qpos_deg: ArrayLike = HOME_QPOS_DEG,
         initial_qpos_noise_deg: float = 0.0,
-        control_dt: float = 0.05,
+        control_dt: float = DEFAULT_CONTROL_DT_S,
         n_substeps: int = 1,
-        max_path_rate: float = 4.0,
+        max_path_rate: float = DEFAULT_MAX_PATH_RATE_RAD_S,
         signed_rate: bool = False,
         gravity: bool = False,
         viscous_friction: bool = False,
