@@ -179,15 +179,6 @@ class PathTracker:
         qdot, _ = dgetrs(lu, piv, v_ref)
         return qdot
 
-    def _check(self, qdot: NDArray[np.float64], q_star_dot: float) -> None:
-        """Raise :class:`SingularityError` when ``qdot`` is unbounded or non-finite."""
-        peak = max(map(abs, qdot.tolist()))
-        if not peak <= self.singular_speed:  # also catches NaN
-            raise SingularityError(
-                f"path rate {q_star_dot:.6g} rad/s needs a joint speed of {peak:.6g} rad/s near "
-                f"det J = {self._det_from_lu():.3e} m^3 (bound {self.singular_speed} rad/s)"
-            )
-
     def _det_from_lu(self) -> float:
         """det J from the latest LU factors (product of U's diagonal, sign of the pivots)."""
         swaps = sum(map(ne, range(self.kin.n), self._piv.tolist()))
@@ -219,19 +210,30 @@ class PathTracker:
         return dgetrs(self._lu, self._piv, a_ref)[0]
 
     def _sample(self, time_s: float, q: NDArray[np.float64], qdot: NDArray[np.float64], q_star: float, q_star_dot: float, q_star_ddot: float) -> None:
-        """Accelerations, torques, errors and metrics at the pose `_rates` was last called at."""
+        """Accelerations, torques, errors and metrics at the pose `_rates` was last called at.
+
+        Raises:
+            SingularityError: ``qdot`` is unbounded or non-finite (a blow-up in an
+                integration stage shows here too); nothing is recorded then.
+        """
+        qdot_l = qdot.tolist()
+        speeds = list(map(abs, qdot_l))
+        peak = max(speeds)
+        if not peak <= self.singular_speed:  # also catches NaN
+            raise SingularityError(
+                f"path rate {q_star_dot:.6g} rad/s needs a joint speed of {peak:.6g} rad/s near "
+                f"det J = {self._det_from_lu():.3e} m^3 (bound {self.singular_speed} rad/s)"
+            )
         qddot = self._accel(qdot, q_star, q_star_dot, q_star_ddot)
         ex, ey, ez = self._err[:3]
         tau = self._inverse_dynamics(qddot, qdot)
-        qdot_l, tau_l = qdot.tolist(), tau.tolist()
+        tau_l = tau.tolist()
         power = sum(map(abs, map(mul, tau_l, qdot_l)))
         err = math.sqrt(ex * ex + ey * ey + ez * ez)
         det_j = self._det_from_lu()
 
         m = self.metrics
         m.work_j += 0.5 * (time_s - self.time_s) * (power + self.power_w)
-        speeds = list(map(abs, qdot_l))
-        peak = max(speeds)
         if peak > m.peak_joint_speed_rad_s:
             m.peak_joint_speed_rad_s, m.peak_joint_speed_joint = peak, speeds.index(peak)
         m.joint_peak_speeds_rad_s = list(map(max, speeds, m.joint_peak_speeds_rad_s))
@@ -299,7 +301,6 @@ class PathTracker:
         self.metrics = TrackingMetrics(joint_peak_speeds_rad_s=[0.0] * self.kin.n, joint_peak_torques_nm=[0.0] * self.kin.n)
         self.time_s, self.power_w = 0.0, 0.0
         qdot = self._rates(q0, q_star0_rad, 0.0)
-        self._check(qdot, 0.0)
         self._sample(0.0, q0, qdot, q_star0_rad, 0.0, 0.0)
 
     def advance(self, rate: RateFunction, duration_s: float, n_substeps: int) -> None:
@@ -341,6 +342,5 @@ class PathTracker:
             q = q_next
             s, sd = s_end, sd_end
             f1 = self._rates(q, s, sd)
-            self._check(f1, sd)  # a blow-up in the stage shows here too, as inf or NaN
             self._sample(t_end, q, f1, s, sd, sdd_end)
             g1 = self.qddot_rad_s2

@@ -297,8 +297,8 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             raise UnreachablePathError(f"the arm cannot follow a circle of radius {self.radius} m from {q_deg.tolist()} deg: {exc}") from exc
 
         # Plain-float copies for the per-step checks.
-        self._speed_limits = None if self.speed_limits is None else self.speed_limits.tolist()
-        self._torque_limits = None if self.torque_limits is None else self.torque_limits.tolist()
+        self._speed_limits = None if self.speed_limits is None else (float(self.speed_limits.min()), self.speed_limits.tolist())
+        self._torque_limits = None if self.torque_limits is None else (float(self.torque_limits.min()), self.torque_limits.tolist())
         self._joint_range = [tuple(r) for r in self.joint_range_rad.tolist()]
 
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
@@ -458,11 +458,11 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         return self._get_obs(), reward, terminated, False, info
 
     @staticmethod
-    def _exceeds(peak: float, joint_peaks: list[float], limits: list[float] | None) -> bool:
-        """Whether a per-joint running peak passed its limit (cheap when below them all)."""
-        if limits is None or peak <= min(limits):
+    def _exceeds(peak: float, joint_peaks: list[float], limits: tuple[float, list[float]] | None) -> bool:
+        """Whether a per-joint running peak passed its limit; ``limits`` is (smallest, per joint)."""
+        if limits is None or peak <= limits[0]:  # below every limit: no per-joint check
             return False
-        return any(map(gt, joint_peaks, limits))
+        return any(map(gt, joint_peaks, limits[1]))
 
     def _outside_range(self, q: list[float]) -> bool:
         for value, (lo, hi) in zip(q, self._joint_range):
