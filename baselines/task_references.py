@@ -4,6 +4,7 @@ Examples::
 
     python -m nm_gym.baselines.task_references --set validation --out results/task_references_validation.json
     python -m nm_gym.baselines.task_references --set test --out results/task_references_test.json --no-ceiling
+    python -m nm_gym.baselines.task_references --set test --out refs.json --nm-power-p none
 
 For every task (:mod:`nm_gym.tasks`) of the set, in the base env of the task
 (:meth:`nm_gym.tasks.Task.env_kwargs`):
@@ -15,22 +16,32 @@ For every task (:mod:`nm_gym.tasks`) of the set, in the base env of the task
   task's cap divided by ``1 + tolerance``, the largest NM the calibration tolerance keeps
   under the cap; then replayed in the task's own env (cap and PA-10 speed limits on, as an
   agent meets them): ``in_task_env`` says how that episode ended.
+* **NM-p of the task** (``"nm_power"``): the power law ``qdot* = k sgn(det J) |det J|^(1-p)``
+  (:class:`nm_gym.baselines.policies.NaturalMotionPower`) at a fixed ``p``, by default p*
+  of the study's task (:func:`study_nm_power`: NM-p*, the ``p`` that travels farthest under
+  CS-1's peak torque there), with ``k`` calibrated to the task's cap and replayed exactly as
+  NM-3; ``--nm-power-p none`` skips it.
 * **The time-optimal ceiling** under the same cap and the same ramps
   (``nm_gym.baselines.time_optimal``'s ramp-aware ceiling on the task env's own path and
   start, run with the ramps and re-planned until the run keeps the cap: ``ceiling.fair``);
   ``--no-ceiling`` skips it. Where the planner fails, the entry says why it is missing.
-  The JSON's ``ceiling_statistics`` counts the tasks with a ceiling and gives the median
-  ceiling / NM-3 distance.
+
+The JSON's ``ceiling_statistics`` counts the tasks with a ceiling and gives the median
+ceiling / NM-3 distance; ``nm_power_statistics`` counts the tasks with a calibrated NM-p
+and gives the median NM-p / NM-3 and ceiling / NM-p distances.
 
 Results are cached in the ``--out`` JSON, written after every task (``complete`` says
-whether all were done): a task already there with the same settings is not run again
-(``--force`` reruns).
+whether every task has every part the settings ask for). Each part of a task's entry
+depends on some of the settings only (:data:`PART_SETTINGS`): a part already in the file
+whose settings are this run's is kept as it is, and only the missing parts are run (so
+adding NM-p to a file with ceilings runs NM-p alone); ``--force`` reruns everything.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
@@ -39,32 +50,111 @@ from typing import Any
 
 import numpy as np
 
-from nm_gym.baselines.calibrate import DEFAULT_TOLERANCE, CalibrationError, calibrate_nm, initial_b_guess
+from nm_gym.baselines.calibrate import (
+    DEFAULT_TOLERANCE,
+    CalibrationError,
+    calibrate_nm,
+    calibrate_nm_power,
+    initial_b_guess,
+    initial_k_guess,
+)
+from nm_gym.baselines.nm_power import NmPowerResult, best_nm_power
 from nm_gym.baselines.outputs import check_output_file
-from nm_gym.baselines.policies import ConstantSpeed, NaturalMotion
-from nm_gym.baselines.rollout import make_env, rollout
+from nm_gym.baselines.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower
+from nm_gym.baselines.rollout import Policy, make_env, rollout
 from nm_gym.baselines.study import STUDY_CS_RATE_RAD_S
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 from nm_gym.errors import NmGymError
 from nm_gym.params import EnvParams
 from nm_gym.tasks import TASK_SETS, Task, load_task_set
 
-# Tolerance (Metres) on path positions when the planner's path is held against the env's.
+# The parts of a task's entry, in the order they are written, and the settings each one's
+# result depends on: a cached part is reused when these settings are the run's. NM-3's and
+# NM-p's first gain guess starts at CS's rate, so they depend on it too; the ceiling
+# depends on the task alone.
+PART_SETTINGS: dict[str, tuple[str, ...]] = {
+    "cs": ("cs_rate_rad_s",),
+    "nm3": ("cs_rate_rad_s", "tolerance"),
+    "nm_power": ("nm_power_p", "cs_rate_rad_s", "tolerance"),
+    "ceiling": (),
+}
+
+# The study's task for p*: the env's defaults (the study's settings) with the joint speed
+# and torque limits off, as every reference here is calibrated (:func:`reference_kwargs`).
+STUDY_REFERENCE_KWARGS: dict[str, Any] = {"joint_speed_limits": None, "joint_torque_limits": None}
+
+
+def check_nm_power_p(p: Any) -> float | None:
+    """``p`` as NM-p's exponent: ``None`` (no NM-p) or a number in [0, 1).
+
+    ``p = 1`` would be CS (a constant path rate), which the entries already hold.
+
+    Raises:
+        NmGymError: ``p`` is not a finite number in [0, 1).
+    """
+    if p is None:
+        return None
+    if isinstance(p, bool) or not isinstance(p, (int, float, np.floating, np.integer)):
+        raise NmGymError(f"nm_power_p must be None or a number in [0, 1), got {p!r}")
+    if not (math.isfinite(p) and 0.0 <= p < 1.0):
+        raise NmGymError(f"nm_power_p must be None or a finite number in [0, 1), got {p!r}")
+    return float(p)
 
 
 @dataclass(frozen=True)
 class ReferenceSettings:
-    """The settings of a references run (saved with its results; a cache entry must match them).
+    """The settings of a references run (saved with its results; cached parts must match them).
 
     Attributes:
         cs_rate_rad_s: CS's path rate (rad/s), the study's.
-        tolerance: the NM calibration's relative tolerance.
+        tolerance: the NM and NM-p calibrations' relative tolerance.
         ceiling: compute the time-optimal ceiling.
+        nm_power_p: NM-p's exponent ``p`` in [0, 1), or ``None``: no NM-p.
     """
 
     cs_rate_rad_s: float = STUDY_CS_RATE_RAD_S
     tolerance: float = DEFAULT_TOLERANCE
     ceiling: bool = True
+    nm_power_p: float | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "nm_power_p", check_nm_power_p(self.nm_power_p))
+
+    def parts(self) -> tuple[str, ...]:
+        """The parts of a task's entry these settings ask for (keys of :data:`PART_SETTINGS`)."""
+        off = {"nm_power"} if self.nm_power_p is None else set()
+        if not self.ceiling:
+            off.add("ceiling")
+        return tuple(part for part in PART_SETTINGS if part not in off)
+
+
+def reusable_parts(
+    row: Mapping[str, Any], row_settings: Mapping[str, Any], settings: ReferenceSettings
+) -> dict[str, Any]:
+    """The parts of a cached entry computed under ``row_settings`` that ``settings`` would compute alike.
+
+    Args:
+        row: a task's entry (``"task"`` and its parts).
+        row_settings: the settings the entry was computed with (a saved ``asdict``; a
+            setting missing from it matches nothing).
+        settings: this run's settings.
+
+    Returns:
+        ``part -> entry`` for every part of ``settings.parts()`` in ``row`` whose
+        :data:`PART_SETTINGS` are equal in both.
+    """
+    now = asdict(settings)
+    missing = object()
+    return {
+        part: row[part]
+        for part in settings.parts()
+        if part in row and all(row_settings.get(name, missing) == now[name] for name in PART_SETTINGS[part])
+    }
+
+
+def is_complete(row: Mapping[str, Any], settings: ReferenceSettings) -> bool:
+    """``row`` has every part ``settings`` asks for."""
+    return all(part in row for part in settings.parts())
 
 
 def reference_kwargs(task: Task) -> dict[str, Any]:
@@ -74,6 +164,85 @@ def reference_kwargs(task: Task) -> dict[str, Any]:
 
 def _metrics(metrics: Any) -> dict[str, Any]:
     return metrics.to_dict()
+
+
+def _in_task_env(task: Task, policy_of: Callable[[Any], Policy]) -> dict[str, Any]:
+    """The metrics of ``policy_of(env)`` run in the task's own env (its cap and speed limits on, terminate mode)."""
+    task_env = make_env(task.env_kwargs())
+    try:
+        return _metrics(rollout(task_env, policy_of(task_env)).metrics)
+    finally:
+        task_env.close()
+
+
+def _target_nm(task: Task, settings: ReferenceSettings) -> float:
+    """The calibrations' peak-torque target (N m): the cap over ``1 + tolerance``, so a hit within the tolerance keeps the cap."""
+    return task.torque_cap_nm / (1.0 + settings.tolerance)
+
+
+def _cs(task: Task, settings: ReferenceSettings) -> dict[str, Any]:
+    env = make_env(reference_kwargs(task))
+    try:
+        cs = rollout(env, ConstantSpeed.from_env(env, settings.cs_rate_rad_s)).metrics
+    finally:
+        env.close()
+    return {"rate_rad_s": settings.cs_rate_rad_s, **_metrics(cs)}
+
+
+def _nm3(task: Task, settings: ReferenceSettings) -> dict[str, Any]:
+    target = _target_nm(task, settings)
+    env = make_env(reference_kwargs(task))
+    try:
+        b_guess = initial_b_guess(env, settings.cs_rate_rad_s)
+        cal = calibrate_nm(env, "peak-torque", target, b_guess=b_guess, tolerance=settings.tolerance)
+    except CalibrationError as exc:
+        return {"b": None, "reason": str(exc)}
+    finally:
+        env.close()
+    replay = _in_task_env(task, lambda e: NaturalMotion.from_env(e, cal.b))
+    return {
+        "b": cal.b,
+        "target_peak_joint_torque_nm": target,
+        "n_runs": cal.n_runs,
+        **_metrics(cal.metrics),
+        "in_task_env": replay,
+    }
+
+
+def _nm_power(task: Task, settings: ReferenceSettings) -> dict[str, Any]:
+    """NM-p at ``settings.nm_power_p`` with ``k`` calibrated to the task's cap, replayed in the task env.
+
+    The first guess of ``k`` comes from one probe run at the ``k`` whose NM-p starts at
+    CS's rate (:func:`initial_k_guess`): with gravity and friction off (the env's defaults)
+    every torque term is quadratic in the path rate but for the ramps' share, so
+    ``k0 sqrt(target / peak torque at k0)`` lands within a fraction of a per cent.
+    ``n_runs`` counts the probe and the calibration's runs.
+    """
+    p = settings.nm_power_p
+    if p is None:
+        raise NmGymError("nm_power_p is None: these settings ask for no NM-p")
+    target = _target_nm(task, settings)
+    env = make_env(reference_kwargs(task))
+    try:
+        k0 = initial_k_guess(env, settings.cs_rate_rad_s, p)
+        probe = rollout(env, NaturalMotionPower.from_env(env, k0, p)).metrics
+        peak = probe.peak_joint_torque_nm
+        ok = not probe.hit_limit and math.isfinite(peak) and peak > 0.0
+        k_guess = k0 * math.sqrt(target / peak) if ok else k0
+        cal = calibrate_nm_power(env, p, "peak-torque", target, k_guess=k_guess, tolerance=settings.tolerance)
+    except CalibrationError as exc:
+        return {"p": p, "k": None, "reason": str(exc)}
+    finally:
+        env.close()
+    replay = _in_task_env(task, lambda e: NaturalMotionPower.from_env(e, cal.b, p))
+    return {
+        "p": p,
+        "k": cal.b,
+        "target_peak_joint_torque_nm": target,
+        "n_runs": cal.n_runs + 1,
+        **_metrics(cal.metrics),
+        "in_task_env": replay,
+    }
 
 
 def _ceiling(task: Task) -> dict[str, Any]:
@@ -113,37 +282,32 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-def task_references(task: Task, settings: ReferenceSettings) -> dict[str, Any]:
-    """CS, NM-3 of the task and (if asked) the ceiling for one task, JSON-ready."""
+def _part(part: str, task: Task, settings: ReferenceSettings) -> dict[str, Any]:
+    # Looked up at call time, so each part's function is the module's (tests replace them).
+    if part == "cs":
+        return _cs(task, settings)
+    if part == "nm3":
+        return _nm3(task, settings)
+    if part == "nm_power":
+        return _nm_power(task, settings)
+    if part == "ceiling":
+        return _ceiling(task)
+    raise NmGymError(f"part must be one of {sorted(PART_SETTINGS)}, got {part!r}")
+
+
+def task_references(task: Task, settings: ReferenceSettings, known: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """CS, NM-3 of the task and (if asked) NM-p and the ceiling for one task, JSON-ready.
+
+    Args:
+        task: the task.
+        settings: what to compute (:meth:`ReferenceSettings.parts`) and how.
+        known: parts already computed under ``settings`` (e.g. a cached entry, see
+            :func:`reusable_parts`): kept as they are; only the other parts are run.
+    """
+    known = known or {}
     out: dict[str, Any] = {"task": task.to_dict()}
-    env = make_env(reference_kwargs(task))
-    try:
-        cs = rollout(env, ConstantSpeed.from_env(env, settings.cs_rate_rad_s)).metrics
-        out["cs"] = {"rate_rad_s": settings.cs_rate_rad_s, **_metrics(cs)}
-        target = task.torque_cap_nm / (1.0 + settings.tolerance)
-        try:
-            cal = calibrate_nm(
-                env, "peak-torque", target, b_guess=initial_b_guess(env, settings.cs_rate_rad_s), tolerance=settings.tolerance
-            )
-        except CalibrationError as exc:
-            out["nm3"] = {"b": None, "reason": str(exc)}
-        else:
-            task_env = make_env(task.env_kwargs())
-            try:
-                replay = rollout(task_env, NaturalMotion.from_env(task_env, cal.b)).metrics
-            finally:
-                task_env.close()
-            out["nm3"] = {
-                "b": cal.b,
-                "target_peak_joint_torque_nm": target,
-                "n_runs": cal.n_runs,
-                **_metrics(cal.metrics),
-                "in_task_env": _metrics(replay),
-            }
-    finally:
-        env.close()
-    if settings.ceiling:
-        out["ceiling"] = _ceiling(task)
+    for part in settings.parts():
+        out[part] = known[part] if part in known else _part(part, task, settings)
     return out
 
 
@@ -154,25 +318,38 @@ def run_references(
     progress: Callable[[Iterable[Task]], Iterable[Task]] | None = None,
     on_row: Callable[[list[dict[str, Any]]], None] | None = None,
 ) -> list[dict[str, Any]]:
-    """References for every task, reusing ``cached`` entries (task key -> entry) of the same settings.
+    """References for every task, reusing ``cached`` entries (task key -> entry).
 
-    ``on_row`` is called with the rows so far after each task that was run (e.g. to save
-    them: an interrupted run then keeps what it did as its cache).
+    A cached entry holds parts valid under ``settings`` (:func:`reusable_parts`): one with
+    every part of ``settings`` is taken as it is; one missing some gets only those run.
+    ``on_row`` is called after each task that was run with the rows to save: the tasks done
+    so far and the cached entries of those still to come, in the tasks' order (an
+    interrupted run then keeps what it did and what it had as its cache).
     """
-    cached = dict(cached or {})
-    rows = []
+    cached = {key: dict(entry) for key, entry in (cached or {}).items()}
+    done: dict[str, dict[str, Any]] = {}
+
+    def rows_now() -> list[dict[str, Any]]:
+        keys = (task.key() for task in tasks)
+        return [done[key] if key in done else cached[key] for key in keys if key in done or key in cached]
+
     for task in (progress or (lambda x: x))(tasks):
-        entry = cached.get(task.key())
-        rows.append(dict(entry) if entry is not None else task_references(task, settings))
-        if entry is None and on_row is not None:
-            on_row(rows)
-    return rows
+        key = task.key()
+        entry = cached.get(key)
+        if entry is not None and is_complete(entry, settings):
+            done[key] = entry
+            continue
+        done[key] = task_references(task, settings, known=entry)
+        if on_row is not None:
+            on_row(rows_now())
+    return [done[task.key()] for task in tasks]
 
 
 def _progress(total: int) -> Callable[[Iterable[Task]], Iterable[Task]]:
     try:
         from tqdm import tqdm
     except ImportError:  # tqdm comes with the train extra; plain lines otherwise
+
         def plain(items: Iterable[Task]) -> Iterable[Task]:
             for i, item in enumerate(items, 1):
                 print(f"task {i}/{total}", flush=True)
@@ -183,21 +360,60 @@ def _progress(total: int) -> Callable[[Iterable[Task]], Iterable[Task]]:
 
 
 def _load_cache(path: Path, settings: ReferenceSettings) -> dict[str, dict[str, Any]]:
+    """Task key -> the entry's parts in ``path`` that ``settings`` would compute alike (entries with none are left out)."""
     if not path.is_file():
         return {}
     try:
         doc = json.loads(path.read_text())
     except json.JSONDecodeError:
         return {}
-    if doc.get("settings") != asdict(settings):
-        return {}
-    return {Task.from_dict(row["task"]).key(): row for row in doc.get("tasks", [])}
+    row_settings = doc.get("settings") or {}
+    cache = {}
+    for row in doc.get("tasks", []):
+        parts = reusable_parts(row, row_settings, settings)
+        if parts:
+            cache[Task.from_dict(row["task"]).key()] = {"task": row["task"], **parts}
+    return cache
+
+
+def study_nm_power(
+    tolerance: float = DEFAULT_TOLERANCE, progress: Callable[[str], None] | None = None
+) -> NmPowerResult:
+    """NM-p* of the study's task: :func:`nm_gym.baselines.nm_power.best_nm_power` under CS-1's peak torque.
+
+    In :data:`STUDY_REFERENCE_KWARGS` (the study's env, limits off), with the cap CS-1's
+    peak joint torque there (N m): the p* the learned agents' NM-p* uses. About 80
+    episodes.
+
+    Returns:
+        The :class:`nm_gym.baselines.nm_power.NmPowerResult` (``p``, ``k``, ``cap``, ...).
+
+    Raises:
+        CalibrationError: a calibration of the search failed.
+    """
+    return best_nm_power(STUDY_REFERENCE_KWARGS, cap=None, tolerance=tolerance, progress=progress)
+
+
+def _parse_nm_power_p(text: str | None) -> float | str | None:
+    """``--nm-power-p``: ``None`` -> ``"star"`` (p* of the study's task), ``"none"`` -> ``None``, else the number."""
+    if text is None:
+        return "star"
+    if text.strip().lower() == "none":
+        return None
+    try:
+        value = float(text)
+    except ValueError as exc:
+        raise NmGymError(f"--nm-power-p must be a number in [0, 1) or 'none', got {text!r}") from exc
+    try:
+        return check_nm_power_p(value)
+    except NmGymError as exc:
+        raise NmGymError(f"--nm-power-p must be a number in [0, 1) or 'none', got {text!r}") from exc
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m nm_gym.baselines.task_references",
-        description="CS, NM calibrated to each task's cap (NM-3 of the task) and the time-optimal ceiling, per task.",
+        description="CS, NM and NM-p calibrated to each task's cap and the time-optimal ceiling, per task.",
     )
     which = parser.add_mutually_exclusive_group(required=True)
     which.add_argument("--set", choices=TASK_SETS, dest="name", help="a committed held-out set")
@@ -205,6 +421,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", required=True, help="output JSON (checked before any run; also the cache)")
     parser.add_argument("--limit", type=int, default=None, help="only the first N tasks")
     parser.add_argument("--no-ceiling", action="store_true", help="skip the time-optimal ceiling")
+    parser.add_argument(
+        "--nm-power-p",
+        default=None,
+        metavar="P",
+        help="NM-p's exponent in [0, 1) (default: p* of the study's task, found at the start; 'none': no NM-p)",
+    )
     parser.add_argument("--force", action="store_true", help="rerun tasks already in --out")
     return parser
 
@@ -217,24 +439,34 @@ def main(argv: Sequence[str] | None = None) -> int:
         out = check_output_file("--out", args.out)
         if args.limit is not None and args.limit < 1:
             raise NmGymError(f"--limit must be a positive integer, got {args.limit!r}")
+        nm_power_p = _parse_nm_power_p(args.nm_power_p)
         tasks = load_task_set(args.name if args.name is not None else Path(args.tasks))
     except NmGymError as exc:
         parser.error(str(exc))
     tasks = tasks[: args.limit] if args.limit is not None else tasks
-    settings = ReferenceSettings(ceiling=not args.no_ceiling)
-    cached = {} if args.force else _load_cache(out, settings)
     start = time.perf_counter()
+    if nm_power_p == "star":
+        star = study_nm_power(DEFAULT_TOLERANCE)
+        nm_power_p = star.p
+        print(
+            f"NM-p* of the study's task: p* = {star.p!r}, k* = {star.k:.6g} under {star.cap:.6g} N m "
+            f"({star.metrics.distance_m:.4f} m; {star.n_episodes} episodes, {time.perf_counter() - start:.1f} s)",
+            flush=True,
+        )
+    settings = ReferenceSettings(ceiling=not args.no_ceiling, nm_power_p=nm_power_p)
+    cached = {} if args.force else _load_cache(out, settings)
     out.parent.mkdir(parents=True, exist_ok=True)
 
     def save(rows: list[dict[str, Any]]) -> dict[str, Any]:
-        # Cached rows keep their settings; the wall time is this run's (cached tasks cost nothing).
+        # The wall time is this run's (cached parts cost nothing).
         doc = {
             "set": args.name if args.name is not None else str(args.tasks),
             "settings": asdict(settings),
             "n_tasks": len(rows),
-            "complete": len(rows) == len(tasks),
+            "complete": len(rows) == len(tasks) and all(is_complete(row, settings) for row in rows),
             "wall_time_s": time.perf_counter() - start,
             "ceiling_statistics": ceiling_statistics(rows),
+            "nm_power_statistics": nm_power_statistics(rows),
             "tasks": rows,
         }
         out.write_text(json.dumps(_jsonable(doc), indent=1) + "\n")
@@ -255,6 +487,30 @@ def ceiling_distance_m(row: Mapping[str, Any]) -> float | None:
     return float(ceiling["fair"]["distance_m"])
 
 
+def nm3_distance_m(row: Mapping[str, Any]) -> float | None:
+    """The distance (Metres) of the task's NM-3, if it was calibrated."""
+    nm = row.get("nm3", {})
+    return None if nm.get("b") is None else float(nm["distance_m"])
+
+
+def nm_power_distance_m(row: Mapping[str, Any]) -> float | None:
+    """The distance (Metres) of the task's calibrated NM-p, if it has one that keeps the task env's limits.
+
+    ``None`` when the entry has no NM-p, its calibration failed (``k`` is ``None``) or its
+    replay in the task's own env ended on a limit (then it is no reference under them).
+    """
+    nm = row.get("nm_power", {})
+    if nm.get("k") is None or any(nm["in_task_env"].get(flag, False) for flag in LIMIT_FLAGS):
+        return None
+    return float(nm["distance_m"])
+
+
+def _ratio_stats(name: str, ratios: Sequence[float]) -> dict[str, float]:
+    if not ratios:
+        return {}
+    return {f"median_{name}": float(np.median(ratios)), f"min_{name}": min(ratios), f"max_{name}": max(ratios)}
+
+
 def ceiling_statistics(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """How many tasks have a ceiling, and the median (min, max) of ceiling / NM-3 distance over them."""
     ratios = []
@@ -264,42 +520,92 @@ def ceiling_statistics(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         if ceil is None:
             continue
         n += 1
-        nm = row["nm3"]
-        if nm.get("b") is not None and nm["distance_m"] > 0.0:
-            ratios.append(ceil / nm["distance_m"])
-    stats: dict[str, Any] = {"n_tasks": len(rows), "n_with_ceiling": n, "n_ratios": len(ratios)}
-    if ratios:
-        stats.update(
-            median_ceiling_over_nm3=float(np.median(ratios)), min_ceiling_over_nm3=min(ratios), max_ceiling_over_nm3=max(ratios)
-        )
-    return stats
+        nm = nm3_distance_m(row)
+        if nm is not None and nm > 0.0:
+            ratios.append(ceil / nm)
+    return {
+        "n_tasks": len(rows),
+        "n_with_ceiling": n,
+        "n_ratios": len(ratios),
+        **_ratio_stats("ceiling_over_nm3", ratios),
+    }
+
+
+def nm_power_statistics(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """How many tasks have NM-p (and its ``p``), the median (min, max) of NM-p / NM-3 and of ceiling / NM-p distance.
+
+    Only NM-p runs that keep the task env's limits count (:func:`nm_power_distance_m`);
+    ``p`` is ``None`` when no task has NM-p and a list when the entries differ.
+    """
+    ps = sorted({row["nm_power"]["p"] for row in rows if "nm_power" in row})
+    over_nm3, ceiling_over = [], []
+    n = 0
+    for row in rows:
+        nmp = nm_power_distance_m(row)
+        if nmp is None:
+            continue
+        n += 1
+        nm3, ceil = nm3_distance_m(row), ceiling_distance_m(row)
+        if nm3 is not None and nm3 > 0.0:
+            over_nm3.append(nmp / nm3)
+        if ceil is not None and nmp > 0.0:
+            ceiling_over.append(ceil / nmp)
+    return {
+        "p": (ps[0] if len(ps) == 1 else ps) if ps else None,
+        "n_tasks": len(rows),
+        "n_with_nm_power": sum("nm_power" in row for row in rows),
+        "n_calibrated": n,
+        "n_ratios": len(over_nm3),
+        **_ratio_stats("nm_power_over_nm3", over_nm3),
+        "n_ceiling_ratios": len(ceiling_over),
+        **_ratio_stats("ceiling_over_nm_power", ceiling_over),
+    }
 
 
 def format_summary(rows: Sequence[Mapping[str, Any]]) -> str:
-    """One line per task: its cap and d, CS's and NM-3's distance and peak torque, the ceiling (fair run)."""
-    lines = ["task  cap[N m]  d[m]     CS dist[m] CS peak tau[N m]  NM-3 b      NM-3 dist[m]  ceiling[m]"]
+    """One line per task: its cap and d, CS's, NM-3's and NM-p's distance, the ceiling (fair run); then the statistics."""
+    lines = [
+        "task  cap[N m]  d[m]     CS dist[m] CS peak tau[N m]  NM-3 b      NM-3 dist[m]  NM-p k      NM-p dist[m]  ceiling[m]"
+    ]
     for i, row in enumerate(rows):
-        t, cs, nm = row["task"], row["cs"], row["nm3"]
+        t, cs = row["task"], row["cs"]
         d = t["singular_distance_m"]
         ceiling = row.get("ceiling", {})
         if not ceiling.get("available"):
             ceil = "-"
         else:
             ceil = f"{ceiling['fair']['distance_m']:.3f}" + ("" if ceiling["fair"]["keeps_caps"] else " (over the cap)")
+        nm = row.get("nm3", {})
         nm_b = f"{nm['b']:.4g}" if nm.get("b") is not None else "-"
         nm_d = f"{nm['distance_m']:.3f}" if nm.get("b") is not None else "-"
+        nmp = row.get("nm_power", {})
+        nmp_k = f"{nmp['k']:.4g}" if nmp.get("k") is not None else "-"
+        nmp_d = f"{nmp['distance_m']:.3f}" if nmp.get("k") is not None else "-"
+        if nmp.get("k") is not None and nm_power_distance_m(row) is None:
+            nmp_d += " (limit)"
         lines.append(
             f"{i:>4}  {t['torque_cap_nm']:<8.3f}  {('study' if d is None else f'{d:.4f}'):<7}  {cs['distance_m']:<10.3f} "
-            f"{cs['peak_joint_torque_nm']:<16.4g}  {nm_b:<10}  {nm_d:<12}  {ceil}"
+            f"{cs['peak_joint_torque_nm']:<16.4g}  {nm_b:<10}  {nm_d:<12}  {nmp_k:<10}  {nmp_d:<12}  {ceil}"
         )
     stats = ceiling_statistics(rows)
+    line = f"ceiling in {stats['n_with_ceiling']}/{stats['n_tasks']} tasks"
     if "median_ceiling_over_nm3" in stats:
-        lines.append(
-            f"ceiling in {stats['n_with_ceiling']}/{stats['n_tasks']} tasks; ceiling / NM-3 distance: median "
-            f"{stats['median_ceiling_over_nm3']:.3f} (min {stats['min_ceiling_over_nm3']:.3f}, max {stats['max_ceiling_over_nm3']:.3f})"
+        line += (
+            f"; ceiling / NM-3 distance: median {stats['median_ceiling_over_nm3']:.3f} "
+            f"(min {stats['min_ceiling_over_nm3']:.3f}, max {stats['max_ceiling_over_nm3']:.3f})"
         )
-    else:
-        lines.append(f"ceiling in {stats['n_with_ceiling']}/{stats['n_tasks']} tasks")
+    lines.append(line)
+    nstats = nm_power_statistics(rows)
+    if nstats["n_with_nm_power"]:
+        line = f"NM-p (p = {nstats['p']}) calibrated in {nstats['n_calibrated']}/{nstats['n_tasks']} tasks"
+        if "median_nm_power_over_nm3" in nstats:
+            line += (
+                f"; NM-p / NM-3 distance: median {nstats['median_nm_power_over_nm3']:.3f} "
+                f"(min {nstats['min_nm_power_over_nm3']:.3f}, max {nstats['max_nm_power_over_nm3']:.3f})"
+            )
+        if "median_ceiling_over_nm_power" in nstats:
+            line += f"; ceiling / NM-p: median {nstats['median_ceiling_over_nm_power']:.3f}"
+        lines.append(line)
     return "\n".join(lines)
 
 
