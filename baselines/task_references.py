@@ -532,20 +532,36 @@ def ceiling_statistics(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
 
 def nm_power_statistics(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """How many tasks have NM-p (and its ``p``), the median (min, max) of NM-p / NM-3 and of ceiling / NM-p distance.
+    """How many tasks have a calibrated NM-p that keeps the task env's limits, and its distance ratios.
 
-    Only NM-p runs that keep the task env's limits count (:func:`nm_power_distance_m`);
-    ``p`` is ``None`` when no task has NM-p and a list when the entries differ.
+    ``n_calibrated`` counts the entries with a ``k``; ``n_keeps_limits`` those whose replay
+    in the task env ran without crossing a limit (:func:`nm_power_distance_m`) and
+    ``limits_crossed`` which limit ended the others. The median (min, max) of NM-p / NM-3
+    and of ceiling / NM-p distance are over the runs that keep the limits;
+    ``*_nm_power_over_nm3_limits_off`` over every calibrated run (its distance with the
+    joint speed and torque limits off, as calibrated). ``p`` is ``None`` when no task has
+    NM-p and a list when the entries differ.
     """
     ps = sorted({row["nm_power"]["p"] for row in rows if "nm_power" in row})
-    over_nm3, ceiling_over = [], []
-    n = 0
+    over_nm3, over_nm3_limits_off, ceiling_over = [], [], []
+    crossed: dict[str, int] = {}
+    n_calibrated = n_keeps = 0
     for row in rows:
+        entry = row.get("nm_power", {})
+        if entry.get("k") is None:
+            continue
+        n_calibrated += 1
+        nm3 = nm3_distance_m(row)
+        if nm3 is not None and nm3 > 0.0:
+            over_nm3_limits_off.append(float(entry["distance_m"]) / nm3)
         nmp = nm_power_distance_m(row)
         if nmp is None:
+            for flag in LIMIT_FLAGS:
+                if entry["in_task_env"].get(flag, False):
+                    crossed[flag] = crossed.get(flag, 0) + 1
             continue
-        n += 1
-        nm3, ceil = nm3_distance_m(row), ceiling_distance_m(row)
+        n_keeps += 1
+        ceil = ceiling_distance_m(row)
         if nm3 is not None and nm3 > 0.0:
             over_nm3.append(nmp / nm3)
         if ceil is not None and nmp > 0.0:
@@ -554,11 +570,14 @@ def nm_power_statistics(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "p": (ps[0] if len(ps) == 1 else ps) if ps else None,
         "n_tasks": len(rows),
         "n_with_nm_power": sum("nm_power" in row for row in rows),
-        "n_calibrated": n,
+        "n_calibrated": n_calibrated,
+        "n_keeps_limits": n_keeps,
+        "limits_crossed": crossed,
         "n_ratios": len(over_nm3),
         **_ratio_stats("nm_power_over_nm3", over_nm3),
         "n_ceiling_ratios": len(ceiling_over),
         **_ratio_stats("ceiling_over_nm_power", ceiling_over),
+        **_ratio_stats("nm_power_over_nm3_limits_off", over_nm3_limits_off),
     }
 
 
@@ -597,12 +616,18 @@ def format_summary(rows: Sequence[Mapping[str, Any]]) -> str:
     lines.append(line)
     nstats = nm_power_statistics(rows)
     if nstats["n_with_nm_power"]:
-        line = f"NM-p (p = {nstats['p']}) calibrated in {nstats['n_calibrated']}/{nstats['n_tasks']} tasks"
+        crossed = ", ".join(f"{flag} {n}" for flag, n in sorted(nstats["limits_crossed"].items()))
+        line = (
+            f"NM-p (p = {nstats['p']}) calibrated in {nstats['n_calibrated']}/{nstats['n_tasks']} tasks, "
+            f"keeps the task env's limits in {nstats['n_keeps_limits']}" + (f" (crossed: {crossed})" if crossed else "")
+        )
         if "median_nm_power_over_nm3" in nstats:
             line += (
-                f"; NM-p / NM-3 distance: median {nstats['median_nm_power_over_nm3']:.3f} "
+                f"; NM-p / NM-3 distance over those: median {nstats['median_nm_power_over_nm3']:.3f} "
                 f"(min {nstats['min_nm_power_over_nm3']:.3f}, max {nstats['max_nm_power_over_nm3']:.3f})"
             )
+        if "median_nm_power_over_nm3_limits_off" in nstats:
+            line += f", over all calibrated (limits off): median {nstats['median_nm_power_over_nm3_limits_off']:.3f}"
         if "median_ceiling_over_nm_power" in nstats:
             line += f"; ceiling / NM-p: median {nstats['median_ceiling_over_nm_power']:.3f}"
         lines.append(line)

@@ -124,13 +124,24 @@ def test_nm_power_statistics_take_the_median_ratio_over_the_calibrated_runs_that
     # No calibration, or a replay cut short by the task env's limits: no NM-p distance.
     assert [refs.nm_power_distance_m(r) for r in rows] == [3.0, 2.0, 4.0, None, None, 2.0, None]
     stats = refs.nm_power_statistics(rows)
-    assert stats["p"] == P and stats["n_tasks"] == 7 and stats["n_with_nm_power"] == 6 and stats["n_calibrated"] == 4
-    # NM-p / NM-3 over the rows with both: 1.5, 1.0, 4.0; ceiling / NM-p: 2.0, 2.5, 1.5.
+    assert stats["p"] == P and stats["n_tasks"] == 7 and stats["n_with_nm_power"] == 6
+    assert (
+        stats["n_calibrated"] == 5
+        and stats["n_keeps_limits"] == 4
+        and stats["limits_crossed"] == {"joint_speed_limit": 1}
+    )
+    # NM-p / NM-3 over the rows with both that keep the limits: 1.5, 1.0, 4.0; ceiling / NM-p: 2.0, 2.5, 1.5.
     assert stats["n_ratios"] == 3 and stats["median_nm_power_over_nm3"] == 1.5
     assert stats["min_nm_power_over_nm3"] == 1.0 and stats["max_nm_power_over_nm3"] == 4.0
     assert stats["n_ceiling_ratios"] == 3 and stats["median_ceiling_over_nm_power"] == 2.0
+    # With the limits off the run over the speed limit counts too: 1.5, 1.0, 4.0, 4.5.
+    assert stats["median_nm_power_over_nm3_limits_off"] == 2.75 and stats["max_nm_power_over_nm3_limits_off"] == 4.5
     text = refs.format_summary(rows)
-    assert f"NM-p (p = {P}) calibrated in 4/7 tasks" in text and "NM-p / NM-3 distance: median 1.500" in text
+    assert (
+        f"NM-p (p = {P}) calibrated in 5/7 tasks, keeps the task env's limits in 4 (crossed: joint_speed_limit 1)"
+        in text
+    )
+    assert "NM-p / NM-3 distance over those: median 1.500" in text and "(limits off): median 2.750" in text
     assert "9.000 (limit)" in text and "ceiling / NM-p: median 2.000" in text
     # Without NM-p entries the statistics say so and the summary has no NM-p line.
     assert refs.nm_power_statistics([_row(2.0, 3.0)])["p"] is None
