@@ -316,7 +316,7 @@ def run_references(
     settings: ReferenceSettings,
     cached: Mapping[str, Mapping[str, Any]] | None = None,
     progress: Callable[[Iterable[Task]], Iterable[Task]] | None = None,
-    on_row: Callable[[list[dict[str, Any]]], None] | None = None,
+    on_row: Callable[[list[dict[str, Any]]], object] | None = None,
 ) -> list[dict[str, Any]]:
     """References for every task, reusing ``cached`` entries (task key -> entry).
 
@@ -326,16 +326,16 @@ def run_references(
     so far and the cached entries of those still to come, in the tasks' order (an
     interrupted run then keeps what it did and what it had as its cache).
     """
-    cached = {key: dict(entry) for key, entry in (cached or {}).items()}
+    entries: dict[str, dict[str, Any]] = {key: dict(entry) for key, entry in (cached or {}).items()}
     done: dict[str, dict[str, Any]] = {}
 
     def rows_now() -> list[dict[str, Any]]:
         keys = (task.key() for task in tasks)
-        return [done[key] if key in done else cached[key] for key in keys if key in done or key in cached]
+        return [done[key] if key in done else entries[key] for key in keys if key in done or key in entries]
 
     for task in (progress or (lambda x: x))(tasks):
         key = task.key()
-        entry = cached.get(key)
+        entry = entries.get(key)
         if entry is not None and is_complete(entry, settings):
             done[key] = entry
             continue
@@ -394,10 +394,8 @@ def study_nm_power(
     return best_nm_power(STUDY_REFERENCE_KWARGS, cap=None, tolerance=tolerance, progress=progress)
 
 
-def _parse_nm_power_p(text: str | None) -> float | str | None:
-    """``--nm-power-p``: ``None`` -> ``"star"`` (p* of the study's task), ``"none"`` -> ``None``, else the number."""
-    if text is None:
-        return "star"
+def _parse_nm_power_p(text: str) -> float | None:
+    """``--nm-power-p``'s value: ``"none"`` -> ``None`` (no NM-p), else the number in [0, 1)."""
     if text.strip().lower() == "none":
         return None
     try:
@@ -439,13 +437,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         out = check_output_file("--out", args.out)
         if args.limit is not None and args.limit < 1:
             raise NmGymError(f"--limit must be a positive integer, got {args.limit!r}")
-        nm_power_p = _parse_nm_power_p(args.nm_power_p)
+        nm_power_p = None if args.nm_power_p is None else _parse_nm_power_p(args.nm_power_p)
         tasks = load_task_set(args.name if args.name is not None else Path(args.tasks))
     except NmGymError as exc:
         parser.error(str(exc))
     tasks = tasks[: args.limit] if args.limit is not None else tasks
     start = time.perf_counter()
-    if nm_power_p == "star":
+    if args.nm_power_p is None:  # the default: p* of the study's task
         star = study_nm_power(DEFAULT_TOLERANCE)
         nm_power_p = star.p
         print(
