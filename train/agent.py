@@ -115,7 +115,7 @@ def resolve_agent_dir(name_or_path: str | Path) -> Path:
     return path
 
 
-def load_agent(name_or_path: str | Path = SHIPPED_AGENT, model_file: str = "model.zip") -> LoadedAgent:
+def load_agent(name_or_path: str | Path = SHIPPED_AGENT, model_file: str = "model.zip", stats_file: str | None = None) -> LoadedAgent:
     """Load ``model_file``, its VecNormalize stats and ``config.json``.
 
     The stats of ``model.zip`` are ``vecnormalize.pkl``; of ``<x>_model.zip``,
@@ -124,6 +124,8 @@ def load_agent(name_or_path: str | Path = SHIPPED_AGENT, model_file: str = "mode
     Args:
         name_or_path: an agent or run directory, or a shipped agent's name.
         model_file: the model zip inside it.
+        stats_file: its VecNormalize stats inside it, if not named by the rule above
+            (e.g. :func:`checkpoint_files`' of a checkpoint).
 
     Raises:
         NmGymError: a file is missing.
@@ -138,7 +140,10 @@ def load_agent(name_or_path: str | Path = SHIPPED_AGENT, model_file: str = "mode
     model_algo = checkpoint_algo(checkpoint_data(zip_path))
     if model_algo is not None and model_algo != config.algo:
         raise NmGymError(f"{str(zip_path)!r} holds a {model_algo} model but {str(config_path)!r} says algo {config.algo!r}")
-    stats_path = folder / (model_file.replace("model.zip", "vecnormalize.pkl") if model_file.endswith("_model.zip") else "vecnormalize.pkl")
+    if stats_file is not None:
+        stats_path = folder / stats_file
+    else:
+        stats_path = folder / (model_file.replace("model.zip", "vecnormalize.pkl") if model_file.endswith("_model.zip") else "vecnormalize.pkl")
     vec_normalize = load_vec_normalize(stats_path) if stats_path.is_file() else None
     if vec_normalize is None and config.norm_obs:
         raise NmGymError(f"agent {str(folder)!r} was trained with norm_obs but {stats_path.name} is missing")

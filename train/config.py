@@ -25,7 +25,12 @@ from nm_gym.errors import NmGymError
 from nm_gym.params import EnvParams
 from nm_gym.train.wrappers import COMMAND_MODES
 
-SETUP_NAMES = ("default", "matched-torque", "matched-speed")
+SETUP_NAMES = ("default", "matched-torque", "matched-speed", "tasks")
+# The set-ups with a torque cap: the constraint and the NM-p* base need one (``tasks``:
+# each task's own cap, on the task family env).
+TORQUE_CAP_SETUPS = ("matched-torque", "tasks")
+# The env id the ``tasks`` set-up trains on (and the only set-up it allows).
+TASKS_ENV_ID = nm_gym.PATH_TRACKING_ENV_ID
 # The speed profiles a natural-motion residual can correct (TrainConfig.nm_base).
 NM_BASES = ("nm-3", "nm-p*")
 # How the set-up's cap is handled (TrainConfig.constraint; nm_gym.train.lagrangian).
@@ -161,8 +166,8 @@ class TrainConfig:
         if self.constraint not in CONSTRAINTS:
             raise NmGymError(f"constraint must be one of {CONSTRAINTS}, got {self.constraint!r}")
         if self.constraint == "lagrangian":
-            if self.setup != "matched-torque":
-                raise NmGymError(f'constraint "lagrangian" needs setup "matched-torque" (the torque cap), got {self.setup!r}')
+            if self.setup not in TORQUE_CAP_SETUPS:
+                raise NmGymError(f'constraint "lagrangian" needs a setup with a torque cap {TORQUE_CAP_SETUPS}, got {self.setup!r}')
             _check(self, "cost_limit", lambda v: v >= 0.0, ">= 0")
             _check(self, "cost_cap_fraction", lambda v: 0.0 < v <= 1.0, "in (0, 1]")
             _check(self, "lagrangian_init", lambda v: v >= 0.0, ">= 0")
@@ -174,14 +179,23 @@ class TrainConfig:
             raise NmGymError(f"command_mode must be one of {COMMAND_MODES}, got {self.command_mode!r}")
         if not isinstance(self.env_kwargs, dict):
             raise NmGymError(f"env_kwargs must be a JSON object of env keyword arguments, got {self.env_kwargs!r}")
-        EnvParams.from_kwargs(self.env_kwargs)
+        if (self.setup == "tasks") != (self.env_id == TASKS_ENV_ID):
+            raise NmGymError(f'setup "tasks" and env_id {TASKS_ENV_ID!r} go together, got setup {self.setup!r} with env_id {self.env_id!r}')
+        if self.setup == "tasks":
+            from nm_gym.train.setups import check_tasks_env_kwargs
+
+            check_tasks_env_kwargs(self.env_kwargs)
+        else:
+            EnvParams.from_kwargs(self.env_kwargs)
         if self.command_mode.startswith("nm-residual"):
             _check(self, "nm_gain_rad_s_m3", lambda v: v >= 0.0, ">= 0")
             _check(self, "nm_gain_fraction", lambda v: v > 0.0, "> 0")
             if self.nm_base not in NM_BASES:
                 raise NmGymError(f"nm_base must be one of {NM_BASES}, got {self.nm_base!r}")
-            if self.nm_base == "nm-p*" and self.setup != "matched-torque":
-                raise NmGymError(f'nm_base "nm-p*" needs setup "matched-torque" (the torque cap), got {self.setup!r}')
+            if self.nm_base == "nm-p*" and self.setup not in TORQUE_CAP_SETUPS:
+                raise NmGymError(f'nm_base "nm-p*" needs a setup with a torque cap {TORQUE_CAP_SETUPS}, got {self.setup!r}')
+            if self.setup == "tasks" and self.nm_base != "nm-p*":
+                raise NmGymError(f'setup "tasks" recalibrates the base per task, which only nm_base "nm-p*" does; got {self.nm_base!r}')
             _check(self, "nm_power_p", lambda v: 0.0 <= v < 1.0, "in [0, 1)")
             _check(self, "log_gain_step", lambda v: v > 0.0, "> 0")
             _check(self, "log_gain_smoothing", lambda v: 0.0 < v <= 1.0, "in (0, 1]")

@@ -16,6 +16,7 @@ A run lives in ``<runs_dir>/<env>__<algo>__<seed>__<unix time>/`` (the env id wi
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 import time
@@ -39,7 +40,7 @@ import nm_gym  # noqa: F401  # registers the env
 from nm_gym.envs.circle_tracking import EPISODE_METRICS, LIMIT_FLAGS
 from nm_gym.errors import NmGymError
 from nm_gym.train.config import TrainConfig, load_config, make_config
-from nm_gym.train.setups import cap_of, setup_env_kwargs
+from nm_gym.train.setups import cap_of, matched_torque_env_kwargs, setup_env_kwargs, tasks_base_kwargs
 from nm_gym.train.wrappers import wrap_env
 
 ALGOS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC}
@@ -78,7 +79,10 @@ def resolve_config(config: TrainConfig) -> TrainConfig:
     if config.command_mode.startswith("nm-residual") and config.nm_gain_rad_s_m3 <= 0.0:
         from nm_gym.train.references import nm_case, nm_power_star
 
-        if config.nm_base == "nm-p*":
+        if config.setup == "tasks":  # p* of the study's task in the family's base physics; k per task at reset
+            p, k, _ = nm_power_star(matched_torque_env_kwargs(tasks_base_kwargs(env_kwargs)))
+            overrides["nm_power_p"], overrides["nm_gain_rad_s_m3"] = p, config.nm_gain_fraction * k
+        elif config.nm_base == "nm-p*":
             p, k, _ = nm_power_star(env_kwargs)
             overrides["nm_power_p"], overrides["nm_gain_rad_s_m3"] = p, config.nm_gain_fraction * k
         else:
@@ -98,16 +102,33 @@ def make_agent_env(config: TrainConfig, training: bool = False) -> gym.Env:
     """
     if config.command_mode.startswith("nm-residual") and config.nm_gain_rad_s_m3 <= 0.0:
         raise NmGymError("nm-residual needs a resolved nm_gain_rad_s_m3 (see resolve_config)")
-    if training and config.constraint == "lagrangian":
+    gain_of_task = None
+    if config.setup == "tasks" and config.command_mode.startswith("nm-residual"):
+        from nm_gym.train.references import task_base_gain
+
+        gain_of_task = functools.partial(
+            task_base_gain, p=config.nm_power_p, fraction=config.nm_gain_fraction, base_kwargs=tasks_base_kwargs(config.env_kwargs)
+        )
+    if training and config.constraint == "lagrangian" and config.setup == "tasks":
+        from nm_gym.train.lagrangian import PeakTorqueCost
+
+        base: gym.Env = PeakTorqueCost(
+            gym.make(config.env_id, **{**config.env_kwargs, "limit_mode": "cost"}),
+            None,
+            config.lagrangian_init,
+            cap_fraction=config.cost_cap_fraction,
+        )
+    elif training and config.constraint == "lagrangian":
         from nm_gym.train.lagrangian import PeakTorqueCost
 
         cap = cap_of(config.setup, config.env_kwargs)
         if cap is None:
             raise NmGymError(f"constraint lagrangian needs a torque cap in env_kwargs, got {config.env_kwargs!r}")
-        base: gym.Env = PeakTorqueCost(
+        base = PeakTorqueCost(
             gym.make(config.env_id, **{**config.env_kwargs, "joint_torque_limits": None}),
-            config.cost_cap_fraction * cap[1],
+            cap[1],
             config.lagrangian_init,
+            cap_fraction=config.cost_cap_fraction,
         )
     else:
         base = gym.make(config.env_id, **config.env_kwargs)
@@ -124,6 +145,7 @@ def make_agent_env(config: TrainConfig, training: bool = False) -> gym.Env:
         log_gain_smoothing=config.log_gain_smoothing,
         observe_log_gain=config.observe_log_gain,
         nm_power_p=config.nm_power_p,
+        gain_of_task=gain_of_task,
     )
 
 

@@ -103,27 +103,45 @@ class LagrangeMultiplier:
 class PeakTorqueCost(gym.Wrapper):
     """The torque cap as a per-step cost, and the reward ``r - lambda c`` PPO sees.
 
-    The wrapped env must run with its torque limit off (the cap would end the episode
-    first): :func:`nm_gym.train.core.make_agent_env` builds it so for training. Each
-    step adds ``info["cost"]`` (the growth of :func:`relative_excess` of the episode's
-    running peak joint torque, ``info["peak_joint_torque_nm"]``, over ``cap_nm``),
-    ``info["episode_cost"]`` (its sum so far) and ``info["reward_unconstrained"]``.
+    The wrapped env must not end an episode at the cap (the cap would end the episode
+    first): the study's env runs with its torque limit off (``joint_torque_limits=None``),
+    the task family (``nm_gym/PA10PathTracking-v0``, whose every task sets its own cap)
+    with ``limit_mode="cost"``; :func:`nm_gym.train.core.make_agent_env` builds them so for
+    training. Each step adds ``info["cost"]`` (the growth of :func:`relative_excess` of
+    the episode's running peak joint torque, ``info["peak_joint_torque_nm"]``, over
+    ``cap_fraction`` x the cap), ``info["episode_cost"]`` (its sum so far) and
+    ``info["reward_unconstrained"]``. Under ``limit_mode="cost"`` the joint speed limits
+    do not end the episode either, so the speed excess is charged the same way: the step's
+    relative excess of its joint speeds over their limits the env reports,
+    ``info["cost_speed"]`` (dimensionless, :class:`~nm_gym.envs.circle_tracking.PA10CircleTrackingEnv`'s
+    Cost), is tracked as a running maximum, and its growth is added to the step's cost
+    (an episode's speed cost is its peak relative speed excess).
 
     Args:
-        env: the nm_gym env (torque limit off).
-        cap_nm: the cap the cost is measured against (N m, > 0).
+        env: the nm_gym env (torque limit off, or ``limit_mode="cost"``).
+        cap_nm: the cap (N m, > 0); ``None``: each episode's task's cap,
+            ``info["task"]["torque_cap_nm"]`` on reset (the task family).
         multiplier: the initial ``lambda`` (>= 0).
+        cap_fraction: the cost is measured against this fraction of the cap (in (0, 1]).
     """
 
-    def __init__(self, env: gym.Env, cap_nm: float, multiplier: float = 0.0) -> None:
+    def __init__(self, env: gym.Env, cap_nm: float | None, multiplier: float = 0.0, cap_fraction: float = 1.0) -> None:
         super().__init__(env)
-        if not (isinstance(cap_nm, (int, float)) and math.isfinite(cap_nm) and cap_nm > 0.0):
-            raise NmGymError(f"cap_nm must be a finite torque > 0 (N m), got {cap_nm!r}")
-        if getattr(env.unwrapped, "torque_limits", None) is not None:
-            raise NmGymError("PeakTorqueCost needs the env's joint_torque_limits off (None): the cap is the cost's")
-        self.cap_nm = float(cap_nm)
+        if cap_nm is not None and not (isinstance(cap_nm, (int, float)) and math.isfinite(cap_nm) and cap_nm > 0.0):
+            raise NmGymError(f"cap_nm must be a finite torque > 0 (N m) or None (each task's), got {cap_nm!r}")
+        if not (isinstance(cap_fraction, (int, float)) and 0.0 < cap_fraction <= 1.0):
+            raise NmGymError(f"cap_fraction must lie in (0, 1], got {cap_fraction!r}")
+        params = getattr(env.unwrapped, "params", None)
+        self._cost_mode = params is not None and params.limit_mode == "cost"
+        limits = getattr(env.unwrapped, "torque_limits", None) if params is None else params.joint_torque_limits_nm
+        if not self._cost_mode and limits is not None:
+            raise NmGymError('PeakTorqueCost needs the env\'s joint_torque_limits off (None) or limit_mode="cost": the cap is the cost\'s')
+        self.fixed_cap_nm = None if cap_nm is None else float(cap_nm)
+        self.cap_fraction = float(cap_fraction)
+        self.cap_nm = 0.0 if cap_nm is None else self.cap_fraction * float(cap_nm)
         self.set_multiplier(multiplier)
         self._excess = 0.0
+        self._speed_excess = 0.0
         self._episode_cost = 0.0
 
     def set_multiplier(self, value: float) -> None:
@@ -134,7 +152,13 @@ class PeakTorqueCost(gym.Wrapper):
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(**kwargs)
+        if self.fixed_cap_nm is None:
+            task = info.get("task")
+            if task is None:
+                raise NmGymError("PeakTorqueCost with cap_nm None needs a task-family env (info['task'] on reset)")
+            self.cap_nm = self.cap_fraction * float(task["torque_cap_nm"])
         self._excess = relative_excess(float(info["peak_joint_torque_nm"]), self.cap_nm)
+        self._speed_excess = 0.0
         self._episode_cost = 0.0
         return obs, info
 
@@ -143,6 +167,10 @@ class PeakTorqueCost(gym.Wrapper):
         excess = relative_excess(float(info["peak_joint_torque_nm"]), self.cap_nm)
         cost = excess - self._excess  # the running peak never falls: cost >= 0
         self._excess = excess
+        if self._cost_mode:
+            speed_excess = max(self._speed_excess, float(info["cost_speed"]))
+            cost += speed_excess - self._speed_excess
+            self._speed_excess = speed_excess
         self._episode_cost += cost
         info["cost"] = cost
         info["episode_cost"] = self._episode_cost

@@ -16,6 +16,8 @@ import json
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
+
 from nm_gym.baselines.calibrate import MATCH_METRICS, calibrate_nm_gain
 from nm_gym.baselines.policies import ConstantSpeed, NaturalMotion
 from nm_gym.baselines.rollout import EpisodeMetrics, make_env, rollout
@@ -120,3 +122,73 @@ def nm_power_star(env_kwargs: Mapping[str, Any]) -> tuple[float, float, EpisodeM
     if limits is None:
         raise NmGymError(f"NM-p* needs a torque cap (joint_torque_limits) in env_kwargs, got {dict(env_kwargs)!r}")
     return _nm_power_star(_key(env_kwargs), float(limits.min()))
+
+
+# Probe runs of task_nm_power_gain at most, and the relative change of k that ends them.
+TASK_GAIN_MAX_PROBES = 3
+TASK_GAIN_RTOL = 0.02
+
+
+@functools.lru_cache(maxsize=4096)
+def _task_nm_power_gain(key: str, speed_key: str, p: float, cap_nm: float) -> float:
+    from nm_gym.baselines.calibrate import initial_k_guess
+    from nm_gym.baselines.policies import NaturalMotionPower
+
+    env = make_env(json.loads(key))
+    try:
+        speed_limits = EnvParams.from_kwargs(json.loads(speed_key)).joint_speed_limits_rad_s
+        k = initial_k_guess(env, STUDY_CS_RATE_RAD_S, p)
+        for _ in range(TASK_GAIN_MAX_PROBES):
+            episode = rollout(env, NaturalMotionPower.from_env(env, k, p), seed=0, record_series=speed_limits is not None)
+            peak = episode.metrics.peak_joint_torque_nm
+            if not peak > 0.0:
+                raise NmGymError(f"NM-p probe of k = {k!r} moved no joint (peak torque {peak!r} N m)")
+            scale = (cap_nm / peak) ** 0.5
+            if speed_limits is not None and episode.series is not None:
+                speeds = np.max(np.abs(episode.series.joint_speed_rad_s), axis=0)  # per joint, over the sampled steps
+                scale = min(scale, float(np.min(speed_limits[: speeds.size] / np.maximum(speeds, 1e-12))))
+            new_k = k * scale
+            done = abs(new_k / k - 1.0) < TASK_GAIN_RTOL
+            k = new_k
+            if done:
+                break
+        return float(k)
+    finally:
+        env.close()
+
+
+def task_nm_power_gain(task: Mapping[str, Any], p: float, base_kwargs: Mapping[str, Any] | None = None) -> float:
+    """NM-p's ``k`` ((rad/s)/m^(3(1-p))) whose peak joint torque is about the task's cap (and joint speeds within their limits), from probe runs.
+
+    A quick calibration for training on the task family (one per new task, cached
+    in-process): with gravity off the inverse-dynamics torque is quadratic in the path
+    rate and the joint speeds linear, so a run at ``k_0`` with peak torque ``tau_0`` and
+    peak joint speeds ``w_i`` gives ``k_1 = k_0 min(sqrt(cap / tau_0), min_i(limit_i / w_i))``
+    (the env's joint speed limits, ``base_kwargs``' or the PA-10's). From NM-p starting at CS-1's rate (:func:`nm_gym.baselines.calibrate.initial_k_guess`),
+    probes run until ``k`` changes by less than :data:`TASK_GAIN_RTOL` (at most
+    :data:`TASK_GAIN_MAX_PROBES`). On the validation tasks one probe lands within 1 % of the
+    bracketing calibration's ``k`` (:func:`nm_gym.baselines.calibrate.calibrate_nm_power`) in 13 of
+    14 tasks (the other at +69 %, which the second probe corrects). The reported
+    per-task NM-p* references use the bracketing calibration, not this.
+
+    Args:
+        task: a :meth:`nm_gym.tasks.Task.to_dict` (``info["task"]`` of the task family).
+        p: NM-p's exponent in [0, 1).
+        base_kwargs: the task family env's other base env arguments (e.g. ``max_path_rate``).
+
+    Raises:
+        NmGymError: a bad task, ``p`` or kwargs.
+    """
+    from nm_gym.tasks import Task
+
+    if not (isinstance(p, (int, float)) and 0.0 <= p < 1.0):
+        raise NmGymError(f"p must lie in [0, 1), got {p!r}")
+    t = Task.from_dict(task)
+    kwargs = {**t.env_kwargs(), **(base_kwargs or {})}
+    speed_key = json.dumps({"joint_speed_limits": EnvParams.from_kwargs(kwargs).joint_speed_limits}, sort_keys=True, default=list)
+    return _task_nm_power_gain(_key(kwargs), speed_key, float(p), t.torque_cap_nm)
+
+
+def task_base_gain(task: Mapping[str, Any], p: float, fraction: float, base_kwargs: Mapping[str, Any] | None = None) -> float:
+    """The residual's base gain on a task: ``fraction`` x :func:`task_nm_power_gain` (NM-p's ``k`` at the task's cap)."""
+    return fraction * task_nm_power_gain(task, p, base_kwargs)

@@ -59,6 +59,37 @@ def matched_speed_env_kwargs(env_kwargs: Mapping[str, Any] | None = None) -> dic
     return _matched("matched-speed", dict(env_kwargs or {}))
 
 
+def check_tasks_env_kwargs(env_kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """The ``tasks`` set-up's env kwargs, validated: arguments of ``nm_gym/PA10PathTracking-v0``.
+
+    ``distribution`` (a :class:`nm_gym.tasks.TaskDistribution` dict), ``task`` (a task dict
+    every reset uses) and base env arguments other than the task's own
+    (:data:`nm_gym.envs.path_tracking.TASK_ENV_ARGUMENTS`). The reward and the cap are each
+    task's (:data:`nm_gym.tasks.TASK_REWARD_KWARGS`, ``task.torque_cap_nm``).
+
+    Raises:
+        NmGymError: a task argument, an unknown argument or a bad value, named.
+    """
+    from nm_gym.envs.path_tracking import TASK_ENV_ARGUMENTS
+    from nm_gym.tasks import Task, TaskDistribution
+
+    kwargs = dict(env_kwargs)
+    owned = sorted(set(kwargs) & set(TASK_ENV_ARGUMENTS))
+    if owned:
+        raise NmGymError(f'setup "tasks": env_kwargs {owned} are set by each task; give "distribution" or "task" instead')
+    if kwargs.get("distribution") is not None:
+        TaskDistribution.from_dict(kwargs["distribution"])
+    if kwargs.get("task") is not None:
+        Task.from_dict(kwargs["task"])
+    EnvParams.from_kwargs({k: v for k, v in kwargs.items() if k not in ("distribution", "task")})
+    return kwargs
+
+
+def tasks_base_kwargs(env_kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """The base env arguments of a ``tasks`` set-up's env kwargs (without ``distribution`` and ``task``)."""
+    return {k: v for k, v in env_kwargs.items() if k not in ("distribution", "task")}
+
+
 def setup_env_kwargs(setup: str, env_kwargs: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Resolved env kwargs of a set-up, with ``env_kwargs`` on top.
 
@@ -71,6 +102,8 @@ def setup_env_kwargs(setup: str, env_kwargs: Mapping[str, Any] | None = None) ->
         return kwargs
     if setup in _CAPS:
         return _matched(setup, dict(env_kwargs or {}))
+    if setup == "tasks":
+        return check_tasks_env_kwargs(env_kwargs or {})
     raise NmGymError(f"setup must be one of {SETUP_NAMES}, got {setup!r}")
 
 

@@ -17,7 +17,7 @@ goes further: the command is natural motion's ``b det J`` times a rate-limited g
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, OBS_INDEX, PA10CircleTrackingEnv
+from nm_gym.envs.path_tracking import PA10PathTrackingEnv
 from nm_gym.errors import NmGymError
 
 # The action interfaces of wrap_env: IncrementalCommand, RateLimitedTarget and the two
@@ -34,11 +35,19 @@ COMMAND_MODES = ("increment", "target", "nm-residual", "nm-residual-target")
 StepResult = tuple[NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]
 
 
-def _base(env: gym.Env) -> PA10CircleTrackingEnv:
-    """The nm_gym env under ``env``'s wrappers (the wrappers need its rate map and range)."""
+# A task-family env's task of the current episode (its reset/step info key).
+TASK_INFO_KEY = "task"
+
+
+def _base(env: gym.Env) -> PA10CircleTrackingEnv | PA10PathTrackingEnv:
+    """The nm_gym env under ``env``'s wrappers (the wrappers need its rate map and range).
+
+    Either env: the task family's observation starts with the base env's 23 fields, and
+    its ``rate_to_action``, ``max_path_rate`` and ``signed_rate`` are the base env's.
+    """
     base = env.unwrapped
-    if not isinstance(base, PA10CircleTrackingEnv):
-        raise NmGymError(f"the wrappers of nm_gym.train need a PA10CircleTrackingEnv, got {type(base).__name__}")
+    if not isinstance(base, (PA10CircleTrackingEnv, PA10PathTrackingEnv)):
+        raise NmGymError(f"the wrappers of nm_gym.train need a PA10CircleTrackingEnv or PA10PathTrackingEnv, got {type(base).__name__}")
     return base
 
 
@@ -169,12 +178,20 @@ class NaturalMotionResidual(gym.Wrapper):
     The zero action is NM in both forms.
 
     The observation is the env's with ``l`` and ``exp(l)`` appended (the policy sees the
-    state it integrates); the env's own observation must be the full 23-field one (wrap
-    this wrapper, not the other way round, in :class:`DropObservationFields`).
+    state it integrates); the env's own observation must start with the full 23-field one
+    (the task family's 30 fields do; wrap this wrapper, not the other way round, in
+    :class:`DropObservationFields`).
+
+    **Per task** (``gain_of_task``, the task family ``nm_gym/PA10PathTracking-v0``): each
+    reset sets ``b`` to ``gain_of_task(info["task"])``, the gain of the episode's task
+    (e.g. :func:`nm_gym.train.references.task_nm_power_gain`, NM-p calibrated to the
+    task's cap), so the zero action is that task's base schedule.
 
     Args:
-        env: the nm_gym env (possibly wrapped, 23-field observation), ``signed_rate`` False.
-        b_rad_s_m3: the natural-motion gain ``b`` ((rad/s)/m^3, > 0).
+        env: the nm_gym env (possibly wrapped, observation starting with the 23 base
+            fields), ``signed_rate`` False.
+        b_rad_s_m3: the natural-motion gain ``b`` ((rad/s)/m^3, > 0); with
+            ``gain_of_task``, the gain until the first reset.
         log_step: the largest change of ``l`` per control step.
         log_min, log_max: the range of ``l`` (``log_min <= 0 <= log_max``).
         target: the action is a target of ``l`` (rate-limited), not its change.
@@ -190,9 +207,13 @@ class NaturalMotionResidual(gym.Wrapper):
         power_p: the exponent ``p`` of NM-p (in [0, 1)): the command is
             ``c = b sgn(det J) |det J|^(1-p) e^l`` (:class:`nm_gym.baselines.policies.NaturalMotionPower`
             with ``k = b``); 0 (the default) is NM, ``b det J e^l``.
+        gain_of_task: called on every reset with the task of ``info["task"]`` (a
+            :meth:`nm_gym.tasks.Task.to_dict`); returns that task's ``b`` (> 0, unit as
+            ``b_rad_s_m3``). ``None``: ``b_rad_s_m3`` always.
 
     Raises:
-        NmGymError: bad arguments, a signed-rate env, or a non-finite action.
+        NmGymError: bad arguments, a signed-rate env, a non-finite action, or (with
+            ``gain_of_task``) a reset without a task in its info or a bad gain.
     """
 
     def __init__(
@@ -206,8 +227,10 @@ class NaturalMotionResidual(gym.Wrapper):
         smoothing: float = 1.0,
         observe: bool = True,
         power_p: float = 0.0,
+        gain_of_task: Callable[[Mapping[str, Any]], float] | None = None,
     ) -> None:
         super().__init__(env)
+        self.gain_of_task = gain_of_task
         self.observe = bool(observe)
         self.power_p = float(power_p)
         if not 0.0 <= self.power_p < 1.0:
@@ -227,8 +250,8 @@ class NaturalMotionResidual(gym.Wrapper):
         if not (np.isfinite(lo) and np.isfinite(hi) and lo <= 0.0 <= hi):
             raise NmGymError(f"need finite log_min <= 0 <= log_max, got {log_min!r}, {log_max!r}")
         space = _box(env)
-        if space.shape != (len(OBS_INDEX),):
-            raise NmGymError(f"NaturalMotionResidual needs the env's {len(OBS_INDEX)}-field observation, got shape {space.shape}")
+        if space.shape[0] < len(OBS_INDEX):
+            raise NmGymError(f"NaturalMotionResidual needs the env's {len(OBS_INDEX)} base observation fields first, got shape {space.shape}")
         self.b_rad_s_m3, self.log_step, self.log_min, self.log_max = b, step, lo, hi
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         extra_lo = np.array([lo, math.exp(lo)], dtype=np.float32)
@@ -252,6 +275,14 @@ class NaturalMotionResidual(gym.Wrapper):
         self.log_gain = 0.0
         self.command_rad_s = 0.0
         obs, info = self.env.reset(**kwargs)
+        if self.gain_of_task is not None:
+            task = info.get(TASK_INFO_KEY)
+            if task is None:
+                raise NmGymError("NaturalMotionResidual with gain_of_task needs a task-family env (info['task'] on reset)")
+            b = self.gain_of_task(task)
+            if not (isinstance(b, (int, float)) and math.isfinite(b) and b > 0.0):
+                raise NmGymError(f"gain_of_task must return a positive finite gain, got {b!r} for task {task!r}")
+            self.b_rad_s_m3 = float(b)
         return self._observation(obs), info
 
     def nm_action(self) -> NDArray[np.float32]:
@@ -323,6 +354,7 @@ def wrap_env(
     log_gain_smoothing: float = 1.0,
     observe_log_gain: bool = True,
     nm_power_p: float = 0.0,
+    gain_of_task: Callable[[Mapping[str, Any]], float] | None = None,
 ) -> gym.Env:
     """``env`` with the training interface.
 
@@ -339,13 +371,13 @@ def wrap_env(
         nm_gain_rad_s_m3, log_gain_step, log_gain_min, log_gain_max, log_gain_smoothing:
             ``b``, ``log_step``, ``log_min``, ``log_max``, ``smoothing`` of
             :class:`NaturalMotionResidual`; ``observe_log_gain`` its ``observe``,
-            ``nm_power_p`` its ``power_p``.
+            ``nm_power_p`` its ``power_p``, ``gain_of_task`` its ``gain_of_task``.
     """
     if command_mode not in COMMAND_MODES:
         raise NmGymError(f"command_mode must be one of {COMMAND_MODES}, got {command_mode!r}")
     if command_mode.startswith("nm-residual"):
         target = command_mode == "nm-residual-target"
-        env = NaturalMotionResidual(env, nm_gain_rad_s_m3, log_gain_step, log_gain_min, log_gain_max, target=target, smoothing=log_gain_smoothing, observe=observe_log_gain, power_p=nm_power_p)
+        env = NaturalMotionResidual(env, nm_gain_rad_s_m3, log_gain_step, log_gain_min, log_gain_max, target=target, smoothing=log_gain_smoothing, observe=observe_log_gain, power_p=nm_power_p, gain_of_task=gain_of_task)
         return DropObservationFields(env, drop_obs_fields) if drop_obs_fields else env
     if drop_obs_fields:
         env = DropObservationFields(env, drop_obs_fields)

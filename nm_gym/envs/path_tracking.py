@@ -219,6 +219,16 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         """The current task's base env settings."""
         return self.base_env.params
 
+    @property
+    def max_path_rate(self) -> float:
+        """The base env's largest commanded path rate (rad/s; the same for every task)."""
+        return self.base_env.max_path_rate
+
+    @property
+    def signed_rate(self) -> bool:
+        """Whether the base env's action commands a signed path rate (the same for every task)."""
+        return self.base_env.signed_rate
+
     # -- observation ------------------------------------------------------------------------------
     def _obs(self, base_obs: NDArray[np.float32], info: Mapping[str, Any]) -> NDArray[np.float32]:
         # The base env keeps its fields inside its bounds (ours are the same or wider); of the
