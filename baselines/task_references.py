@@ -19,16 +19,21 @@ For every task (:mod:`nm_gym.tasks`) of the set, in the base env of the task
 * **NM-p of the task** (``"nm_power"``): the power law ``qdot* = k sgn(det J) |det J|^(1-p)``
   (:class:`nm_gym.baselines.policies.NaturalMotionPower`) at a fixed ``p``, by default p*
   of the study's task (:func:`study_nm_power`: NM-p*, the ``p`` that travels farthest under
-  CS-1's peak torque there), with ``k`` calibrated to the task's cap and replayed exactly as
-  NM-3; ``--nm-power-p none`` skips it.
+  CS-1's peak torque there), with ``k_cap`` calibrated to the task's cap as NM-3's ``b``,
+  then the largest ``k <= k_cap`` whose run in the task's own env keeps every limit (the
+  cap and the PA-10's joint speed and position limits), found by bisection to the
+  calibration's tolerance: the scripted rival an agent in that env meets; ``limited_by``
+  says whether the cap (``k = k_cap``) or which limit set ``k``. ``--nm-power-p none``
+  skips it.
 * **The time-optimal ceiling** under the same cap and the same ramps
   (``nm_gym.baselines.time_optimal``'s ramp-aware ceiling on the task env's own path and
   start, run with the ramps and re-planned until the run keeps the cap: ``ceiling.fair``);
   ``--no-ceiling`` skips it. Where the planner fails, the entry says why it is missing.
 
 The JSON's ``ceiling_statistics`` counts the tasks with a ceiling and gives the median
-ceiling / NM-3 distance; ``nm_power_statistics`` counts the tasks with a calibrated NM-p
-and gives the median NM-p / NM-3 and ceiling / NM-p distances.
+ceiling / NM-3 distance; ``nm3_statistics`` counts the NM-3 runs that keep the task env's
+limits; ``nm_power_statistics`` counts the tasks with an NM-p that keeps them and what
+limits their ``k``, and gives the median NM-p / NM-3 and ceiling / NM-p distances.
 
 Results are cached in the ``--out`` JSON, written after every task (``complete`` says
 whether every task has every part the settings ask for). Each part of a task's entry
@@ -44,9 +49,9 @@ import json
 import math
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 
@@ -61,7 +66,7 @@ from nm_gym.baselines.calibrate import (
 from nm_gym.baselines.nm_power import NmPowerResult, best_nm_power
 from nm_gym.baselines.outputs import check_output_file
 from nm_gym.baselines.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower
-from nm_gym.baselines.rollout import Policy, make_env, rollout
+from nm_gym.baselines.rollout import EpisodeMetrics, Policy, make_env, rollout
 from nm_gym.baselines.study import STUDY_CS_RATE_RAD_S
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 from nm_gym.errors import NmGymError
@@ -71,17 +76,24 @@ from nm_gym.tasks import TASK_SETS, Task, load_task_set
 # The parts of a task's entry, in the order they are written, and the settings each one's
 # result depends on: a cached part is reused when these settings are the run's. NM-3's and
 # NM-p's first gain guess starts at CS's rate, so they depend on it too; the ceiling
-# depends on the task alone.
+# depends on the task alone. ``nm_power_version`` is NM-p's method (:data:`NM_POWER_VERSION`).
 PART_SETTINGS: dict[str, tuple[str, ...]] = {
     "cs": ("cs_rate_rad_s",),
     "nm3": ("cs_rate_rad_s", "tolerance"),
-    "nm_power": ("nm_power_p", "cs_rate_rad_s", "tolerance"),
+    "nm_power": ("nm_power_p", "cs_rate_rad_s", "tolerance", "nm_power_version"),
     "ceiling": (),
 }
 
 # The study's task for p*: the env's defaults (the study's settings) with the joint speed
 # and torque limits off, as every reference here is calibrated (:func:`reference_kwargs`).
 STUDY_REFERENCE_KWARGS: dict[str, Any] = {"joint_speed_limits": None, "joint_torque_limits": None}
+
+# NM-p's method, saved with the settings so that a cached NM-p of another method is run
+# again. 1: k calibrated to the cap, replayed in the task env; 2: then lowered to the largest
+# k whose task-env run keeps every limit (:func:`_nm_power`).
+NM_POWER_VERSION = 2
+
+R = TypeVar("R")
 
 
 def check_nm_power_p(p: Any) -> float | None:
@@ -110,12 +122,14 @@ class ReferenceSettings:
         tolerance: the NM and NM-p calibrations' relative tolerance.
         ceiling: compute the time-optimal ceiling.
         nm_power_p: NM-p's exponent ``p`` in [0, 1), or ``None``: no NM-p.
+        nm_power_version: NM-p's method, :data:`NM_POWER_VERSION` (not an argument).
     """
 
     cs_rate_rad_s: float = STUDY_CS_RATE_RAD_S
     tolerance: float = DEFAULT_TOLERANCE
     ceiling: bool = True
     nm_power_p: float | None = None
+    nm_power_version: int = field(default=NM_POWER_VERSION, init=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "nm_power_p", check_nm_power_p(self.nm_power_p))
@@ -209,39 +223,203 @@ def _nm3(task: Task, settings: ReferenceSettings) -> dict[str, Any]:
     }
 
 
-def _nm_power(task: Task, settings: ReferenceSettings) -> dict[str, Any]:
-    """NM-p at ``settings.nm_power_p`` with ``k`` calibrated to the task's cap, replayed in the task env.
+def limit_flag(metrics: EpisodeMetrics, cap_nm: float) -> str | None:
+    """The limit ``metrics``' episode ended on (the first of :data:`LIMIT_FLAGS` set), or ``None``.
 
-    The first guess of ``k`` comes from one probe run at the ``k`` whose NM-p starts at
-    CS's rate (:func:`initial_k_guess`): with gravity and friction off (the env's defaults)
-    every torque term is quadratic in the path rate but for the ramps' share, so
-    ``k0 sqrt(target / peak torque at k0)`` lands within a fraction of a per cent.
-    ``n_runs`` counts the probe and the calibration's runs.
+    A peak joint torque above ``cap_nm`` (N m) without a flag counts as
+    ``"joint_torque_limit"`` (an env without the cap would not flag it).
+    """
+    for flag in LIMIT_FLAGS:
+        if getattr(metrics, flag):
+            return flag
+    return "joint_torque_limit" if metrics.peak_joint_torque_nm > cap_nm else None
+
+
+@dataclass(frozen=True)
+class GainSearch(Generic[R]):
+    """Result of :func:`largest_gain_within_limits`.
+
+    Attributes:
+        k: the largest gain found whose run keeps every limit.
+        result: that run's result.
+        k_limit: the smallest gain run that ends on a limit, ``k < k_limit <= k (1 + tolerance)``.
+        limit_result: that run's result.
+        n_runs: runs made by the search (the given failing run not counted).
+    """
+
+    k: float
+    result: R
+    k_limit: float
+    limit_result: R
+    n_runs: int
+
+
+def largest_gain_within_limits(
+    run: Callable[[float], R],
+    keeps: Callable[[R], bool],
+    k_fails: float,
+    fails_result: R,
+    k_guess: float,
+    tolerance: float = DEFAULT_TOLERANCE,
+    k_min: float | None = None,
+    max_runs: int = 60,
+) -> GainSearch[R]:
+    """The largest gain below ``k_fails`` whose ``run`` keeps every limit, to a relative ``tolerance``.
+
+    Assumes one crossing: runs keep the limits up to some gain and cross one above it (a
+    policy whose every rate scales with the gain goes faster and farther with it). The
+    first run is at ``k_guess`` (at most ``k_fails / (1 + tolerance)``); when it keeps the
+    limits, the next is ``(1 + tolerance)`` above it (a guess from a linear scaling of the
+    joint speeds is often that close), when it does not the gain falls by factors that
+    square at every failure until a run keeps them. Then geometric bisection until the
+    bracket's ratio is at most ``1 + tolerance``. Both ends of the result are runs made.
+
+    Args:
+        run: the run at a gain (> 0).
+        keeps: whether a run's result keeps every limit.
+        k_fails: a gain whose run ends on a limit (> 0).
+        fails_result: that run's result.
+        k_guess: the first gain to try (> 0).
+        tolerance: the bracket's relative width at the end (> 0).
+        k_min: give up below this gain (default ``k_fails * 1e-3``).
+        max_runs: give up after this many runs.
+
+    Returns:
+        The :class:`GainSearch`.
+
+    Raises:
+        NmGymError: a gain or the tolerance is not a positive number.
+        CalibrationError: no run down to ``k_min`` keeps the limits, or ``max_runs`` ran out.
+    """
+    for name, value in (("k_fails", k_fails), ("k_guess", k_guess), ("tolerance", tolerance)):
+        if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
+            raise NmGymError(f"{name} must be a finite number > 0, got {value!r}")
+    ratio = 1.0 + tolerance
+    k_min = k_fails * 1e-3 if k_min is None else k_min
+    lo: float | None = None
+    lo_result: R | None = None
+    hi, hi_result = float(k_fails), fails_result
+    k, step, first = min(float(k_guess), hi / ratio), ratio, True
+    for n in range(1, max_runs + 1):
+        result = run(k)
+        if keeps(result):
+            lo, lo_result = k, result
+        else:
+            hi, hi_result = k, result
+        if lo is not None and lo_result is not None and hi <= lo * ratio * (1.0 + 1e-12):
+            return GainSearch(lo, lo_result, hi, hi_result, n)
+        if lo is None:
+            if k <= k_min:
+                raise CalibrationError(
+                    f"no gain down to k_min = {k_min:.6g} keeps the limits (k_fails = {k_fails:.6g})"
+                )
+            step *= step
+            k = max(hi / step, k_min)
+        elif first:  # the guess kept the limits: try just above it
+            k = min(lo * ratio, math.sqrt(lo * hi))
+        else:
+            k = math.sqrt(lo * hi)
+        first = False
+    raise CalibrationError(
+        f"no bracket of ratio {ratio!r} in max_runs = {max_runs} runs (last [{lo!r}, {hi!r}], k_fails = {k_fails!r})"
+    )
+
+
+def _speed_scaled_k(k: float, joint_peak_speeds_rad_s: Sequence[float], limits_rad_s: Sequence[float] | None) -> float:
+    """``k / max_i(peak_i / limit_i)``: the gain at which joint speeds linear in ``k`` just reach their limits.
+
+    ``k`` itself when no joint passes its limit (or the speed limits are off).
+    """
+    if limits_rad_s is None:
+        return k
+    worst = max(peak / limit for peak, limit in zip(joint_peak_speeds_rad_s, limits_rad_s, strict=True))
+    return k / worst if worst > 1.0 else k
+
+
+def _nm_power(task: Task, settings: ReferenceSettings) -> dict[str, Any]:
+    """NM-p at ``settings.nm_power_p`` with the largest ``k`` whose run in the task env keeps every limit.
+
+    ``k_cap`` is calibrated to the task's cap with the joint speed and torque limits off
+    (``cap_calibration``: that run's metrics). The first guess of ``k_cap`` comes from one
+    probe run at the ``k`` whose NM-p starts at CS's rate (:func:`initial_k_guess`): with
+    gravity and friction off (the env's defaults) every torque term is quadratic in the
+    path rate but for the ramps' share, so ``k0 sqrt(target / peak torque at k0)`` lands
+    within a fraction of a per cent.
+
+    Then ``k_cap`` is run in the task's own env (the cap, the PA-10's joint speed and
+    position limits; terminate mode). If that run keeps every limit, ``k = k_cap`` and
+    ``limited_by = "cap"``; otherwise :func:`largest_gain_within_limits` finds the largest
+    ``k`` below it whose task-env run keeps every limit (peak torque at most the cap
+    included), to the settings' tolerance: ``k_limit`` is the smallest ``k`` run that ends on
+    a limit and ``limited_by`` that limit's flag. Its first guess scales ``k_cap`` by the
+    worst joint's peak speed over its limit in ``k_cap``'s run with the limits off (joint
+    speeds are linear in ``k`` but for a shorter path at a smaller ``k``).
+    ``in_task_env`` holds the task-env metrics at ``k``; ``n_runs`` counts every episode.
     """
     p = settings.nm_power_p
     if p is None:
         raise NmGymError("nm_power_p is None: these settings ask for no NM-p")
     target = _target_nm(task, settings)
+    cap = task.torque_cap_nm
     env = make_env(reference_kwargs(task))
+    task_env = make_env(task.env_kwargs())
+    n_runs = 0
+
+    def in_task_env(k: float) -> EpisodeMetrics:
+        nonlocal n_runs
+        n_runs += 1
+        return rollout(task_env, NaturalMotionPower.from_env(task_env, k, p)).metrics
+
     try:
-        k0 = initial_k_guess(env, settings.cs_rate_rad_s, p)
-        probe = rollout(env, NaturalMotionPower.from_env(env, k0, p)).metrics
-        peak = probe.peak_joint_torque_nm
-        ok = not probe.hit_limit and math.isfinite(peak) and peak > 0.0
-        k_guess = k0 * math.sqrt(target / peak) if ok else k0
-        cal = calibrate_nm_power(env, p, "peak-torque", target, k_guess=k_guess, tolerance=settings.tolerance)
-    except CalibrationError as exc:
-        return {"p": p, "k": None, "reason": str(exc)}
+        try:
+            k0 = initial_k_guess(env, settings.cs_rate_rad_s, p)
+            probe = rollout(env, NaturalMotionPower.from_env(env, k0, p)).metrics
+            peak = probe.peak_joint_torque_nm
+            ok = not probe.hit_limit and math.isfinite(peak) and peak > 0.0
+            k_guess = k0 * math.sqrt(target / peak) if ok else k0
+            cal = calibrate_nm_power(env, p, "peak-torque", target, k_guess=k_guess, tolerance=settings.tolerance)
+        except CalibrationError as exc:
+            return {"p": p, "k": None, "k_cap": None, "reason": str(exc)}
+        k_cap = cal.b
+        n_runs += cal.n_runs + 1
+        out: dict[str, Any] = {"p": p, "k_cap": k_cap, "target_peak_joint_torque_nm": target}
+        at_cap = in_task_env(k_cap)
+        flag = limit_flag(at_cap, cap)
+        limited_by: str
+        k_limit: float | None
+        if flag is None:
+            k, replay, limited_by, k_limit = k_cap, at_cap, "cap", None
+        else:
+            rollout(env, NaturalMotionPower.from_env(env, k_cap, p))
+            n_runs += 1
+            peaks = env.unwrapped.tracker.metrics.joint_peak_speeds_rad_s
+            limits = EnvParams.from_kwargs(task.env_kwargs()).joint_speed_limits_rad_s
+            guess = _speed_scaled_k(k_cap, peaks, None if limits is None else limits.tolist())
+            try:
+                search = largest_gain_within_limits(
+                    in_task_env,
+                    lambda m: limit_flag(m, cap) is None,
+                    k_cap,
+                    at_cap,
+                    guess,
+                    tolerance=settings.tolerance,
+                )
+            except CalibrationError as exc:
+                return {**out, "k": None, "limited_by": flag, "reason": str(exc), "n_runs": n_runs}
+            k, replay, k_limit = search.k, search.result, search.k_limit
+            # A run that fails ``keeps`` has a flag (or a torque over the cap): never None.
+            limited_by = limit_flag(search.limit_result, cap) or flag
     finally:
         env.close()
-    replay = _in_task_env(task, lambda e: NaturalMotionPower.from_env(e, cal.b, p))
+        task_env.close()
     return {
-        "p": p,
-        "k": cal.b,
-        "target_peak_joint_torque_nm": target,
-        "n_runs": cal.n_runs + 1,
-        **_metrics(cal.metrics),
-        "in_task_env": replay,
+        **out,
+        "k": k,
+        "limited_by": limited_by,
+        "k_limit": k_limit,
+        "n_runs": n_runs,
+        "cap_calibration": _metrics(cal.metrics),
+        "in_task_env": _metrics(replay),
     }
 
 
@@ -464,6 +642,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "complete": len(rows) == len(tasks) and all(is_complete(row, settings) for row in rows),
             "wall_time_s": time.perf_counter() - start,
             "ceiling_statistics": ceiling_statistics(rows),
+            "nm3_statistics": nm3_statistics(rows),
             "nm_power_statistics": nm_power_statistics(rows),
             "tasks": rows,
         }
@@ -492,15 +671,35 @@ def nm3_distance_m(row: Mapping[str, Any]) -> float | None:
 
 
 def nm_power_distance_m(row: Mapping[str, Any]) -> float | None:
-    """The distance (Metres) of the task's calibrated NM-p, if it has one that keeps the task env's limits.
+    """The distance (Metres) of the task's NM-p in the task's own env, at the largest ``k`` that keeps its limits.
 
-    ``None`` when the entry has no NM-p, its calibration failed (``k`` is ``None``) or its
-    replay in the task's own env ended on a limit (then it is no reference under them).
+    ``None`` when the entry has no NM-p, no ``k`` was found (``k`` is ``None``) or its
+    task-env run ended on a limit (then it is no reference under them).
     """
     nm = row.get("nm_power", {})
     if nm.get("k") is None or any(nm["in_task_env"].get(flag, False) for flag in LIMIT_FLAGS):
         return None
-    return float(nm["distance_m"])
+    return float(nm["in_task_env"]["distance_m"])
+
+
+def nm3_statistics(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """How many tasks have a calibrated NM-3 whose run in the task's own env keeps every limit.
+
+    ``limits_crossed`` counts by flag the calibrated NM-3 whose task-env run ended on a
+    limit (their distance with the limits off is still NM-3's, :func:`nm3_distance_m`).
+    """
+    crossed: dict[str, int] = {}
+    n_calibrated = n_keeps = 0
+    for row in rows:
+        nm = row.get("nm3", {})
+        if nm.get("b") is None:
+            continue
+        n_calibrated += 1
+        flags = [flag for flag in LIMIT_FLAGS if nm["in_task_env"].get(flag, False)]
+        n_keeps += not flags
+        for flag in flags:
+            crossed[flag] = crossed.get(flag, 0) + 1
+    return {"n_tasks": len(rows), "n_calibrated": n_calibrated, "n_keeps_limits": n_keeps, "limits_crossed": crossed}
 
 
 def _ratio_stats(name: str, ratios: Sequence[float]) -> dict[str, float]:
@@ -530,35 +729,33 @@ def ceiling_statistics(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
 
 def nm_power_statistics(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """How many tasks have a calibrated NM-p that keeps the task env's limits, and its distance ratios.
+    """How many tasks have an NM-p that keeps the task env's limits, what limits its ``k``, and its distance ratios.
 
-    ``n_calibrated`` counts the entries with a ``k``; ``n_keeps_limits`` those whose replay
-    in the task env ran without crossing a limit (:func:`nm_power_distance_m`) and
-    ``limits_crossed`` which limit ended the others. The median (min, max) of NM-p / NM-3
-    and of ceiling / NM-p distance are over the runs that keep the limits;
-    ``*_nm_power_over_nm3_limits_off`` over every calibrated run (its distance with the
-    joint speed and torque limits off, as calibrated). ``p`` is ``None`` when no task has
-    NM-p and a list when the entries differ.
+    ``n_calibrated`` counts the entries with a ``k_cap``; ``n_keeps_limits`` those with a
+    ``k`` whose task-env run keeps every limit (:func:`nm_power_distance_m`) and
+    ``limited_by`` what set their ``k`` (``"cap"``: ``k = k_cap``; else the flag of the
+    limit just above it). The median (min, max) of NM-p / NM-3 and of ceiling / NM-p
+    distance are over those runs; ``*_nm_power_over_nm3_limits_off`` over every calibrated
+    run at ``k_cap`` with the joint speed and torque limits off. ``p`` is ``None`` when no
+    task has NM-p and a list when the entries differ.
     """
     ps = sorted({row["nm_power"]["p"] for row in rows if "nm_power" in row})
     over_nm3, over_nm3_limits_off, ceiling_over = [], [], []
-    crossed: dict[str, int] = {}
+    limited_by: dict[str, int] = {}
     n_calibrated = n_keeps = 0
     for row in rows:
         entry = row.get("nm_power", {})
-        if entry.get("k") is None:
+        if entry.get("k_cap") is None:
             continue
         n_calibrated += 1
         nm3 = nm3_distance_m(row)
-        if nm3 is not None and nm3 > 0.0:
-            over_nm3_limits_off.append(float(entry["distance_m"]) / nm3)
+        if nm3 is not None and nm3 > 0.0 and "cap_calibration" in entry:
+            over_nm3_limits_off.append(float(entry["cap_calibration"]["distance_m"]) / nm3)
         nmp = nm_power_distance_m(row)
         if nmp is None:
-            for flag in LIMIT_FLAGS:
-                if entry["in_task_env"].get(flag, False):
-                    crossed[flag] = crossed.get(flag, 0) + 1
             continue
         n_keeps += 1
+        limited_by[entry["limited_by"]] = limited_by.get(entry["limited_by"], 0) + 1
         ceil = ceiling_distance_m(row)
         if nm3 is not None and nm3 > 0.0:
             over_nm3.append(nmp / nm3)
@@ -570,7 +767,7 @@ def nm_power_statistics(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "n_with_nm_power": sum("nm_power" in row for row in rows),
         "n_calibrated": n_calibrated,
         "n_keeps_limits": n_keeps,
-        "limits_crossed": crossed,
+        "limited_by": limited_by,
         "n_ratios": len(over_nm3),
         **_ratio_stats("nm_power_over_nm3", over_nm3),
         "n_ceiling_ratios": len(ceiling_over),
@@ -580,9 +777,14 @@ def nm_power_statistics(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
 
 def format_summary(rows: Sequence[Mapping[str, Any]]) -> str:
-    """One line per task: its cap and d, CS's, NM-3's and NM-p's distance, the ceiling (fair run); then the statistics."""
+    """One line per task: its cap and d, CS's, NM-3's and NM-p's distance, the ceiling (fair run); then the statistics.
+
+    NM-p's ``k`` and distance are those in the task env, with what limits ``k`` (``cap`` or
+    the limit flag without ``_limit``).
+    """
     lines = [
-        "task  cap[N m]  d[m]     CS dist[m] CS peak tau[N m]  NM-3 b      NM-3 dist[m]  NM-p k      NM-p dist[m]  ceiling[m]"
+        "task  cap[N m]  d[m]     CS dist[m] CS peak tau[N m]  NM-3 b      NM-3 dist[m]  NM-p k      "
+        "NM-p by      NM-p dist[m]  ceiling[m]"
     ]
     for i, row in enumerate(rows):
         t, cs = row["task"], row["cs"]
@@ -597,12 +799,13 @@ def format_summary(rows: Sequence[Mapping[str, Any]]) -> str:
         nm_d = f"{nm['distance_m']:.3f}" if nm.get("b") is not None else "-"
         nmp = row.get("nm_power", {})
         nmp_k = f"{nmp['k']:.4g}" if nmp.get("k") is not None else "-"
-        nmp_d = f"{nmp['distance_m']:.3f}" if nmp.get("k") is not None else "-"
+        nmp_by = str(nmp.get("limited_by") or "-").removesuffix("_limit")
+        nmp_d = f"{nmp['in_task_env']['distance_m']:.3f}" if nmp.get("k") is not None else "-"
         if nmp.get("k") is not None and nm_power_distance_m(row) is None:
             nmp_d += " (limit)"
         lines.append(
             f"{i:>4}  {t['torque_cap_nm']:<8.3f}  {('study' if d is None else f'{d:.4f}'):<7}  {cs['distance_m']:<10.3f} "
-            f"{cs['peak_joint_torque_nm']:<16.4g}  {nm_b:<10}  {nm_d:<12}  {nmp_k:<10}  {nmp_d:<12}  {ceil}"
+            f"{cs['peak_joint_torque_nm']:<16.4g}  {nm_b:<10}  {nm_d:<12}  {nmp_k:<10}  {nmp_by:<11}  {nmp_d:<12}  {ceil}"
         )
     stats = ceiling_statistics(rows)
     line = f"ceiling in {stats['n_with_ceiling']}/{stats['n_tasks']} tasks"
@@ -612,12 +815,18 @@ def format_summary(rows: Sequence[Mapping[str, Any]]) -> str:
             f"(min {stats['min_ceiling_over_nm3']:.3f}, max {stats['max_ceiling_over_nm3']:.3f})"
         )
     lines.append(line)
+    n3 = nm3_statistics(rows)
+    crossed = ", ".join(f"{flag} {n}" for flag, n in sorted(n3["limits_crossed"].items()))
+    lines.append(
+        f"NM-3 calibrated in {n3['n_calibrated']}/{n3['n_tasks']} tasks, keeps the task env's limits in "
+        f"{n3['n_keeps_limits']}" + (f" (crossed: {crossed})" if crossed else "")
+    )
     nstats = nm_power_statistics(rows)
     if nstats["n_with_nm_power"]:
-        crossed = ", ".join(f"{flag} {n}" for flag, n in sorted(nstats["limits_crossed"].items()))
+        by = ", ".join(f"{flag} {n}" for flag, n in sorted(nstats["limited_by"].items()))
         line = (
             f"NM-p (p = {nstats['p']}) calibrated in {nstats['n_calibrated']}/{nstats['n_tasks']} tasks, "
-            f"keeps the task env's limits in {nstats['n_keeps_limits']}" + (f" (crossed: {crossed})" if crossed else "")
+            f"keeps the task env's limits in {nstats['n_keeps_limits']}" + (f" (k limited by: {by})" if by else "")
         )
         if "median_nm_power_over_nm3" in nstats:
             line += (
@@ -625,7 +834,7 @@ def format_summary(rows: Sequence[Mapping[str, Any]]) -> str:
                 f"(min {nstats['min_nm_power_over_nm3']:.3f}, max {nstats['max_nm_power_over_nm3']:.3f})"
             )
         if "median_nm_power_over_nm3_limits_off" in nstats:
-            line += f", over all calibrated (limits off): median {nstats['median_nm_power_over_nm3_limits_off']:.3f}"
+            line += f", at k_cap (limits off): median {nstats['median_nm_power_over_nm3_limits_off']:.3f}"
         if "median_ceiling_over_nm_power" in nstats:
             line += f"; ceiling / NM-p: median {nstats['median_ceiling_over_nm_power']:.3f}"
         lines.append(line)

@@ -11,7 +11,7 @@ import pytest
 
 from nm_gym.baselines import task_references as refs
 from nm_gym.baselines.policies import NaturalMotionPower
-from nm_gym.baselines.rollout import make_env, rollout
+from nm_gym.baselines.rollout import EpisodeMetrics, make_env, rollout
 from nm_gym.baselines.time_optimal import TimeOptimal
 from nm_gym.baselines.time_optimal.planner import planner_follows_env
 from nm_gym.errors import NmGymError
@@ -21,7 +21,8 @@ from nm_gym.tasks import Task, load_task_set
 
 def _row(nm3_m: float | None, ceiling_m: float | None, keeps: bool = True) -> dict:
     task = {"torque_cap_nm": 0.7, "singular_distance_m": 0.05}
-    nm3 = {"b": None} if nm3_m is None else {"b": 10.0, "distance_m": nm3_m}
+    no_flags = {flag: False for flag in refs.LIMIT_FLAGS}
+    nm3 = {"b": None} if nm3_m is None else {"b": 10.0, "distance_m": nm3_m, "in_task_env": no_flags}
     ceiling = (
         {"available": False, "reason": "x"}
         if ceiling_m is None
@@ -95,57 +96,117 @@ P = 0.4
 
 
 def _nm_power_row(
-    nm3_m: float | None, nm_power_m: float | None, ceiling_m: float | None = None, limit: str | None = None
+    nm3_m: float | None,
+    nm_power_m: float | None,
+    ceiling_m: float | None = None,
+    limited_by: str = "cap",
+    k_cap_m: float | None = None,
+    calibrated: bool = True,
 ) -> dict:
+    """A row with NM-p: ``nm_power_m`` its task-env distance (None: no k), ``k_cap_m`` its distance at k_cap, limits off."""
     row = _row(nm3_m, ceiling_m)
+    if not calibrated:
+        row["nm_power"] = {"p": P, "k": None, "k_cap": None, "reason": "x"}
+        return row
+    k_cap_m = nm_power_m if k_cap_m is None else k_cap_m
+    row["nm_power"] = {"p": P, "k_cap": 3.0, "limited_by": limited_by, "cap_calibration": {"distance_m": k_cap_m}}
     if nm_power_m is None:
-        row["nm_power"] = {"p": P, "k": None, "reason": "x"}
+        row["nm_power"].update(k=None, reason="x")
     else:
-        flags = {flag: flag == limit for flag in refs.LIMIT_FLAGS}
-        row["nm_power"] = {
-            "p": P,
-            "k": 3.0,
-            "distance_m": nm_power_m,
-            "in_task_env": {"distance_m": nm_power_m, **flags},
-        }
+        flags = {flag: False for flag in refs.LIMIT_FLAGS}
+        row["nm_power"].update(k=2.5, in_task_env={"distance_m": nm_power_m, **flags})
     return row
 
 
-def test_nm_power_statistics_take_the_median_ratio_over_the_calibrated_runs_that_keep_the_limits() -> None:
+def test_nm_power_statistics_take_the_median_ratio_over_the_runs_that_keep_the_limits() -> None:
     rows = [
         _nm_power_row(2.0, 3.0, 6.0),
-        _nm_power_row(2.0, 2.0, 5.0),
-        _nm_power_row(1.0, 4.0),
-        _nm_power_row(2.0, None, 4.0),
-        _nm_power_row(2.0, 9.0, 9.0, limit="joint_speed_limit"),
+        _nm_power_row(2.0, 2.0, 5.0, limited_by="joint_speed_limit", k_cap_m=2.4),
+        _nm_power_row(1.0, 4.0, limited_by="joint_speed_limit", k_cap_m=5.0),
+        _nm_power_row(2.0, None, 4.0, calibrated=False),
+        _nm_power_row(2.0, None, 9.0, limited_by="joint_speed_limit", k_cap_m=9.0),
         _nm_power_row(None, 2.0, 3.0),
         _row(2.0, 3.0),
     ]
-    # No calibration, or a replay cut short by the task env's limits: no NM-p distance.
-    assert [refs.nm_power_distance_m(r) for r in rows] == [3.0, 2.0, 4.0, None, None, 2.0, None]
+    # A task-env run that ends on a limit is no reference: not counted, whatever its k.
+    flagged = _nm_power_row(2.0, 7.0, 1.0)
+    flagged["nm_power"]["in_task_env"]["joint_speed_limit"] = True
+    rows.append(flagged)
+    # The distance is the task-env run's at k, not k_cap's with the limits off.
+    assert [refs.nm_power_distance_m(r) for r in rows] == [3.0, 2.0, 4.0, None, None, 2.0, None, None]
     stats = refs.nm_power_statistics(rows)
-    assert stats["p"] == P and stats["n_tasks"] == 7 and stats["n_with_nm_power"] == 6
-    assert (
-        stats["n_calibrated"] == 5
-        and stats["n_keeps_limits"] == 4
-        and stats["limits_crossed"] == {"joint_speed_limit": 1}
-    )
+    assert stats["p"] == P and stats["n_tasks"] == 8 and stats["n_with_nm_power"] == 7
+    assert stats["n_calibrated"] == 6 and stats["n_keeps_limits"] == 4
+    assert stats["limited_by"] == {"cap": 2, "joint_speed_limit": 2}
     # NM-p / NM-3 over the rows with both that keep the limits: 1.5, 1.0, 4.0; ceiling / NM-p: 2.0, 2.5, 1.5.
     assert stats["n_ratios"] == 3 and stats["median_nm_power_over_nm3"] == 1.5
     assert stats["min_nm_power_over_nm3"] == 1.0 and stats["max_nm_power_over_nm3"] == 4.0
     assert stats["n_ceiling_ratios"] == 3 and stats["median_ceiling_over_nm_power"] == 2.0
-    # With the limits off the run over the speed limit counts too: 1.5, 1.0, 4.0, 4.5.
-    assert stats["median_nm_power_over_nm3_limits_off"] == 2.75 and stats["max_nm_power_over_nm3_limits_off"] == 4.5
+    # At k_cap with the limits off every calibrated row with NM-3 counts: 1.5, 1.2, 5.0, 4.5, 3.5.
+    assert stats["median_nm_power_over_nm3_limits_off"] == 3.5 and stats["max_nm_power_over_nm3_limits_off"] == 5.0
     text = refs.format_summary(rows)
     assert (
-        f"NM-p (p = {P}) calibrated in 5/7 tasks, keeps the task env's limits in 4 (crossed: joint_speed_limit 1)"
-        in text
+        f"NM-p (p = {P}) calibrated in 6/8 tasks, keeps the task env's limits in 4 "
+        "(k limited by: cap 2, joint_speed_limit 2)" in text
     )
-    assert "NM-p / NM-3 distance over those: median 1.500" in text and "(limits off): median 2.750" in text
-    assert "9.000 (limit)" in text and "ceiling / NM-p: median 2.000" in text
+    assert "NM-p / NM-3 distance over those: median 1.500" in text and "(limits off): median 3.500" in text
+    assert "7.000 (limit)" in text and "ceiling / NM-p: median 2.000" in text
+    assert " joint_speed " in text.splitlines()[2]
     # Without NM-p entries the statistics say so and the summary has no NM-p line.
     assert refs.nm_power_statistics([_row(2.0, 3.0)])["p"] is None
     assert "NM-p (p" not in refs.format_summary([_row(2.0, 3.0)])
+
+
+def test_nm3_statistics_count_the_task_env_runs_that_keep_every_limit() -> None:
+    rows = [_row(2.0, None), _row(2.0, None), _row(2.0, None), _row(None, None)]
+    rows[1]["nm3"]["in_task_env"] = {**rows[1]["nm3"]["in_task_env"], "joint_speed_limit": True}
+    stats = refs.nm3_statistics(rows)
+    assert stats == {"n_tasks": 4, "n_calibrated": 3, "n_keeps_limits": 2, "limits_crossed": {"joint_speed_limit": 1}}
+    assert "NM-3 calibrated in 3/4 tasks, keeps the task env's limits in 2 (crossed: joint_speed_limit 1)" in (
+        refs.format_summary(rows)
+    )
+
+
+class _Run:
+    """A fake run: it keeps the limits up to ``k_star``; records the gains run."""
+
+    def __init__(self, k_star: float) -> None:
+        self.k_star = k_star
+        self.gains: list[float] = []
+
+    def __call__(self, k: float) -> tuple[float, bool]:
+        self.gains.append(k)
+        return k, k <= self.k_star
+
+
+@pytest.mark.parametrize("k_guess", [1.0, 2.9, 3.7, 3.7005, 3.8, 5.0])
+def test_largest_gain_within_limits_brackets_the_crossing_to_the_tolerance(k_guess: float) -> None:
+    run, tol = _Run(3.7), 0.002
+    search = refs.largest_gain_within_limits(run, lambda r: r[1], 5.0, (5.0, False), k_guess, tolerance=tol)
+    # Both ends are runs made: the lower keeps the limits, the upper does not, within the tolerance.
+    assert search.k <= 3.7 < search.k_limit <= search.k * (1.0 + tol) * (1.0 + 1e-12)
+    assert search.result == (search.k, True) and search.limit_result == (search.k_limit, False)
+    assert search.n_runs == len(run.gains) and search.k in run.gains and search.k_limit in run.gains
+    # The guess runs first (below k_fails by the tolerance at least).
+    assert run.gains[0] == pytest.approx(min(k_guess, 5.0 / (1.0 + tol)))
+
+
+def test_largest_gain_within_limits_needs_two_runs_from_a_guess_just_below_the_crossing() -> None:
+    run = _Run(3.7)
+    search = refs.largest_gain_within_limits(run, lambda r: r[1], 5.0, (5.0, False), 3.699, tolerance=0.002)
+    assert search.n_runs == 2 and search.k == 3.699 and run.gains[1] == pytest.approx(3.699 * 1.002)
+
+
+def test_largest_gain_within_limits_gives_up_and_checks_its_arguments() -> None:
+    with pytest.raises(refs.CalibrationError, match="k_min"):
+        refs.largest_gain_within_limits(_Run(0.0), lambda r: r[1], 5.0, (5.0, False), 4.0)
+    for name, k_fails, k_guess, tol, bad in (
+        ("k_fails", 0.0, 1.0, 0.002, 0.0),
+        ("k_guess", 5.0, math.nan, 0.002, math.nan),
+        ("tolerance", 5.0, 1.0, -0.1, -0.1),
+    ):
+        with pytest.raises(NmGymError, match=f"{name} must be .*got {bad!r}"):
+            refs.largest_gain_within_limits(_Run(1.0), lambda r: r[1], k_fails, (k_fails, False), k_guess, tol)
 
 
 def test_settings_check_p_and_name_the_parts_they_ask_for() -> None:
@@ -167,6 +228,11 @@ def test_a_cached_part_is_reused_only_under_the_settings_it_depends_on() -> None
     assert set(refs.reusable_parts(row, {**saved, "tolerance": 0.01}, settings)) == {"cs", "ceiling"}
     other_p = {**saved, "nm_power_p": 0.5}
     assert set(refs.reusable_parts(row, other_p, settings)) == {"cs", "nm3", "ceiling"}
+    # An NM-p of another method (or saved before methods had a version) is run again, alone.
+    assert saved["nm_power_version"] == refs.NM_POWER_VERSION
+    old_method = {k: v for k, v in saved.items() if k != "nm_power_version"}
+    assert set(refs.reusable_parts(row, old_method, settings)) == {"cs", "nm3", "ceiling"}
+    assert set(refs.reusable_parts(row, {**saved, "nm_power_version": 1}, settings)) == {"cs", "nm3", "ceiling"}
     # Settings saved before NM-p existed match no NM-p; a part the run does not ask for is dropped.
     no_p = {k: v for k, v in saved.items() if k != "nm_power_p"}
     assert set(refs.reusable_parts(row, no_p, settings)) == {"cs", "nm3", "ceiling"}
@@ -179,7 +245,15 @@ def _out(tmp_path: Path, *argv: str) -> dict:
     return json.loads(out.read_text())
 
 
-def test_nm_power_entry_keeps_the_cap_in_the_task_env_and_its_k_reproduces_its_torque(tmp_path: Path) -> None:
+def _task_env_run(task: Task, k: float) -> EpisodeMetrics:
+    env = make_env(task.env_kwargs())
+    try:
+        return rollout(env, NaturalMotionPower.from_env(env, k, P)).metrics
+    finally:
+        env.close()
+
+
+def test_nm_power_entry_limited_by_the_cap_runs_k_cap_in_the_task_env(tmp_path: Path) -> None:
     doc = _out(tmp_path, "--limit", "1", "--no-ceiling", "--nm-power-p", str(P))
     assert doc["complete"] and doc["settings"]["nm_power_p"] == P
     row = doc["tasks"][0]
@@ -189,24 +263,50 @@ def test_nm_power_entry_keeps_the_cap_in_the_task_env_and_its_k_reproduces_its_t
     cap = task.torque_cap_nm
     assert nmp["p"] == P and nmp["target_peak_joint_torque_nm"] == pytest.approx(cap / (1.0 + refs.DEFAULT_TOLERANCE))
     # Calibrated just under the cap (within the tolerance of cap / (1 + tolerance)).
-    assert nmp["peak_joint_torque_nm"] <= cap
-    assert nmp["peak_joint_torque_nm"] == pytest.approx(nmp["target_peak_joint_torque_nm"], rel=refs.DEFAULT_TOLERANCE)
-    # The stored k, run again with the limits off, gives the stored episode.
+    calibrated = nmp["cap_calibration"]
+    assert calibrated["peak_joint_torque_nm"] <= cap
+    assert calibrated["peak_joint_torque_nm"] == pytest.approx(
+        nmp["target_peak_joint_torque_nm"], rel=refs.DEFAULT_TOLERANCE
+    )
+    # The stored k_cap, run again with the limits off, gives the stored episode.
     env = make_env(refs.reference_kwargs(task))
     try:
-        again = rollout(env, NaturalMotionPower.from_env(env, nmp["k"], P)).metrics
+        again = rollout(env, NaturalMotionPower.from_env(env, nmp["k_cap"], P)).metrics
     finally:
         env.close()
-    assert again.peak_joint_torque_nm == pytest.approx(nmp["peak_joint_torque_nm"], rel=1e-12)
-    assert again.distance_m == pytest.approx(nmp["distance_m"], rel=1e-12)
-    # In the task's own env (cap and speed limits on) it runs the whole episode.
+    assert again.peak_joint_torque_nm == pytest.approx(calibrated["peak_joint_torque_nm"], rel=1e-12)
+    assert again.distance_m == pytest.approx(calibrated["distance_m"], rel=1e-12)
+    # This task's k_cap keeps every limit in its own env: the cap sets k.
+    assert nmp["limited_by"] == "cap" and nmp["k"] == nmp["k_cap"] and nmp["k_limit"] is None
     replay = nmp["in_task_env"]
     assert not any(replay[flag] for flag in refs.LIMIT_FLAGS) and replay["terminated"]
-    assert replay["distance_m"] == pytest.approx(nmp["distance_m"], rel=1e-9) and replay["peak_joint_torque_nm"] <= cap
-    assert refs.nm_power_distance_m(row) == nmp["distance_m"]
+    assert replay["distance_m"] == pytest.approx(calibrated["distance_m"], rel=1e-9)
+    assert replay["peak_joint_torque_nm"] <= cap
+    assert refs.nm_power_distance_m(row) == replay["distance_m"]
     # NM-p at p = 0.4 is not NM-3 (p = 0): another gain and distance under the same cap.
-    assert nmp["k"] != row["nm3"]["b"] and nmp["distance_m"] != pytest.approx(row["nm3"]["distance_m"], rel=1e-3)
-    assert doc["nm_power_statistics"]["n_calibrated"] == 1 and 1 <= nmp["n_runs"] <= 10
+    assert nmp["k"] != row["nm3"]["b"] and replay["distance_m"] != pytest.approx(row["nm3"]["distance_m"], rel=1e-3)
+    # The probe, the calibration's runs and the task-env run.
+    assert doc["nm_power_statistics"]["n_calibrated"] == 1 and 2 <= nmp["n_runs"] <= 11
+
+
+def test_nm_power_over_a_speed_limit_gets_the_largest_k_that_keeps_every_limit() -> None:
+    task = load_task_set("test")[0]
+    nmp = refs._nm_power(task, refs.ReferenceSettings(ceiling=False, nm_power_p=P))
+    cap, tol = task.torque_cap_nm, refs.DEFAULT_TOLERANCE
+    # At k_cap this task's NM-p crosses S1's speed limit in its own env.
+    assert _task_env_run(task, nmp["k_cap"]).joint_speed_limit
+    assert nmp["limited_by"] == "joint_speed_limit" and nmp["k"] < nmp["k_cap"]
+    # The run at k keeps every limit (the cap included) and is the stored one.
+    at_k = _task_env_run(task, nmp["k"])
+    assert not at_k.hit_limit and at_k.peak_joint_torque_nm <= cap and at_k.to_dict() == nmp["in_task_env"]
+    assert refs.nm_power_distance_m({"nm_power": nmp}) == at_k.distance_m
+    # The bracket is tight: k_limit, within the tolerance above k, and 1 % above k cross the speed limit.
+    assert nmp["k"] < nmp["k_limit"] <= nmp["k"] * (1.0 + tol) * (1.0 + 1e-12)
+    for k in (nmp["k_limit"], 1.01 * nmp["k"]):
+        over = _task_env_run(task, k)
+        assert over.joint_speed_limit and over.distance_m < at_k.distance_m
+    # The calibration (at most 10 runs), k_cap's two runs and a few of the search.
+    assert 4 <= nmp["n_runs"] <= 16
 
 
 def test_a_file_without_nm_power_gets_only_nm_power_computed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -231,6 +331,16 @@ def test_a_file_without_nm_power_gets_only_nm_power_computed(tmp_path: Path, mon
     # Now complete: a rerun runs nothing at all.
     monkeypatch.setattr(refs, "_nm_power", no_run)
     assert _out(tmp_path, "--limit", "2", "--nm-power-p", str(P))["tasks"] == new["tasks"]
+    # An NM-p of an older method is run again, and only it.
+    new["settings"]["nm_power_version"] = refs.NM_POWER_VERSION - 1
+    (tmp_path / "refs.json").write_text(json.dumps(new))
+    monkeypatch.setattr(refs, "_nm_power", lambda task, settings: {"p": P, "k": None, "k_cap": None, "reason": "new"})
+    again = _out(tmp_path, "--limit", "2", "--nm-power-p", str(P))
+    assert again["settings"]["nm_power_version"] == refs.NM_POWER_VERSION
+    for old, row in zip(new["tasks"], again["tasks"], strict=True):
+        assert row["nm_power"]["reason"] == "new" and {k: row[k] for k in ("cs", "nm3", "ceiling")} == {
+            k: old[k] for k in ("cs", "nm3", "ceiling")
+        }
 
 
 def test_an_interrupted_fill_keeps_the_cached_parts_of_the_tasks_still_to_come(monkeypatch: pytest.MonkeyPatch) -> None:
