@@ -126,6 +126,20 @@ def test_tasks_setup_refuses_bad_combinations(overrides: dict, field: str) -> No
         make_config("ppo", overrides)
 
 
+def test_nm_p_base_is_calibrated_to_the_cap_at_the_given_p() -> None:
+    from nm_gym.train.references import nm_power_gain
+
+    short = {"duration": 10.0, "ramp_time": 2.0}
+    config = resolve_config(make_config("ppo", {"nm_base": "nm-p", "nm_power_p": 0.25, "env_kwargs": short}))
+    k = nm_power_gain(config.env_kwargs, 0.25)
+    assert config.nm_power_p == 0.25 and config.nm_gain_rad_s_m3 == pytest.approx(config.nm_gain_fraction * k)
+    env = make_env({**config.env_kwargs, "joint_torque_limits": None})
+    peak = rollout(env, NaturalMotionPower.from_env(env, k, 0.25)).metrics.peak_joint_torque_nm
+    assert peak == pytest.approx(config.env_kwargs["joint_torque_limits"], rel=0.005)
+    with pytest.raises(NmGymError, match="nm_base"):
+        make_config("ppo", {"nm_base": "nm-p", "setup": "default", "constraint": "none"})
+
+
 def test_stratified_bootstrap_resamples_seeds_within_tasks() -> None:
     tasks_differ = np.tile(np.array([1.0, 2.0, 3.0, 4.0]), (5, 1))  # every seed the same on each task
     agg = stratified_iqm(tasks_differ, n_resamples=500)
@@ -178,6 +192,21 @@ def test_protocol_smoke_run_chooses_on_validation_and_reports_test(tmp_path: Pat
     # Lockstep evaluation equals one episode at a time.
     single = agent.evaluate(seed=0, task=row["test_tasks"][1]["task"])
     assert single.distance_m == pytest.approx(episodes[1]["distance_m"])
+    # train.evaluate runs a task-family agent on any task, with that task's references, and writes learned.json's keys.
+    from nm_gym.envs.circle_tracking import EPISODE_METRICS
+    from nm_gym.train import evaluate
+
+    task = row["test_tasks"][0]["task"]
+    out = tmp_path / "task0.json"
+    assert evaluate.main(["--agent", settings.agents_dir, "--env-kwargs", json.dumps({"task": task}), "--json", str(out), "--no-ceiling", "--no-nm-power"]) == 0
+    doc = json.loads(out.read_text())
+    assert list(doc["learned"])[: len(EPISODE_METRICS)] == list(EPISODE_METRICS)
+    assert doc["learned"]["distance_m"] == pytest.approx(row["test_tasks"][0]["distance_m"])
+    assert doc["cap"]["value"] == task["torque_cap_nm"]
+    assert doc["ratios"]["distance_vs_nm3"] == pytest.approx(doc["learned"]["distance_m"] / doc["references"]["NM-3"]["distance_m"])
+    with pytest.raises(SystemExit) as exc:
+        evaluate.main(["--agent", settings.agents_dir, "--env-kwargs", "{}", "--no-ceiling", "--no-nm-power"])
+    assert exc.value.code == 2
 
 
 @pytest.mark.parametrize(

@@ -32,7 +32,7 @@ TORQUE_CAP_SETUPS = ("matched-torque", "tasks")
 # The env id the ``tasks`` set-up trains on (and the only set-up it allows).
 TASKS_ENV_ID = nm_gym.PATH_TRACKING_ENV_ID
 # The speed profiles a natural-motion residual can correct (TrainConfig.nm_base).
-NM_BASES = ("nm-3", "nm-p*")
+NM_BASES = ("nm-3", "nm-p*", "nm-p")
 # How the set-up's cap is handled (TrainConfig.constraint; nm_gym.train.lagrangian).
 CONSTRAINTS = ("none", "lagrangian")
 
@@ -63,8 +63,12 @@ class TrainConfig:
         nm_base: ``nm-residual*``: the speed profile the residual corrects, ``"nm-3"`` (NM,
             ``b det J``, ``b`` from NM-3) or ``"nm-p*"`` (NM-p*, ``k sgn(det J) |det J|^(1-p)``, the best
             power law under the set-up's torque cap, :func:`nm_gym.train.references.nm_power_star`;
-            then ``nm_gain_rad_s_m3`` holds ``k`` in (rad/s)/m^(3(1-p))).
-        nm_power_p: ``nm-residual*``: the exponent ``p`` of the base (0: NM; resolved from ``nm_base``).
+            then ``nm_gain_rad_s_m3`` holds ``k`` in (rad/s)/m^(3(1-p))) or ``"nm-p"`` (NM-p at the
+            given ``nm_power_p``, ``k`` calibrated to the set-up's torque cap). Set-up ``tasks``:
+            ``k`` is recalibrated to each task's cap on reset
+            (:func:`nm_gym.train.references.task_nm_power_gain`) and ``nm_gain_rad_s_m3`` records
+            the gain on the study's task.
+        nm_power_p: ``nm-residual*``: the exponent ``p`` of the base (0: NM; ``nm-p*``: resolved; ``nm-p``: as given).
         log_gain_step: ``nm-residual*``: largest change of the log gain ``l`` per control step.
         log_gain_min: ``nm-residual*``: lower bound of ``l``.
         log_gain_max: ``nm-residual*``: upper bound of ``l``.
@@ -192,10 +196,10 @@ class TrainConfig:
             _check(self, "nm_gain_fraction", lambda v: v > 0.0, "> 0")
             if self.nm_base not in NM_BASES:
                 raise NmGymError(f"nm_base must be one of {NM_BASES}, got {self.nm_base!r}")
-            if self.nm_base == "nm-p*" and self.setup not in TORQUE_CAP_SETUPS:
-                raise NmGymError(f'nm_base "nm-p*" needs a setup with a torque cap {TORQUE_CAP_SETUPS}, got {self.setup!r}')
-            if self.setup == "tasks" and self.nm_base != "nm-p*":
-                raise NmGymError(f'setup "tasks" recalibrates the base per task, which only nm_base "nm-p*" does; got {self.nm_base!r}')
+            if self.nm_base in ("nm-p*", "nm-p") and self.setup not in TORQUE_CAP_SETUPS:
+                raise NmGymError(f'nm_base {self.nm_base!r} needs a setup with a torque cap {TORQUE_CAP_SETUPS}, got {self.setup!r}')
+            if self.setup == "tasks" and self.nm_base == "nm-3":
+                raise NmGymError('setup "tasks" recalibrates the base per task, which nm_base "nm-p*" and "nm-p" do (NM itself: "nm-p" with nm_power_p 0); got nm_base \'nm-3\'')
             _check(self, "nm_power_p", lambda v: 0.0 <= v < 1.0, "in [0, 1)")
             _check(self, "log_gain_step", lambda v: v > 0.0, "> 0")
             _check(self, "log_gain_smoothing", lambda v: 0.0 < v <= 1.0, "in (0, 1]")

@@ -39,6 +39,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv,
 import nm_gym  # noqa: F401  # registers the env
 from nm_gym.envs.circle_tracking import EPISODE_METRICS, LIMIT_FLAGS
 from nm_gym.errors import NmGymError
+from nm_gym.model import JOINT_SPEED_LIMITS_RAD_S
+from nm_gym.params import EnvParams
 from nm_gym.train.config import TrainConfig, load_config, make_config
 from nm_gym.train.setups import cap_of, matched_torque_env_kwargs, setup_env_kwargs, tasks_base_kwargs
 from nm_gym.train.wrappers import wrap_env
@@ -72,18 +74,21 @@ def resolve_config(config: TrainConfig) -> TrainConfig:
 
     ``"nm-residual"`` with ``nm_gain_rad_s_m3`` 0 also gets its gain: ``nm_gain_fraction``
     x NM-3's calibrated ``b`` in the resolved env kwargs (``nm_base="nm-p*"``: x NM-p*'s
-    ``k``, and ``nm_power_p`` = ``p*``).
+    ``k``, and ``nm_power_p`` = ``p*``; ``"nm-p"``: x the ``k`` of NM-p at ``nm_power_p``
+    calibrated to the cap). Set-up ``tasks``: the same on the study's task (CS-1's cap) in
+    the family's base physics, for the record: each task's gain is set on reset.
     """
     env_kwargs = setup_env_kwargs(config.setup, config.env_kwargs)
     overrides: dict[str, Any] = {"env_kwargs": env_kwargs}
     if config.command_mode.startswith("nm-residual") and config.nm_gain_rad_s_m3 <= 0.0:
-        from nm_gym.train.references import nm_case, nm_power_star
+        from nm_gym.train.references import nm_case, nm_power_gain, nm_power_star
 
-        if config.setup == "tasks":  # p* of the study's task in the family's base physics; k per task at reset
-            p, k, _ = nm_power_star(matched_torque_env_kwargs(tasks_base_kwargs(env_kwargs)))
-            overrides["nm_power_p"], overrides["nm_gain_rad_s_m3"] = p, config.nm_gain_fraction * k
+        # Set-up "tasks": the study's task in the family's base physics gives p* and the recorded gain; k per task at reset.
+        capped = matched_torque_env_kwargs(tasks_base_kwargs(env_kwargs)) if config.setup == "tasks" else env_kwargs
+        if config.nm_base == "nm-p":
+            overrides["nm_gain_rad_s_m3"] = config.nm_gain_fraction * nm_power_gain(capped, config.nm_power_p)
         elif config.nm_base == "nm-p*":
-            p, k, _ = nm_power_star(env_kwargs)
+            p, k, _ = nm_power_star(capped)
             overrides["nm_power_p"], overrides["nm_gain_rad_s_m3"] = p, config.nm_gain_fraction * k
         else:
             overrides["nm_gain_rad_s_m3"] = config.nm_gain_fraction * nm_case("NM-3", env_kwargs)[0]
@@ -112,8 +117,12 @@ def make_agent_env(config: TrainConfig, training: bool = False) -> gym.Env:
     if training and config.constraint == "lagrangian" and config.setup == "tasks":
         from nm_gym.train.lagrangian import PeakTorqueCost
 
+        # The speed limits are charged against the same fraction as the cap: the env's cost_speed is relative to them.
+        raw = EnvParams.from_kwargs(tasks_base_kwargs(config.env_kwargs)).joint_speed_limits  # "pa10", None, a number or 7
+        speed_limits = None if raw is None else np.broadcast_to(JOINT_SPEED_LIMITS_RAD_S if raw == "pa10" else np.asarray(raw), (len(JOINT_SPEED_LIMITS_RAD_S),))
+        fractional = None if speed_limits is None else [float(v) for v in config.cost_cap_fraction * speed_limits]
         base: gym.Env = PeakTorqueCost(
-            gym.make(config.env_id, **{**config.env_kwargs, "limit_mode": "cost"}),
+            gym.make(config.env_id, **{**config.env_kwargs, "limit_mode": "cost", "joint_speed_limits": fractional}),
             None,
             config.lagrangian_init,
             cap_fraction=config.cost_cap_fraction,

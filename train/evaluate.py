@@ -41,6 +41,12 @@ DEFAULT_JSON = Path("results/learned.json")
 DEFAULT_PARETO = Path("results/pareto.png")
 # Source of a message: these references are computed in this process, never read from a file.
 REFERENCE_SOURCE = "nm_gym.train.references (computed in the evaluated env's physics)"
+TASK_REFERENCE_SOURCE = "nm_gym.baselines.task_references.task_references (the task's CS, NM-3, NM-p* and ramp-aware ceiling, in its env)"
+
+
+def reference_source(ev: Evaluation) -> str:
+    """Where an evaluation's references come from (a task-family agent's are its task's)."""
+    return TASK_REFERENCE_SOURCE if ev.agent.get("setup") == "tasks" else REFERENCE_SOURCE
 
 
 @dataclass
@@ -146,6 +152,8 @@ def evaluate_agent(settings: AgentEvalSettings) -> Evaluation:
             invalid env kwarg.
     """
     agent = load_agent(settings.agent, settings.model_file)
+    if agent.config.setup == "tasks":
+        return evaluate_task_agent(agent, settings)
     env_kwargs = {**agent.config.env_kwargs, **settings.env_kwargs}
     EnvParams.from_kwargs(env_kwargs)
     metrics = agent.evaluate(seed=settings.seed, **settings.env_kwargs).to_dict()
@@ -177,6 +185,55 @@ def evaluate_agent(settings: AgentEvalSettings) -> Evaluation:
     )
 
 
+def evaluate_task_agent(agent: Any, settings: AgentEvalSettings) -> Evaluation:
+    """A task-family agent (set-up ``tasks``) on one task, next to that task's references.
+
+    The task is ``settings.env_kwargs["task"]`` (a :meth:`nm_gym.tasks.Task.to_dict`; other
+    keys are the family env's base arguments). The references are those of
+    :func:`nm_gym.baselines.task_references.task_references` for the task: CS at the study's
+    rate, NM-3 (NM calibrated to the task's cap), NM-p* (the study's p*, ``k`` the largest
+    that keeps every limit of the task's env) and the ramp-aware time-optimal ceiling.
+
+    Raises:
+        NmGymError: no task given, or a bad task.
+    """
+    from nm_gym.baselines.task_references import ReferenceSettings, ceiling_distance_m, study_nm_power, task_references
+    from nm_gym.tasks import Task
+    from nm_gym.train.setups import check_tasks_env_kwargs
+
+    task_dict = settings.env_kwargs.get("task", agent.config.env_kwargs.get("task"))
+    if task_dict is None:
+        raise NmGymError('a task-family agent runs on one task: --env-kwargs \'{"task": {...}}\' (a nm_gym.tasks.Task dict)')
+    env_kwargs = check_tasks_env_kwargs({**agent.config.env_kwargs, **settings.env_kwargs})
+    task = Task.from_dict(task_dict)
+    metrics = agent.evaluate(seed=settings.seed, **settings.env_kwargs).to_dict()
+    p_star = float(study_nm_power().p) if settings.nm_power else None
+    row = task_references(task, ReferenceSettings(ceiling=settings.ceiling, nm_power_p=p_star))
+    refs: dict[str, dict[str, Any]] = {
+        "CS-1": {"rule": "cs", "rate_rad_s": row["cs"]["rate_rad_s"], "b": None, **row["cs"]},
+        "NM-3": {"rule": "nm", "rate_rad_s": None, "b": row["nm3"].get("b"), **row["nm3"].get("in_task_env", row["nm3"])},
+    }
+    nm_p = row.get("nm_power")
+    if nm_p is not None and nm_p.get("k") is not None:
+        refs["NM-p*"] = {"rule": "nm-p", "rate_rad_s": None, "b": None, "p": nm_p["p"], "k": nm_p["k"], **nm_p["in_task_env"]}
+    ceiling = ceiling_distance_m(row) if settings.ceiling else None
+    ratios = {"distance_vs_cs1": metrics["distance_m"] / refs["CS-1"]["distance_m"]}
+    for name, key in (("NM-3", "distance_vs_nm3"), ("NM-p*", "distance_vs_nm_p_star")):
+        if name in refs and refs[name].get("distance_m"):
+            ratios[key] = metrics["distance_m"] / refs[name]["distance_m"]
+    if ceiling:
+        ratios["distance_vs_ramp_aware_ceiling"] = metrics["distance_m"] / ceiling
+    return Evaluation(
+        agent={"name": str(agent.path.name), "setup": agent.config.setup, **metrics},
+        references=refs,
+        ceiling_m=None,
+        ramp_aware_ceiling_m=ceiling,
+        cap={"metric": "peak_joint_torque_nm", "value": task.torque_cap_nm},
+        env_kwargs=env_kwargs,
+        ratios=ratios,
+    )
+
+
 def format_evaluation(ev: Evaluation) -> str:
     """A Markdown table: the agent next to the references and the ceiling."""
     head = "| case | distance [m] | peak joint speed [rad/s] | peak joint torque [N m] | work [J] | max tracking error [m] | min abs det J [m^3] |"
@@ -195,7 +252,7 @@ def format_evaluation(ev: Evaluation) -> str:
     if ev.cap is not None:
         out += f"\n\ncap: {ev.cap['metric']} <= {ev.cap['value']:.6f}; agent's: {ev.agent[ev.cap['metric']]:.6f}"
     out += "\nratios: " + ", ".join(f"{k} = {v:.3f}" for k, v in ev.ratios.items())
-    out += f"\nreferences: {REFERENCE_SOURCE}"
+    out += f"\nreferences: {reference_source(ev)}"
     return out
 
 
@@ -211,7 +268,7 @@ def learned_json(ev: Evaluation) -> dict[str, Any]:
             c: {k: m[k] for k in ("rule", "rate_rad_s", "b", "p", "k", *EPISODE_METRICS) if k in m}
             for c, m in ev.references.items()
         },
-        "reference_source": REFERENCE_SOURCE,
+        "reference_source": reference_source(ev),
         "env_kwargs": ev.env_kwargs,
     }
 
@@ -229,7 +286,7 @@ def add_to_pareto(ev: Evaluation, out: str | Path) -> Path | None:
 
     out = Path(out)
     data = out.parent / "pareto.json"
-    if not data.is_file() or not is_study_physics(ev.env_kwargs):
+    if not data.is_file() or ev.agent.get("setup") == "tasks" or not is_study_physics(ev.env_kwargs):
         return None
     return plot_pareto_from_json(data, out, [ParetoPoint.styled("learned", ev.agent)])
 

@@ -108,6 +108,35 @@ def _nm_power_star(key: str, cap: float) -> tuple[float, float, EpisodeMetrics]:
     return float(best.p), float(best.k), best.metrics
 
 
+@functools.lru_cache(maxsize=16)
+def _nm_power_gain(key: str, p: float, cap: float) -> float:
+    from nm_gym.baselines.calibrate import DEFAULT_TOLERANCE, calibrate_nm_power
+
+    env = make_env(json.loads(key))
+    try:
+        return float(calibrate_nm_power(env, p, "peak-torque", cap / (1.0 + DEFAULT_TOLERANCE)).b)
+    finally:
+        env.close()
+
+
+def nm_power_gain(env_kwargs: Mapping[str, Any], p: float) -> float:
+    """``k`` of NM-p at a fixed ``p`` whose peak joint torque is the cap of ``env_kwargs`` (bracketing calibration, cached).
+
+    :func:`nm_gym.baselines.calibrate.calibrate_nm_power` in the reference physics of
+    ``env_kwargs`` to ``cap / (1 + tolerance)``, the cap being the smallest per-joint
+    ``joint_torque_limits`` (N m).
+
+    Raises:
+        NmGymError: no torque cap, or ``p`` outside [0, 1).
+    """
+    if not (isinstance(p, (int, float)) and 0.0 <= p < 1.0):
+        raise NmGymError(f"p must lie in [0, 1), got {p!r}")
+    limits = EnvParams.from_kwargs(env_kwargs).joint_torque_limits_nm
+    if limits is None:
+        raise NmGymError(f"NM-p needs a torque cap (joint_torque_limits) in env_kwargs, got {dict(env_kwargs)!r}")
+    return _nm_power_gain(_key(env_kwargs), float(p), float(limits.min()))
+
+
 def nm_power_star(env_kwargs: Mapping[str, Any]) -> tuple[float, float, EpisodeMetrics]:
     """``(p*, k*, metrics)`` of NM-p*, the best power law ``k sgn(det J) |det J|^(1-p)`` under the torque cap.
 
