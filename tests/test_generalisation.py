@@ -160,7 +160,7 @@ def test_validation_score_counts_a_task_over_the_cap_as_zero() -> None:
 
 
 @pytest.mark.slow
-def test_protocol_smoke_run_chooses_on_validation_and_reports_test(tmp_path: Path) -> None:
+def test_protocol_smoke_run_chooses_on_validation_and_reports_test(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     settings = GeneralisationSettings(
         seeds=[0, 1],
         total_timesteps=1200,
@@ -182,6 +182,12 @@ def test_protocol_smoke_run_chooses_on_validation_and_reports_test(tmp_path: Pat
         assert row["validation_score"] == best  # chosen on validation
         assert row["test_n_tasks"] == 2 and len(row["test_tasks"]) == 2
         assert [t["task"] for t in row["test_tasks"]] == [t.to_dict() for t in load_task_set("test")[:2]]
+    # --score-run prints the same validation curve for a run directory.
+    capsys.readouterr()
+    assert main(["--score-run", doc["rows"][0]["run_dir"], "--max-tasks", "2"]) == 0
+    printed = capsys.readouterr().out
+    for c in doc["rows"][0]["validation_curve"]:
+        assert f"| {c['timesteps']} | {c['score']:.3f} | {c['under_cap']}/2 |" in printed
     # The shipped agent is the chosen checkpoint of the shipped seed, and evaluates to its test row.
     from nm_gym.train.agent import load_agent
 
@@ -228,3 +234,15 @@ def test_bad_settings_exit_2_before_training(argv: list[str], name: str, tmp_pat
     assert exc.value.code == 2
     assert name in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()
+
+
+def test_base_sweep_scores_scripted_bases_on_validation_tasks_only(capsys: pytest.CaptureFixture[str]) -> None:
+    from nm_gym.train.generalisation import base_sweep
+
+    rows = base_sweep(powers=(0.0, 0.2), fractions=(0.9,), max_tasks=1)
+    assert [(r["p"], r["fraction"]) for r in rows] == [(0.0, 0.9), (0.2, 0.9)]
+    assert all(r["n_tasks"] == 1 and 0.0 <= r["score"] < 3.0 for r in rows)
+    # NM at 0.9 of the task's k is NM a little below that task's NM-3: a score a little below 1.
+    assert 0.8 < rows[0]["score"] < 1.0
+    assert main(["--base-sweep", "--max-tasks", "1"]) == 0
+    assert "| 0.200 | 0.95 |" in capsys.readouterr().out

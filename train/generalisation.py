@@ -56,13 +56,21 @@ DEFAULT_AGENTS_DIR = Path(__file__).resolve().parent / "agents" / "generalist"
 DEFAULT_REFERENCES = "results/task_references_{set}.json"
 DEFAULT_TOTAL_TIMESTEPS = 300_000
 DEFAULT_CHECKPOINT_EVERY = 50_000
-# The PPO fields of the generalisation runs on top of the PPOConfig defaults (the shipped
-# recipe: PPO-Lagrangian on the NM-p* residual): the task family, 8 envs per policy call
+# The PPO fields of the generalisation runs on top of the PPOConfig defaults (PPO-Lagrangian
+# on an NM-p residual): the task family; the base NM-p at p = 0.2 and 0.95 x each task's k
+# (the best of p in {0, 0.1, 0.2, 0.3, p*} x fraction in {0.9, 0.95} as a scripted schedule on
+# the validation tasks: ``--base-sweep``); the cost against 0.94 x the cap and the speed
+# limits (a pilot run, seed 100, scored on the validation tasks: 24/24 under the cap at
+# 150k-250k steps against 20-24 with 0.97); 8 envs per policy call
 # (nm_gym.train.throughput: a small network's per-call overhead is half a step's time with
-# 2 envs), no periodic evaluation on drawn tasks (the validation tasks score the checkpoints).
+# 2 envs); no periodic evaluation on drawn tasks (the validation tasks score the checkpoints).
 DEFAULT_CONFIG: dict[str, Any] = {
     "setup": "tasks",
     "env_id": nm_gym.PATH_TRACKING_ENV_ID,
+    "nm_base": "nm-p",
+    "nm_power_p": 0.2,
+    "nm_gain_fraction": 0.95,
+    "cost_cap_fraction": 0.94,
     "n_envs": 8,
     "n_steps": 300,
     "eval_freq": 0,
@@ -259,6 +267,30 @@ def candidates(run_dir: Path) -> list[tuple[int, str, str]]:
     return sorted(out)
 
 
+def score_checkpoints(run_dir: str | Path, refs: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Every checkpoint of a run (and its final model) scored on the tasks of ``refs``: ``timesteps``, ``score``, ``under_cap``, ``n_tasks``."""
+    from nm_gym.train.agent import load_agent
+
+    run = Path(run_dir)
+    if not (run / "config.json").is_file():
+        raise NmGymError(f"{str(run)!r} is not a run directory (no config.json)")
+    curve = []
+    for steps, model_file, stats_file in candidates(run):
+        agent = load_agent(run, model_file, stats_file)
+        episodes = evaluate_on_tasks(agent, [r["task"] for r in refs])
+        curve.append(
+            {
+                "timesteps": steps,
+                "model": model_file,
+                "stats": stats_file,
+                "score": validation_score(episodes, refs),
+                "under_cap": int(sum(e["under_cap"] for e in episodes)),
+                "n_tasks": len(episodes),
+            }
+        )
+    return curve
+
+
 def run_seed(settings_dict: dict[str, Any], seed: int) -> dict[str, Any]:
     """Train one seed, choose its checkpoint on the validation tasks, evaluate it on the test tasks (a JSON-ready row)."""
     from nm_gym.train.agent import load_agent
@@ -270,18 +302,9 @@ def run_seed(settings_dict: dict[str, Any], seed: int) -> dict[str, Any]:
     t0 = time.perf_counter()
     result = train(seed_config(settings, seed))
     train_s = time.perf_counter() - t0
-    curve = []
-    best: tuple[float, int, str, str] | None = None
-    for steps, model_file, stats_file in candidates(result.run_dir):
-        agent = load_agent(result.run_dir, model_file, stats_file)
-        episodes = evaluate_on_tasks(agent, [r["task"] for r in val_refs])
-        score = validation_score(episodes, val_refs)
-        under = sum(e["under_cap"] for e in episodes)
-        curve.append({"timesteps": steps, "score": score, "under_cap": under, "n_tasks": len(episodes)})
-        if best is None or score >= best[0]:
-            best = (score, steps, model_file, stats_file)
-    assert best is not None  # the final model is always a candidate
-    score, steps, model_file, stats_file = best
+    curve = score_checkpoints(result.run_dir, val_refs)
+    best = max(curve, key=lambda c: (c["score"], c["timesteps"]))  # ties: the later checkpoint
+    score, steps, model_file, stats_file = best["score"], best["timesteps"], best["model"], best["stats"]
     agent = load_agent(result.run_dir, model_file, stats_file)
     tests = task_rows(evaluate_on_tasks(agent, [r["task"] for r in test_refs]), test_refs)
     from nm_gym.train.protocol import training_violations
@@ -374,9 +397,18 @@ def summarise(rows: list[dict[str, Any]], settings: GeneralisationSettings, conf
         },
         "selection": "per seed, the checkpoint of the highest validation score: median over validation tasks of learned / NM-3, 0 for a task over its cap or a limit",
         "statistics": "IQM = scipy.stats.trim_mean(x, 0.25); 95 % percentile bootstrap over seeds (scipy.stats.bootstrap); all_runs_*: IQM of every (seed, task) ratio, stratified bootstrap over seeds within tasks",
-        "settings": {k: v for k, v in asdict(settings).items() if k not in ("out", "figure")},
+        "settings": {k: _portable(v) if k == "agents_dir" else v for k, v in asdict(settings).items() if k not in ("out", "figure")},
         "config": dict(config),
     }
+
+
+def _portable(path: str) -> str:
+    """``path`` relative to the working directory when it lies inside it (no machine paths in results)."""
+    p = Path(path)
+    try:
+        return str(p.resolve().relative_to(Path.cwd().resolve())) if p.is_absolute() else path
+    except ValueError:
+        return path
 
 
 def plot(doc: Mapping[str, Any], out: str | Path) -> Path:
@@ -541,6 +573,48 @@ def run_generalisation(settings: GeneralisationSettings, show_progress: bool = T
     return doc
 
 
+# The scripted schedules --base-sweep compares on the validation tasks.
+BASE_SWEEP_POWERS = (0.0, 0.1, 0.2, 0.3, 0.40419122345911335)
+BASE_SWEEP_FRACTIONS = (0.9, 0.95)
+
+
+def base_sweep(
+    powers: Sequence[float] = BASE_SWEEP_POWERS,
+    fractions: Sequence[float] = BASE_SWEEP_FRACTIONS,
+    references: str = DEFAULT_REFERENCES,
+    max_tasks: int = 0,
+) -> list[dict[str, Any]]:
+    """The residual's candidate bases as scripted schedules on the validation tasks (never the test tasks).
+
+    For each ``p`` and fraction: NM-p at ``fraction`` x each task's probe-calibrated ``k``
+    (:func:`nm_gym.train.references.task_nm_power_gain`, as the residual's zero action) run
+    once in each validation task's env; the score is :func:`validation_score` (median
+    learned/NM-3, 0 for a task over a limit).
+    """
+    from nm_gym.baselines.policies import NaturalMotionPower
+    from nm_gym.baselines.rollout import make_env, rollout
+    from nm_gym.envs.circle_tracking import LIMIT_FLAGS
+    from nm_gym.tasks import Task
+    from nm_gym.train.references import task_nm_power_gain
+
+    refs = load_references(references, "validation", max_tasks)
+    out = []
+    for p in powers:
+        for fraction in fractions:
+            episodes = []
+            for ref in refs:
+                task = Task.from_dict(ref["task"])
+                env = make_env(task.env_kwargs())
+                try:
+                    m = rollout(env, NaturalMotionPower.from_env(env, fraction * task_nm_power_gain(ref["task"], p), p)).metrics.to_dict()
+                finally:
+                    env.close()
+                kept = not any(m.get(flag) for flag in LIMIT_FLAGS)
+                episodes.append({**m, "under_cap": bool(kept and m["peak_joint_torque_nm"] <= task.torque_cap_nm)})
+            out.append({"p": p, "fraction": fraction, "score": validation_score(episodes, refs), "under_cap": sum(e["under_cap"] for e in episodes), "n_tasks": len(episodes)})
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command line of ``python -m nm_gym.train.generalisation``."""
     d = GeneralisationSettings()
@@ -557,6 +631,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--references", default=d.references, help="task references files, {set} = validation / test")
     p.add_argument("--max-tasks", type=int, default=d.max_tasks, help="only the first N tasks of each set (0: all)")
     p.add_argument("--n-resamples", type=int, default=d.n_resamples, help="bootstrap resamples")
+    p.add_argument("--base-sweep", action="store_true", help="only print the candidate bases (scripted NM-p) scored on the validation tasks")
+    p.add_argument("--score-run", default="", help="only score a run directory's checkpoints on the validation tasks and print them")
     return p
 
 
@@ -566,6 +642,26 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.score_run:
+        try:
+            curve = score_checkpoints(args.score_run, load_references(args.references, "validation", args.max_tasks))
+        except NmGymError as exc:
+            parser.error(str(exc))
+        print("| checkpoint [steps] | validation score (median learned/NM-3, 0 over a limit) | validation tasks under the cap |")
+        print("|---|---|---|")
+        for c in curve:
+            print(f"| {c['timesteps']} | {c['score']:.3f} | {c['under_cap']}/{c['n_tasks']} |")
+        return 0
+    if args.base_sweep:
+        try:
+            rows = base_sweep(references=args.references, max_tasks=args.max_tasks)
+        except NmGymError as exc:
+            parser.error(str(exc))
+        print("| p | fraction of each task's k | validation score (median NM-p/NM-3, 0 over a limit) | tasks under the cap |")
+        print("|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['p']:.3f} | {r['fraction']} | {r['score']:.3f} | {r['under_cap']}/{r['n_tasks']} |")
+        return 0
     try:
         try:
             config = json.loads(args.config)
