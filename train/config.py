@@ -52,7 +52,8 @@ class TrainConfig:
 
     Attributes:
         algo: ``"ppo"`` or ``"sac"`` (set by the subclass).
-        setup: training set-up (:data:`SETUP_NAMES`, :func:`nm_gym.train.setups.setup_env_kwargs`).
+        setup: training set-up (:data:`SETUP_NAMES`, :func:`nm_gym.train.setups.setup_env_kwargs`);
+            ``"tasks"`` goes with ``env_id`` :data:`TASKS_ENV_ID` (the task family) and only with it.
         env_id: Gymnasium id of the env.
         env_kwargs: env kwargs on top of the set-up's (``config.json`` stores the resolved ones).
         command_step_rad_s: ``increment``/``target``: largest command change per control step (rad/s); 0: the env's action.

@@ -166,7 +166,7 @@ def load_references(template: str, name: str, max_tasks: int = 0) -> list[dict[s
     tasks = load_task_set(name)
     if max_tasks:
         tasks = tasks[:max_tasks]
-    rows = {row["task"] and json.dumps(row["task"], sort_keys=True): row for row in doc.get("tasks", [])}
+    rows = {json.dumps(row["task"], sort_keys=True): row for row in doc.get("tasks", [])}
     out = []
     for task in tasks:
         row = rows.get(json.dumps(task.to_dict(), sort_keys=True))

@@ -5,6 +5,9 @@
   peak torque, measured by a CS-1 run (the NM-3 comparison).
 * ``matched-speed``: the same under a peak-joint-speed cap equal to CS-1's peak joint
   speed (the NM-2 comparison).
+* ``tasks``: the task family ``nm_gym/PA10PathTracking-v0``, every episode a new task with
+  its own torque cap and the matched-torque reward (:data:`nm_gym.tasks.TASK_REWARD_KWARGS`);
+  the env kwargs are the family env's (``distribution``, ``task``, base env arguments).
 
 In the matched set-ups the reward is the distance alone (``w_distance=1``, other weights
 0); crossing the cap ends the episode and charges ``violation_penalty``
