@@ -182,6 +182,12 @@ def test_protocol_smoke_run_chooses_on_validation_and_reports_test(tmp_path: Pat
         assert row["validation_score"] == best  # chosen on validation
         assert row["test_n_tasks"] == 2 and len(row["test_tasks"]) == 2
         assert [t["task"] for t in row["test_tasks"]] == [t.to_dict() for t in load_task_set("test")[:2]]
+    # --show prints the tables of the results file; a file that is not one exits 2.
+    capsys.readouterr()
+    assert main(["--show", settings.out]) == 0
+    assert f"median seed {doc['median_seed']['seed']}:" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["--show", settings.figure])
     # --score-run prints the same validation curve for a run directory.
     capsys.readouterr()
     assert main(["--score-run", doc["rows"][0]["run_dir"], "--max-tasks", "2"]) == 0

@@ -500,6 +500,14 @@ def format_summary(doc: Mapping[str, Any]) -> str:
                 f"{name}: IQM {agg['iqm']:.3f} [{agg['iqm_ci'][0]:.3f}, {agg['iqm_ci'][1]:.3f}] "
                 f"(95 % stratified bootstrap CI, {agg['n_seeds']} seeds x {agg['n_tasks']} tasks)"
             )
+    missed = {
+        r["seed"]: [(i, round(t["peak_joint_torque_nm"] / t["cap"], 3)) for i, t in enumerate(r["test_tasks"]) if not t["under_cap"]]
+        for r in doc["rows"]
+    }
+    lines.append(
+        "test tasks over the cap or a limit (task index, peak torque / cap), per seed: "
+        + "; ".join(f"{seed}: {items if items else 'none'}" for seed, items in missed.items())
+    )
     m = doc["median_seed"]
     lines.append(
         f"median seed {m['seed']}: test median learned/NM-3 {m['test_median_vs_nm3']:.3f}, "
@@ -633,6 +641,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-resamples", type=int, default=d.n_resamples, help="bootstrap resamples")
     p.add_argument("--base-sweep", action="store_true", help="only print the candidate bases (scripted NM-p) scored on the validation tasks")
     p.add_argument("--score-run", default="", help="only score a run directory's checkpoints on the validation tasks and print them")
+    p.add_argument("--show", default="", help="only print the tables of an existing results JSON (e.g. results/rl_generalisation.json)")
     return p
 
 
@@ -642,6 +651,15 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.show:
+        path = Path(args.show)
+        if not path.is_file():
+            parser.error(f"--show: no results file {str(path)!r}")
+        try:
+            print(format_summary(json.loads(path.read_text())))
+        except (ValueError, KeyError, TypeError) as exc:  # bad JSON or text, or another file's keys
+            parser.error(f"--show: {str(path)!r} is not a generalisation results file ({type(exc).__name__}: {exc})")
+        return 0
     if args.score_run:
         try:
             curve = score_checkpoints(args.score_run, load_references(args.references, "validation", args.max_tasks))
