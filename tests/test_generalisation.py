@@ -231,6 +231,7 @@ def test_protocol_smoke_run_chooses_on_validation_and_reports_test(tmp_path: Pat
         (["--config", '{"seed": 1}'], "seed"),
         (["--config", '{"setup": "matched-torque", "env_id": "nm_gym/PA10CircleTracking-v0"}'], "tasks"),
         (["--references", "refs.json"], "references"),
+        (["--address", "ray://x:10001"], "address"),
         (["--references", "/nonexistent/{set}.json"], "task references"),
     ],
 )

@@ -39,9 +39,7 @@ import re
 import shutil
 import time
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -89,7 +87,9 @@ class GeneralisationSettings:
         total_timesteps: env steps per seed.
         checkpoint_every: env steps between the checkpoints the validation tasks score.
         config: PPO config fields on top of the PPOConfig defaults; default :data:`DEFAULT_CONFIG`.
-        workers: seeds trained at once (a local process pool).
+        workers: seeds trained at once (local backend).
+        backend: ``"local"`` (process pool) or ``"ray"`` (Ray tasks; the ``sweeps`` extra).
+        address: Ray cluster address (empty: a local ``ray.init()``).
         runs_dir: parent of the seeds' run directories.
         out: the JSON results file.
         figure: the PNG (empty: none).
@@ -104,6 +104,8 @@ class GeneralisationSettings:
     checkpoint_every: int = DEFAULT_CHECKPOINT_EVERY
     config: dict[str, Any] = field(default_factory=lambda: dict(DEFAULT_CONFIG))
     workers: int = 2
+    backend: str = "local"
+    address: str = ""
     runs_dir: str = "runs/generalisation"
     out: str = str(DEFAULT_OUT)
     figure: str = str(DEFAULT_FIGURE)
@@ -120,6 +122,12 @@ class GeneralisationSettings:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise NmGymError(f"{name} must be an integer >= 1, got {value!r}")
+        from nm_gym.train.protocol import BACKENDS
+
+        if self.backend not in BACKENDS:
+            raise NmGymError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.address and self.backend != "ray":
+            raise NmGymError(f"address is a Ray cluster's; it needs backend ray, got backend {self.backend!r}")
         if isinstance(self.max_tasks, bool) or not isinstance(self.max_tasks, int) or self.max_tasks < 0:
             raise NmGymError(f"max_tasks must be an integer >= 0, got {self.max_tasks!r}")
         if "{set}" not in self.references:
@@ -518,15 +526,9 @@ def format_summary(doc: Mapping[str, Any]) -> str:
 
 
 def _run_all(settings: GeneralisationSettings, progress: Callable[[dict[str, Any]], None]) -> list[dict[str, Any]]:
-    payload = asdict(settings)
-    rows: list[dict[str, Any]] = []
-    with ProcessPoolExecutor(max_workers=min(settings.workers, len(settings.seeds)), mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(run_seed, payload, s) for s in settings.seeds]
-        for future in as_completed(futures):
-            row = future.result()
-            rows.append(row)
-            progress(row)
-    return rows
+    from nm_gym.train.protocol import run_seeds
+
+    return run_seeds(run_seed, asdict(settings), settings.seeds, progress, settings.workers, settings.backend, settings.address)
 
 
 def run_generalisation(settings: GeneralisationSettings, show_progress: bool = True) -> dict[str, Any]:
@@ -631,7 +633,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--total-timesteps", type=int, default=d.total_timesteps, help="env steps per seed")
     p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="env steps between scored checkpoints")
     p.add_argument("--config", default="{}", help="PPO config fields on top of DEFAULT_CONFIG and the PPOConfig defaults, as JSON")
-    p.add_argument("--workers", type=int, default=d.workers, help="seeds at once")
+    p.add_argument("--workers", type=int, default=d.workers, help="seeds at once (local backend)")
+    p.add_argument("--backend", choices=("local", "ray"), default=d.backend, help="local process pool or Ray tasks")
+    p.add_argument("--address", default=d.address, help="Ray cluster address (empty: local ray.init())")
     p.add_argument("--runs-dir", default=d.runs_dir, help="parent of the seeds' run directories")
     p.add_argument("--out", default=d.out, help="results JSON")
     p.add_argument("--figure", default=d.figure, help="figure PNG ('' for none)")
@@ -693,6 +697,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             checkpoint_every=args.checkpoint_every,
             config={**DEFAULT_CONFIG, **config},
             workers=args.workers,
+            backend=args.backend,
+            address=args.address,
             runs_dir=args.runs_dir,
             out=args.out,
             figure=args.figure,

@@ -376,30 +376,50 @@ def ship_seeds(rows: Sequence[Mapping[str, Any]], agents_dir: str | Path, defaul
     return root
 
 
-def _run_all(settings: ProtocolSettings, progress: Callable[[dict[str, Any]], None]) -> list[dict[str, Any]]:
-    payload = asdict(settings)
+def run_seeds(
+    fn: Callable[[dict[str, Any], int], dict[str, Any]],
+    payload: dict[str, Any],
+    seeds: Sequence[int],
+    progress: Callable[[dict[str, Any]], None],
+    workers: int = 2,
+    backend: str = "local",
+    address: str = "",
+) -> list[dict[str, Any]]:
+    """``fn(payload, seed)`` for every seed on a local process pool or as Ray tasks; rows in completion order.
+
+    ``fn`` must be a module-level function of plain (picklable) arguments. ``backend``
+    ``"local"``: ``workers`` spawned processes; ``"ray"``: one Ray task per seed (1 CPU
+    each) on the cluster at ``address`` (empty: a local ``ray.init()``).
+
+    Raises:
+        NmGymError: ``backend`` ray without the ray package.
+    """
     rows: list[dict[str, Any]] = []
-    if settings.backend == "ray":
+    if backend == "ray":
         try:
             import ray
         except ImportError:
             raise NmGymError("backend ray needs the ray package: pip install 'nm-gym[sweeps]'") from None
-        ray.init(address=settings.address or None, ignore_reinit_error=True, include_dashboard=False, log_to_driver=False)
-        remote = ray.remote(num_cpus=1)(run_seed)
-        pending = [remote.remote(payload, s) for s in settings.seeds]
+        ray.init(address=address or None, ignore_reinit_error=True, include_dashboard=False, log_to_driver=False)
+        remote = ray.remote(num_cpus=1)(fn)
+        pending = [remote.remote(payload, s) for s in seeds]
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             row = ray.get(done[0])
             rows.append(row)
             progress(row)
         return rows
-    with ProcessPoolExecutor(max_workers=min(settings.workers, len(settings.seeds)), mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(run_seed, payload, s) for s in settings.seeds]
+    with ProcessPoolExecutor(max_workers=min(workers, len(seeds)), mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(fn, payload, s) for s in seeds]
         for future in as_completed(futures):
             row = future.result()
             rows.append(row)
             progress(row)
     return rows
+
+
+def _run_all(settings: ProtocolSettings, progress: Callable[[dict[str, Any]], None]) -> list[dict[str, Any]]:
+    return run_seeds(run_seed, asdict(settings), settings.seeds, progress, settings.workers, settings.backend, settings.address)
 
 
 def run_protocol(settings: ProtocolSettings, show_progress: bool = True) -> dict[str, Any]:
