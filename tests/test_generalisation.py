@@ -253,3 +253,12 @@ def test_base_sweep_scores_scripted_bases_on_validation_tasks_only(capsys: pytes
     assert 0.8 < rows[0]["score"] < 1.0
     assert main(["--base-sweep", "--max-tasks", "1"]) == 0
     assert "| 0.200 | 0.95 |" in capsys.readouterr().out
+
+
+def test_results_hold_no_machine_path_for_the_agents_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from nm_gym.train.protocol import portable_path
+
+    monkeypatch.chdir(tmp_path)
+    assert portable_path(str(tmp_path / "train" / "agents" / "x")) == "train/agents/x"
+    assert portable_path("train/agents/x") == "train/agents/x"
+    assert portable_path("/elsewhere/agents") == "/elsewhere/agents"  # outside the working directory: kept

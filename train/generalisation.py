@@ -371,7 +371,7 @@ def lower_median_seed(rows: Sequence[Mapping[str, Any]], key: str) -> int:
 
 def summarise(rows: list[dict[str, Any]], settings: GeneralisationSettings, config: Mapping[str, Any]) -> dict[str, Any]:
     """The JSON document: rows, aggregates, the median and shipped seeds, settings, config."""
-    from nm_gym.train.protocol import aggregate
+    from nm_gym.train.protocol import aggregate, portable_path
 
     rows = sorted(rows, key=lambda r: r["seed"])
     aggregates: dict[str, Any] = {}
@@ -405,18 +405,10 @@ def summarise(rows: list[dict[str, Any]], settings: GeneralisationSettings, conf
         },
         "selection": "per seed, the checkpoint of the highest validation score: median over validation tasks of learned / NM-3, 0 for a task over its cap or a limit",
         "statistics": "IQM = scipy.stats.trim_mean(x, 0.25); 95 % percentile bootstrap over seeds (scipy.stats.bootstrap); all_runs_*: IQM of every (seed, task) ratio, stratified bootstrap over seeds within tasks",
-        "settings": {k: _portable(v) if k == "agents_dir" else v for k, v in asdict(settings).items() if k not in ("out", "figure")},
+        "settings": {k: portable_path(v) if k == "agents_dir" else v for k, v in asdict(settings).items() if k not in ("out", "figure")},
         "config": dict(config),
     }
 
-
-def _portable(path: str) -> str:
-    """``path`` relative to the working directory when it lies inside it (no machine paths in results)."""
-    p = Path(path)
-    try:
-        return str(p.resolve().relative_to(Path.cwd().resolve())) if p.is_absolute() else path
-    except ValueError:
-        return path
 
 
 def plot(doc: Mapping[str, Any], out: str | Path) -> Path:

@@ -293,6 +293,15 @@ def references(env_kwargs: Mapping[str, Any], cap: float | None, want_ceiling: b
     return refs
 
 
+def portable_path(path: str) -> str:
+    """``path`` relative to the working directory when it is absolute and inside it (results hold no machine paths)."""
+    p = Path(path)
+    try:
+        return str(p.resolve().relative_to(Path.cwd().resolve())) if p.is_absolute() else path
+    except ValueError:
+        return path
+
+
 def summarise(rows: list[dict[str, Any]], refs: Mapping[str, Any], settings: ProtocolSettings, config: Mapping[str, Any]) -> dict[str, Any]:
     """The JSON document: the rows, the references and the aggregates."""
     rows = sorted(rows, key=lambda r: r["seed"])
@@ -307,7 +316,7 @@ def summarise(rows: list[dict[str, Any]], refs: Mapping[str, Any], settings: Pro
         "references": dict(refs),
         "default_seed": default_seed(rows),
         "default_rule": "lower median of the final models' evaluated distance (rank (n - 1) // 2 ascending)",
-        "settings": {k: v for k, v in asdict(settings).items() if k not in ("out", "figure")},
+        "settings": {k: portable_path(v) if k == "agents_dir" else v for k, v in asdict(settings).items() if k not in ("out", "figure")},
         "config": dict(config),
         "curves": {str(r["seed"]): r["curve"] for r in rows},
         "statistics": "IQM = scipy.stats.trim_mean(x, 0.25); 95 % percentile bootstrap over seeds (scipy.stats.bootstrap)",
