@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str | None, str]] = {
     "plots": ("nm_gym.train.plots", "train", "a run's training curve"),
     "zoo": ("nm_gym.train.zoo", "train", "write the rl-zoo3 hyperparameter files"),
     "protocol": ("nm_gym.train.protocol", "train", "train N seeds, evaluate their final models, IQM with CIs"),
+    "safety-layer": ("nm_gym.train.safety", "train", "the one-step safety layer alone and under the generalisation protocol's checkpoints"),
     "generalise": ("nm_gym.train.generalisation", "train", "train N seeds on the task family, choose on validation tasks, report test tasks"),
 }
 

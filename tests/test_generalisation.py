@@ -188,6 +188,15 @@ def test_protocol_smoke_run_chooses_on_validation_and_reports_test(tmp_path: Pat
     assert f"median seed {doc['median_seed']['seed']}:" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         main(["--show", settings.figure])
+    # The safety layer's measurement reads the seeds' chosen checkpoints from the results file.
+    from nm_gym.train import safety
+
+    capsys.readouterr()
+    assert safety.main(["--results", settings.out, "--max-tasks", "1", "--margins", "0"]) == 0
+    printed = capsys.readouterr().out
+    assert "layer alone, full speed" in printed and all(f"| {r['seed']} | {r['chosen_timesteps']} |" in printed for r in doc["rows"])
+    with pytest.raises(SystemExit):
+        safety.main(["--results", settings.out, "--margins", "0.7"])
     # --score-run prints the same validation curve for a run directory.
     capsys.readouterr()
     assert main(["--score-run", doc["rows"][0]["run_dir"], "--max-tasks", "2"]) == 0

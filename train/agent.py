@@ -68,12 +68,16 @@ class LoadedAgent:
         """SB3 ``predict`` on the raw env observation (one (23,) or a batch (n, 23))."""
         return self.model.predict(self.normalize_obs(observation), state, episode_start, deterministic)
 
-    def make_env(self, **env_kwargs: Any) -> gym.Env:
-        """The env the agent acts in: its config's env kwargs (``env_kwargs`` on top) and wrapper."""
+    def make_env(self, safety_margin: float | None = None, **env_kwargs: Any) -> gym.Env:
+        """The env the agent acts in: its config's env kwargs (``env_kwargs`` on top) and wrapper.
+
+        ``safety_margin``: with the one-step safety layer under the wrapper
+        (:class:`nm_gym.train.safety.LimitShield`); ``None``: without.
+        """
         config = self.config
         if env_kwargs:
             config = type(config)(**{**config.to_dict(), "env_kwargs": {**config.env_kwargs, **env_kwargs}})
-        return make_agent_env(config)
+        return make_agent_env(config, safety_margin=safety_margin)
 
     def evaluate(self, seed: int = 0, **env_kwargs: Any) -> EpisodeMetrics:
         """Metrics of one deterministic episode in :meth:`make_env`."""

@@ -95,7 +95,7 @@ def resolve_config(config: TrainConfig) -> TrainConfig:
     return make_config(config.algo, overrides, base=config)
 
 
-def make_agent_env(config: TrainConfig, training: bool = False) -> gym.Env:
+def make_agent_env(config: TrainConfig, training: bool = False, safety_margin: float | None = None) -> gym.Env:
     """One env as the agent of ``config`` sees it: the (resolved) env kwargs and its action wrapper.
 
     Args:
@@ -104,6 +104,9 @@ def make_agent_env(config: TrainConfig, training: bool = False) -> gym.Env:
             without the torque termination, behind :class:`nm_gym.train.lagrangian.PeakTorqueCost`
             (cost against ``cost_cap_fraction`` x the set-up's cap); evaluation envs
             (``training=False``) always keep the set-up's cap as a termination.
+        safety_margin: put :class:`nm_gym.train.safety.LimitShield` (the one-step safety
+            layer, keeping ``1 - safety_margin`` of the limits) between the env and the
+            action wrapper; ``None``: no layer.
     """
     if config.command_mode.startswith("nm-residual") and config.nm_gain_rad_s_m3 <= 0.0:
         raise NmGymError("nm-residual needs a resolved nm_gain_rad_s_m3 (see resolve_config)")
@@ -141,6 +144,10 @@ def make_agent_env(config: TrainConfig, training: bool = False) -> gym.Env:
         )
     else:
         base = gym.make(config.env_id, **config.env_kwargs)
+    if safety_margin is not None:
+        from nm_gym.train.safety import LimitShield
+
+        base = LimitShield(base, margin=safety_margin)
     return wrap_env(
         base,
         config.command_step_rad_s,

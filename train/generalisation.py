@@ -186,20 +186,23 @@ def load_references(template: str, name: str, max_tasks: int = 0) -> list[dict[s
 
 
 # -- evaluation on a task set --------------------------------------------------------------------
-def evaluate_on_tasks(agent: Any, tasks: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+def evaluate_on_tasks(agent: Any, tasks: Sequence[Mapping[str, Any]], safety_margin: float | None = None) -> list[dict[str, Any]]:
     """One deterministic episode of ``agent`` on each task, all tasks stepped together (one policy call per step).
 
     Each task runs in the agent's own env pinned to it (``task=``; each task's cap ends
-    the episode, as in every comparison). Returns per task the episode metrics and
-    ``under_cap``: no limit ended it and its peak joint torque is <= the task's cap.
+    the episode, as in every comparison), with the one-step safety layer if
+    ``safety_margin`` is given. Returns per task the episode metrics, ``under_cap`` (no
+    limit ended it and its peak joint torque is <= the task's cap) and
+    ``shield_steps`` (steps whose command the layer changed).
     """
     from nm_gym.baselines.rollout import EpisodeMetrics
     from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 
-    envs = [agent.make_env(task=dict(task)) for task in tasks]
+    envs = [agent.make_env(safety_margin=safety_margin, task=dict(task)) for task in tasks]
     try:
         obs = [env.reset(seed=0)[0] for env in envs]
         steps = [0] * len(envs)
+        shielded = [0] * len(envs)
         metrics: list[Any] = [None] * len(envs)
         live = list(range(len(envs)))
         while live:
@@ -208,6 +211,7 @@ def evaluate_on_tasks(agent: Any, tasks: Sequence[Mapping[str, Any]]) -> list[di
             for j, i in enumerate(live):
                 obs[i], _, terminated, truncated, info = envs[i].step(actions[j])
                 steps[i] += 1
+                shielded[i] += bool(info.get("shield_active", False))
                 if terminated or truncated:
                     metrics[i] = EpisodeMetrics.from_info(info, steps[i], terminated, truncated)
                 else:
@@ -217,10 +221,10 @@ def evaluate_on_tasks(agent: Any, tasks: Sequence[Mapping[str, Any]]) -> list[di
         for env in envs:
             env.close()
     rows = []
-    for task, m in zip(tasks, metrics):
+    for task, m, n_shielded in zip(tasks, metrics, shielded):
         d = m.to_dict()
         kept = not any(d.get(flag) for flag in LIMIT_FLAGS)
-        rows.append({**d, "under_cap": bool(kept and d["peak_joint_torque_nm"] <= task["torque_cap_nm"])})
+        rows.append({**d, "under_cap": bool(kept and d["peak_joint_torque_nm"] <= task["torque_cap_nm"]), "shield_steps": n_shielded})
     return rows
 
 
