@@ -11,6 +11,11 @@ by :mod:`nm_gym.train.references` (cached in-process). The ceiling is
 joint speed and torque limits and ``max_path_rate``); it is a rest-to-rest plan
 *without* the env's quintic start/stop ramp, so it bounds the ramped task loosely.
 
+A task-family agent (set-up ``tasks``, e.g. ``--agent generalist``) runs on the one task
+``--env-kwargs '{"task": {...}}'`` names (a :meth:`nm_gym.tasks.Task.to_dict`), next to
+that task's CS, NM-3, NM-p* and ramp-aware ceiling
+(:func:`nm_gym.baselines.task_references.task_references`); its JSON has the same keys.
+
 In the agent's own task the result goes to ``results/learned.json`` (the metric keys
 of :data:`nm_gym.envs.circle_tracking.EPISODE_METRICS`) and ``results/pareto.png`` is
 redrawn from the reproduction's ``results/pareto.json`` with the learned point; with
