@@ -647,7 +647,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry; returns 0, or exits 2 on bad input."""
-    from nm_gym.train.protocol import parse_seeds
+    from nm_gym.train.protocol import parse_config, parse_seeds
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -681,17 +681,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"| {r['p']:.3f} | {r['fraction']} | {r['score']:.3f} | {r['under_cap']}/{r['n_tasks']} |")
         return 0
     try:
-        try:
-            config = json.loads(args.config)
-        except json.JSONDecodeError as exc:
-            raise NmGymError(f"--config is not valid JSON ({exc}): {args.config!r}") from None
-        if not isinstance(config, dict):
-            raise NmGymError(f"--config must be a JSON object of PPO config fields, got {args.config!r}")
         settings = GeneralisationSettings(
             seeds=parse_seeds(args.seeds),
             total_timesteps=args.total_timesteps,
             checkpoint_every=args.checkpoint_every,
-            config={**DEFAULT_CONFIG, **config},
+            config={**DEFAULT_CONFIG, **parse_config(args.config)},
             workers=args.workers,
             backend=args.backend,
             address=args.address,

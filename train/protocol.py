@@ -496,6 +496,21 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
+def parse_config(text: str) -> dict[str, Any]:
+    """``--config``: a JSON object of PPO config fields.
+
+    Raises:
+        NmGymError: not JSON, or not an object, naming the text.
+    """
+    try:
+        config = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise NmGymError(f"--config is not valid JSON ({exc}): {text!r}") from None
+    if not isinstance(config, dict):
+        raise NmGymError(f"--config must be a JSON object of PPO config fields, got {text!r}")
+    return config
+
+
 def format_summary(doc: Mapping[str, Any]) -> str:
     """A Markdown table of the rows and the aggregates."""
     refs = doc["references"]
@@ -543,16 +558,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        try:
-            config = json.loads(args.config)
-        except json.JSONDecodeError as exc:
-            raise NmGymError(f"--config is not valid JSON ({exc}): {args.config!r}") from None
-        if not isinstance(config, dict):
-            raise NmGymError(f"--config must be a JSON object of PPO config fields, got {args.config!r}")
         settings = ProtocolSettings(
             seeds=parse_seeds(args.seeds),
             total_timesteps=args.total_timesteps,
-            config=config,
+            config=parse_config(args.config),
             workers=args.workers,
             backend=args.backend,
             address=args.address,
