@@ -164,7 +164,7 @@ def load_references(template: str, name: str, max_tasks: int = 0) -> list[dict[s
     Raises:
         NmGymError: the file is missing, incomplete, or its tasks are not the set's.
     """
-    from nm_gym.baselines.task_references import nm_power_distance_m
+    from nm_gym.baselines.task_references import nm3_distance_m, nm_power_distance_m
     from nm_gym.tasks import load_task_set
 
     path = Path(template.format(set=name))
@@ -180,8 +180,7 @@ def load_references(template: str, name: str, max_tasks: int = 0) -> list[dict[s
         row = rows.get(json.dumps(task.to_dict(), sort_keys=True))
         if row is None:
             raise NmGymError(f"{str(path)!r} has no references of task {task.to_dict()}: rerun nm-gym task-references --set {name} --out {path}")
-        nm3 = row["nm3"]["distance_m"] if row["nm3"].get("b") is not None else None
-        out.append({"task": task.to_dict(), "NM-3_m": nm3, "NM-p*_m": nm_power_distance_m(row)})
+        out.append({"task": task.to_dict(), "NM-3_m": nm3_distance_m(row), "NM-p*_m": nm_power_distance_m(row)})
     return out
 
 
@@ -196,7 +195,7 @@ def evaluate_on_tasks(agent: Any, tasks: Sequence[Mapping[str, Any]], safety_mar
     ``shield_steps`` (steps whose command the layer changed).
     """
     from nm_gym.baselines.rollout import EpisodeMetrics
-    from nm_gym.envs.circle_tracking import LIMIT_FLAGS
+    from nm_gym.baselines.task_references import limit_flag
 
     envs = [agent.make_env(safety_margin=safety_margin, task=dict(task)) for task in tasks]
     try:
@@ -222,9 +221,7 @@ def evaluate_on_tasks(agent: Any, tasks: Sequence[Mapping[str, Any]], safety_mar
             env.close()
     rows = []
     for task, m, n_shielded in zip(tasks, metrics, shielded):
-        d = m.to_dict()
-        kept = not any(d.get(flag) for flag in LIMIT_FLAGS)
-        rows.append({**d, "under_cap": bool(kept and d["peak_joint_torque_nm"] <= task["torque_cap_nm"]), "shield_steps": n_shielded})
+        rows.append({**m.to_dict(), "under_cap": limit_flag(m, task["torque_cap_nm"]) is None, "shield_steps": n_shielded})
     return rows
 
 
@@ -599,7 +596,7 @@ def base_sweep(
     """
     from nm_gym.baselines.policies import NaturalMotionPower
     from nm_gym.baselines.rollout import make_env, rollout
-    from nm_gym.envs.circle_tracking import LIMIT_FLAGS
+    from nm_gym.baselines.task_references import limit_flag
     from nm_gym.tasks import Task
     from nm_gym.train.references import task_nm_power_gain
 
@@ -612,11 +609,10 @@ def base_sweep(
                 task = Task.from_dict(ref["task"])
                 env = make_env(task.env_kwargs())
                 try:
-                    m = rollout(env, NaturalMotionPower.from_env(env, fraction * task_nm_power_gain(ref["task"], p), p)).metrics.to_dict()
+                    m = rollout(env, NaturalMotionPower.from_env(env, fraction * task_nm_power_gain(ref["task"], p), p)).metrics
                 finally:
                     env.close()
-                kept = not any(m.get(flag) for flag in LIMIT_FLAGS)
-                episodes.append({**m, "under_cap": bool(kept and m["peak_joint_torque_nm"] <= task.torque_cap_nm)})
+                episodes.append({**m.to_dict(), "under_cap": limit_flag(m, task.torque_cap_nm) is None})
             out.append({"p": p, "fraction": fraction, "score": validation_score(episodes, refs), "under_cap": sum(e["under_cap"] for e in episodes), "n_tasks": len(episodes)})
     return out
 

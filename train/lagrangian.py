@@ -131,10 +131,9 @@ class PeakTorqueCost(gym.Wrapper):
             raise NmGymError(f"cap_nm must be a finite torque > 0 (N m) or None (each task's), got {cap_nm!r}")
         if not (isinstance(cap_fraction, (int, float)) and 0.0 < cap_fraction <= 1.0):
             raise NmGymError(f"cap_fraction must lie in (0, 1], got {cap_fraction!r}")
-        params = getattr(env.unwrapped, "params", None)
-        self._cost_mode = params is not None and params.limit_mode == "cost"
-        limits = getattr(env.unwrapped, "torque_limits", None) if params is None else params.joint_torque_limits_nm
-        if not self._cost_mode and limits is not None:
+        params = env.unwrapped.params  # both nm_gym envs (the family's: the current task's base env)
+        self._cost_mode = params.limit_mode == "cost"
+        if not self._cost_mode and params.joint_torque_limits_nm is not None:
             raise NmGymError('PeakTorqueCost needs the env\'s joint_torque_limits off (None) or limit_mode="cost": the cap is the cost\'s')
         self.fixed_cap_nm = None if cap_nm is None else float(cap_nm)
         self.cap_fraction = float(cap_fraction)

@@ -44,6 +44,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import shutil
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -197,14 +198,14 @@ def run_seed(settings_dict: dict[str, Any], seed: int) -> dict[str, Any]:
     t0 = time.perf_counter()
     result = train(seed_config(settings, seed))
     wall_s = time.perf_counter() - t0
+    from nm_gym.baselines.task_references import limit_flag
+
     agent = load_agent(result.run_dir)  # model.zip: the final model
-    metrics = agent.evaluate(seed=0).to_dict()
+    episode = agent.evaluate(seed=0)
+    metrics = episode.to_dict()
     cap = cap_of(agent.config.setup, agent.config.env_kwargs)
     cap_value = None if cap is None else cap[1]
-    from nm_gym.envs.circle_tracking import LIMIT_FLAGS
-
-    kept_limits = not any(metrics.get(flag) for flag in LIMIT_FLAGS)
-    under_cap = kept_limits and (cap_value is None or metrics["peak_joint_torque_nm"] <= cap_value)
+    under_cap = limit_flag(episode, math.inf if cap_value is None else cap_value) is None
     return {
         "seed": seed,
         "distance_m": float(metrics["distance_m"]),

@@ -195,10 +195,9 @@ def task_nm_power_gain(task: Mapping[str, Any], p: float, base_kwargs: Mapping[s
     peak joint speeds ``w_i`` gives ``k_1 = k_0 min(sqrt(cap / tau_0), min_i(limit_i / w_i))``
     (the env's joint speed limits, ``base_kwargs``' or the PA-10's). From NM-p starting at CS-1's rate (:func:`nm_gym.baselines.calibrate.initial_k_guess`),
     probes run until ``k`` changes by less than :data:`TASK_GAIN_RTOL` (at most
-    :data:`TASK_GAIN_MAX_PROBES`). On the validation tasks one probe lands within 1 % of the
-    bracketing calibration's ``k`` (:func:`nm_gym.baselines.calibrate.calibrate_nm_power`) in 13 of
-    14 tasks (the other at +69 %, which the second probe corrects). The reported
-    per-task NM-p* references use the bracketing calibration, not this.
+    :data:`TASK_GAIN_MAX_PROBES`); a test holds the result's run at the cap or a speed
+    limit within 5 %. The reported per-task NM-p* references use the bracketing
+    calibration (:func:`nm_gym.baselines.calibrate.calibrate_nm_power`), not this.
 
     Args:
         task: a :meth:`nm_gym.tasks.Task.to_dict` (``info["task"]`` of the task family).

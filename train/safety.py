@@ -48,8 +48,10 @@ DEFAULT_BISECTIONS = 8
 # first. Near P the velocity terms of the torque can oppose the acceleration's, so the
 # command that keeps the cap may lie above the previous one as well as below.
 GRID_CUTS = (0.002, 0.005, 0.01, 0.02, 0.03, 0.05, 0.08, 0.12, 0.2, 0.35, 0.5, 0.75, 1.0)
-# The ends a projection tries to avoid (the duration end is not one).
-_AVOIDED = ("singular", "joint_speed_limit", "joint_torque_limit", "joint_position_limit", "tracking_error_limit")
+# The ends a trial step is refused for by their flags; the torque and speed limits are
+# checked on the step's own peaks instead (under limit_mode "cost" their flags mean
+# "crossed at least once so far").
+_REFUSED_ENDS = ("singular", "joint_position_limit", "tracking_error_limit")
 
 StepResult = tuple[NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]
 
@@ -122,7 +124,7 @@ class LimitShield(gym.Wrapper):
 
     def _keeps(self, base: PA10CircleTrackingEnv, info: dict[str, Any]) -> bool:
         """The trial step ended on no avoided limit and its own peaks keep ``1 - margin`` of the limits."""
-        if any(info.get(flag) for flag in _AVOIDED if flag not in ("joint_speed_limit", "joint_torque_limit")):
+        if any(info.get(flag) for flag in _REFUSED_ENDS):
             return False
         m, scale = base.tracker.metrics, 1.0 - self.margin
         torque = base._torque_limits if self.torque_cap_nm is None else (self.torque_cap_nm, [self.torque_cap_nm] * len(m.interval_peak_torques_nm))
