@@ -270,7 +270,7 @@ def candidates(run_dir: Path) -> list[tuple[int, str, str]]:
             n = int(m.group(1))
             out.append((n, f"checkpoints/{path.name}", f"checkpoints/model_vecnormalize_{n}_steps.pkl"))
     summary = json.loads((run_dir / "summary.json").read_text())
-    final = int(summary.get("timesteps", summary.get("steps", 0)))
+    final = int(summary["timesteps"])
     if all(n != final for n, _, _ in out):
         out.append((final, "model.zip", "vecnormalize.pkl"))
     return sorted(out)
