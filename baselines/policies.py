@@ -99,7 +99,14 @@ class _ScriptedPolicy:
 
     @staticmethod
     def _mapping_of(env: Any) -> dict[str, Any]:
+        """The env's action map (rad/s); refuses the adjugate mode, whose action is a gain, not a path rate."""
         params = getattr(env, "unwrapped", env).params
+        if params.inverse_kinematics == "adjugate":
+            raise NmGymError(
+                'the scripted policies command a path rate (rad/s); with inverse_kinematics="adjugate" the action is '
+                "the natural-motion gain b ((rad/s)/m^3): give the env a constant action env.unwrapped.rate_to_action(b) "
+                "instead (nm_gym.baselines.nm_at_p does)"
+            )
         return {"max_path_rate": params.max_path_rate, "signed_rate": params.signed_rate}
 
 

@@ -126,6 +126,16 @@ def test_policies_reject_bad_observation_shape() -> None:
         NaturalMotion(1.0).predict(np.zeros(22))
 
 
+def test_rate_policies_refuse_the_adjugate_mode_whose_action_is_a_gain() -> None:
+    env = make_env({"inverse_kinematics": "adjugate", "duration": 5.0, "ramp_time": 1.0})
+    try:
+        for make in (lambda: ConstantSpeed.from_env(env, 0.3), lambda: NaturalMotion.from_env(env, 12.0)):
+            with pytest.raises(NmGymError, match="adjugate"):
+                make()
+    finally:
+        env.close()
+
+
 # -- rollout ------------------------------------------------------------------------------------
 def test_rollout_series_start_at_reset_and_match_metrics(short_env) -> None:
     ep = rollout(short_env, ConstantSpeed.from_env(short_env, 0.3), record_tip=True)
