@@ -129,3 +129,56 @@ def test_tiny_protocol_on_ray_trains_and_ships_every_seed(tmp_path: Path) -> Non
     assert [r["seed"] for r in doc["rows"]] == [0, 1] and all(r["steps"] == 256 for r in doc["rows"])
     assert all((tmp_path / "agents" / str(r["seed"]) / "model.zip").is_file() for r in doc["rows"])
     assert json.loads((tmp_path / "rl_protocol.json").read_text())["settings"]["backend"] == "ray"
+
+
+_SLEEPER = '''
+import os, time
+from pathlib import Path
+
+def sleeper(payload, seed):
+    Path(payload["dir"], f"{os.getpid()}.pid").write_text(str(seed))
+    time.sleep(120)
+    return {"seed": seed}
+'''
+
+
+def test_a_terminated_run_leaves_no_worker_training(tmp_path: Path) -> None:
+    """SIGTERM to a run stops its pool: no worker goes on with queued seeds (the runs directory stays as it was)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    (tmp_path / "sleeper_mod.py").write_text(_SLEEPER)
+    script = (
+        "import sys; sys.path.insert(0, sys.argv[1]); import sleeper_mod; from nm_gym.train.protocol import run_seeds; "
+        "run_seeds(sleeper_mod.sleeper, {'dir': sys.argv[1]}, [0, 1, 2, 3], lambda row: None, workers=2)"
+    )
+    env = {**os.environ, "PYTHONPATH": str(tmp_path) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    parent = subprocess.Popen([sys.executable, "-c", script, str(tmp_path)], env=env)
+    try:
+        deadline = time.monotonic() + 60
+        while len(list(tmp_path.glob("*.pid"))) < 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        workers = [int(p.stem) for p in tmp_path.glob("*.pid")]
+        assert len(workers) == 2
+        parent.send_signal(signal.SIGTERM)
+        assert parent.wait(timeout=30) != 0
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+
+    def alive(pid: int) -> bool:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        return True
+
+    deadline = time.monotonic() + 10
+    while any(alive(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(alive(pid) for pid in workers)
+    time.sleep(1.0)
+    assert len(list(tmp_path.glob("*.pid"))) == 2  # no queued seed started after the signal

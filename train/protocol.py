@@ -46,9 +46,9 @@ import csv
 import json
 import math
 import shutil
+import signal
 import time
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from multiprocessing import get_context
 from pathlib import Path
@@ -419,13 +419,40 @@ def run_seeds(
             rows.append(row)
             progress(row)
         return rows
-    with ProcessPoolExecutor(max_workers=min(workers, len(seeds)), mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(fn, payload, s) for s in seeds]
-        for future in as_completed(futures):
-            row = future.result()
+    # A pool whose workers die with the run: on an error, Ctrl-C or SIGTERM the pool is
+    # terminated, so no worker goes on training queued seeds into the runs directory.
+    pool = get_context("spawn").Pool(processes=min(workers, len(seeds)), maxtasksperchild=1)
+    previous = _raise_on_sigterm()
+    try:
+        for row in pool.imap_unordered(_call_seed, [(fn, payload, s) for s in seeds]):
             rows.append(row)
             progress(row)
+        pool.close()
+    except BaseException:
+        pool.terminate()
+        raise
+    finally:
+        pool.join()
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     return rows
+
+
+def _call_seed(args: tuple[Callable[[dict[str, Any], int], dict[str, Any]], dict[str, Any], int]) -> dict[str, Any]:
+    fn, payload, seed = args
+    return fn(payload, seed)
+
+
+def _raise_on_sigterm() -> Any:
+    """Turn SIGTERM into KeyboardInterrupt (main thread only); returns the previous handler, or None."""
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    try:
+        return signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread
+        return None
 
 
 def _run_all(settings: ProtocolSettings, progress: Callable[[dict[str, Any]], None]) -> list[dict[str, Any]]:
