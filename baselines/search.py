@@ -16,7 +16,8 @@ The score of an episode is its distance (Metres) if it is *feasible*: it ran the
 duration without any of the env's limits and its peak joint torque is at most the cap
 (CS-1's peak torque by default); otherwise ``-1 - max(peak / cap - 1, 0)``, below any
 feasible episode. The search starts from NM-p at ``p = 0.5`` with ``k`` giving CS-1's
-start rate, and the Fourier terms at 0. The env is deterministic, so the best feasible
+start rate, and the Fourier terms at 0, or from a given NM-p (``--initial-k``,
+``--initial-p``: a warm start, e.g. at NM-p*). The env is deterministic, so the best feasible
 episode seen is the search's result; nothing is re-run or tuned afterwards.
 
 Command line (tqdm progress, JSON result)::
@@ -58,6 +59,9 @@ class SearchSettings:
         elite_fraction: share of each generation the distribution is refitted to.
         initial_std: the first generation's spread of every parameter (log k, p, a_j, b_j).
         min_std: a floor on the spread (keeps the search exploring).
+        initial_k: the first generation's mean ``k`` ((rad/s) / m^(3 (1 - p))); ``None``:
+            the ``k`` giving CS-1's start rate at ``initial_p``.
+        initial_p: the first generation's mean ``p`` in [0, 1].
         cap_nm: the peak torque cap (N m); ``None``: CS-1's in this env.
         env_kwargs: env keyword arguments (empty: the study's settings).
         out: where to write the result JSON, if anywhere.
@@ -70,6 +74,8 @@ class SearchSettings:
     elite_fraction: float = 0.25
     initial_std: float = 0.3
     min_std: float = 0.02
+    initial_k: float | None = None
+    initial_p: float = 0.5
     cap_nm: float | None = None
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     out: Path | None = None
@@ -89,6 +95,12 @@ class SearchSettings:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
                 raise NmGymError(f"{name} must be a positive finite number, got {value!r}")
+        if self.initial_k is not None and not (
+            isinstance(self.initial_k, (int, float)) and math.isfinite(self.initial_k) and self.initial_k > 0.0
+        ):
+            raise NmGymError(f"initial_k must be None or a positive finite number, got {self.initial_k!r}")
+        if not (isinstance(self.initial_p, (int, float)) and 0.0 <= self.initial_p <= 1.0):
+            raise NmGymError(f"initial_p must lie in [0, 1], got {self.initial_p!r}")
         if self.cap_nm is not None and not (
             isinstance(self.cap_nm, (int, float)) and math.isfinite(self.cap_nm) and self.cap_nm > 0.0
         ):
@@ -227,7 +239,8 @@ def run_search(settings: SearchSettings, *, progress: bool = True) -> SearchResu
         if cap is None:
             cap = rollout(env, ConstantSpeed.from_env(env, STUDY_CS_RATE_RAD_S)).metrics.peak_joint_torque_nm
         mean = np.zeros(settings.dim)
-        mean[0], mean[1] = math.log(initial_k_guess(env, STUDY_CS_RATE_RAD_S, 0.5)), 0.5
+        k0 = settings.initial_k if settings.initial_k is not None else initial_k_guess(env, STUDY_CS_RATE_RAD_S, settings.initial_p)
+        mean[0], mean[1] = math.log(k0), settings.initial_p
         std = np.full(settings.dim, settings.initial_std)
         n_elite = max(1, round(settings.elite_fraction * settings.population))
         best_score, best_theta, best_metrics = -math.inf, None, None
@@ -270,6 +283,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=d.seed, help="random seed (default %(default)s)")
     parser.add_argument("--fourier", type=int, default=d.n_fourier, help="Fourier terms J (default %(default)s)")
     parser.add_argument("--population", type=int, default=d.population, help="episodes per generation")
+    parser.add_argument("--initial-k", type=float, default=None, help="first generation's mean k (default: CS-1's start rate)")
+    parser.add_argument("--initial-p", type=float, default=d.initial_p, help="first generation's mean p (default %(default)s)")
+    parser.add_argument("--initial-std", type=float, default=d.initial_std, help="first generation's spread (default %(default)s)")
     parser.add_argument("--cap", type=float, default=None, help="peak torque cap (N m; default: CS-1's in this env)")
     parser.add_argument("--env-kwargs", default=None, help="JSON object of env keyword arguments")
     parser.add_argument("--out", default=None, help="write the result JSON here (checked before the run)")
@@ -288,6 +304,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             seed=args.seed,
             n_fourier=args.fourier,
             population=args.population,
+            initial_std=args.initial_std,
+            initial_k=args.initial_k,
+            initial_p=args.initial_p,
             cap_nm=args.cap,
             env_kwargs=dict(env_kwargs),
             out=None if args.out is None else check_output_file("--out", args.out),

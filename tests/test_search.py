@@ -117,7 +117,24 @@ def test_search_rejects_bad_arguments(argv: list[str], needle: str, capsys) -> N
     assert needle in capsys.readouterr().err
 
 
+def test_warm_start_draws_the_first_generation_around_the_given_nm_p() -> None:
+    from nm_gym.baselines.policies import NaturalMotionPower
+
+    warm = dataclasses.replace(TINY, budget=3, initial_k=2.0, initial_p=0.3, initial_std=1e-9, min_std=1e-9, cap_nm=10.0)
+    result = run_search(warm, progress=False)
+    env = make_env(TINY_ENV)
+    try:
+        nm_p = rollout(env, NaturalMotionPower.from_env(env, 2.0, 0.3)).metrics
+    finally:
+        env.close()
+    assert result.best_theta[:2] == pytest.approx([np.log(2.0), 0.3], abs=1e-6)
+    assert result.best_distance_m == pytest.approx(nm_p.distance_m, rel=1e-6)
+
+
 def test_settings_reject_bad_values() -> None:
+    for field_name, value in (("initial_k", 0.0), ("initial_k", float("nan")), ("initial_p", 1.5)):
+        with pytest.raises(NmGymError, match=field_name):
+            SearchSettings(**{field_name: value})
     with pytest.raises(NmGymError, match="elite_fraction"):
         SearchSettings(elite_fraction=0.9)
     with pytest.raises(NmGymError, match="initial_std"):
