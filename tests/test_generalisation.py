@@ -19,6 +19,7 @@ from nm_gym.train.config import make_config
 from nm_gym.train.core import make_agent_env, resolve_config
 from nm_gym.train.generalisation import (
     GeneralisationSettings,
+    choose_checkpoint,
     evaluate_on_tasks,
     lower_median_seed,
     main,
@@ -177,9 +178,13 @@ def test_protocol_smoke_run_chooses_on_validation_and_reports_test(tmp_path: Pat
     assert json.loads(Path(settings.out).read_text())["median_seed"] == doc["median_seed"]
     assert Path(settings.figure).is_file()
     for row in doc["rows"]:
-        assert [c["timesteps"] for c in row["validation_curve"]] == [600, 1200]
-        best = max(c["score"] for c in row["validation_curve"])
-        assert row["validation_score"] == best  # chosen on validation
+        curve = row["validation_curve"]
+        assert [c["timesteps"] for c in curve] == [600, 1200]
+        # Chosen on validation, feasible first: no checkpoint keeps more tasks under the cap,
+        # and none that keeps as many scores higher.
+        most = max(c["under_cap"] for c in curve)
+        assert row["validation_under_cap"] == most
+        assert row["validation_score"] == max(c["score"] for c in curve if c["under_cap"] == most)
         assert row["test_n_tasks"] == 2 and len(row["test_tasks"]) == 2
         assert [t["task"] for t in row["test_tasks"]] == [t.to_dict() for t in load_task_set("test")[:2]]
     # --show prints the tables of the results file; a file that is not one exits 2.
@@ -230,6 +235,47 @@ def test_protocol_smoke_run_chooses_on_validation_and_reports_test(tmp_path: Pat
     assert exc.value.code == 2
 
 
+def test_checkpoint_selection_puts_the_cap_first_or_takes_the_best_score() -> None:
+    curve = [
+        {"timesteps": 50, "score": 1.30, "under_cap": 22, "n_tasks": 24},
+        {"timesteps": 100, "score": 1.10, "under_cap": 24, "n_tasks": 24},
+        {"timesteps": 150, "score": 1.20, "under_cap": 24, "n_tasks": 24},
+        {"timesteps": 200, "score": 1.30, "under_cap": 23, "n_tasks": 24},
+        {"timesteps": 250, "score": 1.20, "under_cap": 24, "n_tasks": 24},
+    ]
+    assert choose_checkpoint(curve, "feasible-first")["timesteps"] == 250  # most under the cap, best score, later
+    assert choose_checkpoint(curve, "score")["timesteps"] == 200  # best score, later
+    with pytest.raises(NmGymError, match="selection"):
+        choose_checkpoint(curve, "best")
+    with pytest.raises(NmGymError, match="no checkpoint"):
+        choose_checkpoint([], "score")
+
+
+@pytest.mark.slow
+def test_validation_only_run_scores_checkpoints_and_runs_no_test_episode(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # Only the validation references exist: a run that needed the test set would stop.
+    refs = tmp_path / "refs_{set}.json"
+    Path(str(refs).format(set="validation")).write_text((Path(__file__).resolve().parent.parent / "results" / "task_references_validation.json").read_text())
+    out = tmp_path / "pilot.json"
+    argv = [
+        "--validation-only", "--references", str(refs), "--seeds", "0,1", "--total-timesteps", "600", "--checkpoint-every", "300", "--max-tasks", "2",
+        "--config", json.dumps({**TASKS_CONFIG, "n_envs": 1, "n_steps": 300, "batch_size": 300, "n_epochs": 1}),
+        "--runs-dir", str(tmp_path / "runs"), "--out", str(out), "--figure", str(tmp_path / "f.png"),
+        "--agents-dir", str(tmp_path / "agent"), "--workers", "1",
+    ]  # fmt: skip
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    doc = json.loads(out.read_text())
+    assert doc["validation_only"] is True and doc["settings"]["selection"] == "feasible-first"
+    assert not (tmp_path / "f.png").exists() and not (tmp_path / "agent").exists()
+    for row in doc["rows"]:
+        assert not any(k.startswith("test") for k in row)
+        assert row["chosen_timesteps"] == choose_checkpoint(row["validation_curve"], "feasible-first")["timesteps"]
+        assert f"| {row['seed']} | " in printed
+    assert "no test episode was run" in printed
+    assert main(["--show", str(out)]) == 0
+
+
 @pytest.mark.parametrize(
     ("argv", "name"),
     [
@@ -271,3 +317,4 @@ def test_results_hold_no_machine_path_for_the_agents_dir(tmp_path: Path, monkeyp
     assert portable_path(str(tmp_path / "train" / "agents" / "x")) == "train/agents/x"
     assert portable_path("train/agents/x") == "train/agents/x"
     assert portable_path("/elsewhere/agents") == "/elsewhere/agents"  # outside the working directory: kept
+

@@ -10,8 +10,10 @@ seed:
    deterministic episode on each **validation** task (``nm_gym/tasks/validation.json``);
    its score is the median over tasks of ``learned / NM-3`` (that task's NM-3), a task
    whose episode breaks a limit or the cap scoring 0;
-2. the checkpoint of the highest score (ties: the later one) is the seed's model, chosen
-   without a test episode;
+2. the seed's model is chosen without a test episode, by ``selection``: ``feasible-first``
+   (the default) takes the checkpoint with the most validation tasks under their cap and
+   limits, then the highest score, then the later one; ``score`` (the first run's rule)
+   takes the highest score, then the later one;
 3. that model runs once on each **test** task (``nm_gym/tasks/test.json``): per task the
    distance, peak torque, whether it kept the cap and its limits, ``learned / NM-3`` and
    ``learned / NM-p*`` (NM-p* at the study's p*, ``k`` recalibrated to the task's cap).
@@ -25,6 +27,9 @@ stratified bootstrap (seeds resampled within each task, as rliable's; Agarwal et
 2021). The *median seed* is the lower median of the per-seed test medians of
 ``learned / NM-3``; the shipped agent (``train/agents/generalist``) is the seed of the lower
 median *validation* score, so no test episode picks it.
+
+``--validation-only`` stops after step 2 (no test episode): the tool for choosing a
+configuration on the validation tasks before the test tasks are run.
 
 Writes ``results/rl_generalisation.json`` (one row per seed, its validation curve, every
 test task's figures, the aggregates, the settings and the resolved config) and
@@ -74,6 +79,12 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "eval_freq": 0,
     "tensorboard": False,
 }
+# How a seed's checkpoint is chosen on the validation tasks (choose_checkpoint).
+SELECTIONS = ("feasible-first", "score")
+SELECTION_RULES = {
+    "feasible-first": "per seed, the checkpoint with the most validation tasks under their cap and limits, then the highest validation score (median over validation tasks of learned / NM-3, 0 for a task over its cap or a limit), then the later one",
+    "score": "per seed, the checkpoint of the highest validation score: median over validation tasks of learned / NM-3, 0 for a task over its cap or a limit",
+}
 AGENT_FILES = ("model.zip", "vecnormalize.pkl", "config.json")
 _BOOKKEEPING = ("seed", "total_timesteps", "runs_dir", "run_name", "progress_bar", "algo", "checkpoint_freq")
 
@@ -97,6 +108,10 @@ class GeneralisationSettings:
         references: the task references files, ``{set}`` standing for ``validation`` / ``test``.
         max_tasks: use only the first N tasks of each set (0: all; smoke runs).
         n_resamples: bootstrap resamples.
+        selection: how each seed's checkpoint is chosen on the validation tasks, one of
+            :data:`SELECTIONS` (:func:`choose_checkpoint`).
+        validation_only: train and score the checkpoints on the validation tasks only (no
+            test episode, no shipped agent): for choosing a configuration.
     """
 
     seeds: list[int] = field(default_factory=lambda: list(range(8)))
@@ -113,6 +128,8 @@ class GeneralisationSettings:
     references: str = DEFAULT_REFERENCES
     max_tasks: int = 0
     n_resamples: int = 10_000
+    selection: str = "feasible-first"
+    validation_only: bool = False
 
     def validate(self) -> None:
         """Raise :class:`NmGymError` naming a bad setting (before any training)."""
@@ -126,6 +143,8 @@ class GeneralisationSettings:
 
         if self.backend not in BACKENDS:
             raise NmGymError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.selection not in SELECTIONS:
+            raise NmGymError(f"selection must be one of {SELECTIONS}, got {self.selection!r}")
         if self.address and self.backend != "ray":
             raise NmGymError(f"address is a Ray cluster's; it needs backend ray, got backend {self.backend!r}")
         if isinstance(self.max_tasks, bool) or not isinstance(self.max_tasks, int) or self.max_tasks < 0:
@@ -300,42 +319,68 @@ def score_checkpoints(run_dir: str | Path, refs: Sequence[Mapping[str, Any]]) ->
     return curve
 
 
+def choose_checkpoint(curve: Sequence[Mapping[str, Any]], selection: str) -> Mapping[str, Any]:
+    """The checkpoint of a validation curve (:func:`score_checkpoints`) that ``selection`` picks.
+
+    ``feasible-first``: most validation tasks under the cap, then score, then the later;
+    ``score``: score, then the later.
+    """
+    if not curve:
+        raise NmGymError("no checkpoint to choose from (the run saved none)")
+    if selection == "feasible-first":
+        return max(curve, key=lambda c: (c["under_cap"], c["score"], c["timesteps"]))
+    if selection == "score":
+        return max(curve, key=lambda c: (c["score"], c["timesteps"]))
+    raise NmGymError(f"selection must be one of {SELECTIONS}, got {selection!r}")
+
+
 def run_seed(settings_dict: dict[str, Any], seed: int) -> dict[str, Any]:
-    """Train one seed, choose its checkpoint on the validation tasks, evaluate it on the test tasks (a JSON-ready row)."""
+    """Train one seed, choose its checkpoint on the validation tasks, evaluate it on the test tasks (a JSON-ready row).
+
+    With ``validation_only`` the row stops at the choice: no test field, no test episode.
+    """
     from nm_gym.train.agent import load_agent
     from nm_gym.train.core import train
 
     settings = GeneralisationSettings(**settings_dict)
     val_refs = load_references(settings.references, "validation", settings.max_tasks)
-    test_refs = load_references(settings.references, "test", settings.max_tasks)
+    test_refs = [] if settings.validation_only else load_references(settings.references, "test", settings.max_tasks)
     t0 = time.perf_counter()
     result = train(seed_config(settings, seed))
     train_s = time.perf_counter() - t0
     curve = score_checkpoints(result.run_dir, val_refs)
-    best = max(curve, key=lambda c: (c["score"], c["timesteps"]))  # ties: the later checkpoint
+    best = choose_checkpoint(curve, settings.selection)
     score, steps, model_file, stats_file = best["score"], best["timesteps"], best["model"], best["stats"]
-    agent = load_agent(result.run_dir, model_file, stats_file)
-    tests = task_rows(evaluate_on_tasks(agent, [r["task"] for r in test_refs]), test_refs)
     from nm_gym.train.protocol import training_violations
 
-    return {
+    row: dict[str, Any] = {
         "seed": seed,
         "chosen_timesteps": steps,
         "chosen_model": model_file,
         "chosen_stats": stats_file,
         "validation_score": score,
-        "test_median_vs_nm3": _median([t["vs_nm3"] for t in tests]),
-        "test_median_vs_nm_p_star": _median([t["vs_nm_p_star"] for t in tests]),
-        "test_under_cap": int(sum(t["under_cap"] for t in tests)),
-        "test_n_tasks": len(tests),
+        "validation_under_cap": best["under_cap"],
+        "validation_n_tasks": best["n_tasks"],
         "violations": training_violations(result.run_dir),
         "train_s": train_s,
-        "wall_s": time.perf_counter() - t0,
         "steps": int(result.timesteps),
         "run_dir": str(result.run_dir),
         "validation_curve": curve,
-        "test_tasks": tests,
     }
+    if not settings.validation_only:
+        agent = load_agent(result.run_dir, model_file, stats_file)
+        tests = task_rows(evaluate_on_tasks(agent, [r["task"] for r in test_refs]), test_refs)
+        row.update(
+            {
+                "test_median_vs_nm3": _median([t["vs_nm3"] for t in tests]),
+                "test_median_vs_nm_p_star": _median([t["vs_nm_p_star"] for t in tests]),
+                "test_under_cap": int(sum(t["under_cap"] for t in tests)),
+                "test_n_tasks": len(tests),
+                "test_tasks": tests,
+            }
+        )
+    row["wall_s"] = time.perf_counter() - t0
+    return row
 
 
 # -- aggregates ------------------------------------------------------------------------------------
@@ -375,6 +420,15 @@ def summarise(rows: list[dict[str, Any]], settings: GeneralisationSettings, conf
     from nm_gym.train.protocol import aggregate, portable_path
 
     rows = sorted(rows, key=lambda r: r["seed"])
+    settings_doc = {k: portable_path(v) if k == "agents_dir" else v for k, v in asdict(settings).items() if k not in ("out", "figure")}
+    if settings.validation_only:
+        return {
+            "rows": rows,
+            "validation_only": True,
+            "selection": SELECTION_RULES[settings.selection],
+            "settings": settings_doc,
+            "config": dict(config),
+        }
     aggregates: dict[str, Any] = {}
     for name, key, per_task in (
         ("test_median_vs_nm3", "test_median_vs_nm3", "vs_nm3"),
@@ -404,9 +458,9 @@ def summarise(rows: list[dict[str, Any]], settings: GeneralisationSettings, conf
             "seed": lower_median_seed(rows, "validation_score"),
             "rule": "lower median of the chosen checkpoints' validation scores (no test episode picks it)",
         },
-        "selection": "per seed, the checkpoint of the highest validation score: median over validation tasks of learned / NM-3, 0 for a task over its cap or a limit",
+        "selection": SELECTION_RULES[settings.selection],
         "statistics": "IQM = scipy.stats.trim_mean(x, 0.25); 95 % percentile bootstrap over seeds (scipy.stats.bootstrap); all_runs_*: IQM of every (seed, task) ratio, stratified bootstrap over seeds within tasks",
-        "settings": {k: portable_path(v) if k == "agents_dir" else v for k, v in asdict(settings).items() if k not in ("out", "figure")},
+        "settings": settings_doc,
         "config": dict(config),
     }
 
@@ -477,16 +531,44 @@ def ship(row: Mapping[str, Any], agents_dir: str | Path) -> Path:
     return root
 
 
-def format_summary(doc: Mapping[str, Any]) -> str:
-    """A Markdown table of the seeds and the aggregates."""
+def format_validation_summary(doc: Mapping[str, Any]) -> str:
+    """A Markdown table of a ``--validation-only`` run: each seed's validation curve and its chosen checkpoint."""
     lines = [
-        "| seed | chosen at [steps] | validation score | test median learned/NM-3 | test median learned/NM-p* | test tasks under cap | train [s] |",
-        "|---|---|---|---|---|---|---|",
+        "| seed | validation curve ([k steps] score, tasks under cap) | chosen at [steps] | validation score | validation tasks under cap | train [s] |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in doc["rows"]:
+        curve = ", ".join(f"[{c['timesteps'] // 1000}k] {c['score']:.3f} {c['under_cap']}" for c in r["validation_curve"])
+        lines.append(
+            f"| {r['seed']} | {curve} | {r['chosen_timesteps']} | {r['validation_score']:.3f} | "
+            f"{r['validation_under_cap']}/{r['validation_n_tasks']} | {r['train_s']:.0f} |"
+        )
+    curves = [c for r in doc["rows"] for c in r["validation_curve"]]
+    full = sum(c["under_cap"] == c["n_tasks"] for c in curves)
+    lines.append("")
+    lines.append(
+        f"checkpoints with every validation task under the cap: {full}/{len(curves)}; "
+        f"mean share of validation tasks under the cap over all checkpoints: {np.mean([c['under_cap'] / c['n_tasks'] for c in curves]):.3f}; "
+        f"chosen checkpoints' validation scores: median {np.median([r['validation_score'] for r in doc['rows']]):.3f} "
+        f"(selection: {doc['selection']}); no test episode was run"
+    )
+    return "\n".join(lines)
+
+
+def format_summary(doc: Mapping[str, Any]) -> str:
+    """A Markdown table of the seeds and the aggregates (of either kind of run)."""
+    if doc.get("validation_only"):
+        return format_validation_summary(doc)
+    lines = [
+        "| seed | chosen at [steps] | validation score | validation tasks under cap | test median learned/NM-3 | test median learned/NM-p* | test tasks under cap | train [s] |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
     for r in doc["rows"]:
+        chosen = next(c for c in r["validation_curve"] if c["timesteps"] == r["chosen_timesteps"])
         lines.append(
-            f"| {r['seed']} | {r['chosen_timesteps']} | {r['validation_score']:.3f} | {fmt(r['test_median_vs_nm3'])} | "
+            f"| {r['seed']} | {r['chosen_timesteps']} | {r['validation_score']:.3f} | {chosen['under_cap']}/{chosen['n_tasks']} | "
+            f"{fmt(r['test_median_vs_nm3'])} | "
             f"{fmt(r['test_median_vs_nm_p_star'])} | {r['test_under_cap']}/{r['test_n_tasks']} | {r['train_s']:.0f} |"
         )
     lines.append("")
@@ -509,6 +591,7 @@ def format_summary(doc: Mapping[str, Any]) -> str:
         "test tasks over the cap or a limit (task index, peak torque / cap), per seed: "
         + "; ".join(f"{seed}: {items if items else 'none'}" for seed, items in missed.items())
     )
+    lines.append(f"selection: {doc['selection']}")
     m = doc["median_seed"]
     lines.append(
         f"median seed {m['seed']}: test median learned/NM-3 {m['test_median_vs_nm3']:.3f}, "
@@ -537,15 +620,21 @@ def run_generalisation(settings: GeneralisationSettings, show_progress: bool = T
 
     settings.validate()
     check_output_file("--out", settings.out)
-    if settings.figure:
+    if settings.figure and not settings.validation_only:
         check_output_file("--figure", settings.figure)
-    for name in ("validation", "test"):
+    for name in ("validation",) if settings.validation_only else ("validation", "test"):
         load_references(settings.references, name, settings.max_tasks)  # missing references fail before training
     resolved = resolve_config(seed_config(settings, settings.seeds[0]))
     bar = tqdm(total=len(settings.seeds), desc="seeds", unit="seed", disable=not show_progress)
 
     def progress(row: dict[str, Any]) -> None:
         bar.update(1)
+        if settings.validation_only:
+            bar.write(
+                f"seed {row['seed']}: chosen at {row['chosen_timesteps']} steps (validation {row['validation_score']:.3f}, "
+                f"{row['validation_under_cap']}/{row['validation_n_tasks']} under the cap), {row['wall_s']:.0f} s"
+            )
+            return
         bar.write(
             f"seed {row['seed']}: chosen at {row['chosen_timesteps']} steps (validation {row['validation_score']:.3f}); "
             f"test median learned/NM-3 {row['test_median_vs_nm3']:.3f}, {row['test_under_cap']}/{row['test_n_tasks']} under the cap, "
@@ -561,6 +650,8 @@ def run_generalisation(settings: GeneralisationSettings, show_progress: bool = T
     out = Path(settings.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc, indent=1, default=float) + "\n")
+    if settings.validation_only:
+        return doc
     if settings.figure:
         plot(doc, settings.figure)
     if settings.agents_dir:
@@ -635,6 +726,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--references", default=d.references, help="task references files, {set} = validation / test")
     p.add_argument("--max-tasks", type=int, default=d.max_tasks, help="only the first N tasks of each set (0: all)")
     p.add_argument("--n-resamples", type=int, default=d.n_resamples, help="bootstrap resamples")
+    p.add_argument("--selection", choices=SELECTIONS, default=d.selection, help="how each seed's checkpoint is chosen on the validation tasks")
+    p.add_argument(
+        "--validation-only",
+        action="store_true",
+        help="train and score the checkpoints on the validation tasks only (no test episode, figure or shipped agent): to choose a configuration",
+    )
     p.add_argument("--base-sweep", action="store_true", help="only print the candidate bases (scripted NM-p) scored on the validation tasks")
     p.add_argument("--score-run", default="", help="only score a run directory's checkpoints on the validation tasks and print them")
     p.add_argument("--show", default="", help="only print the tables of an existing results JSON (e.g. results/rl_generalisation.json)")
@@ -692,11 +789,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             references=args.references,
             max_tasks=args.max_tasks,
             n_resamples=args.n_resamples,
+            selection=args.selection,
+            validation_only=args.validation_only,
         )
         doc = run_generalisation(settings)
     except NmGymError as exc:
         parser.error(str(exc))
     print(format_summary(doc))
+    if settings.validation_only:
+        print(f"wrote {settings.out}")
+        return 0
     print(f"wrote {settings.out}" + (f", {settings.figure}" if settings.figure else "") + (f", {settings.agents_dir}/" if settings.agents_dir else ""))
     return 0
 
