@@ -318,3 +318,14 @@ def test_results_hold_no_machine_path_for_the_agents_dir(tmp_path: Path, monkeyp
     assert portable_path("train/agents/x") == "train/agents/x"
     assert portable_path("/elsewhere/agents") == "/elsewhere/agents"  # outside the working directory: kept
 
+
+@pytest.mark.parametrize("name", ["rl_generalisation.json", "rl_generalisation_2.json"])
+def test_readme_shows_the_committed_generalisation_runs_as_show_prints_them(name: str) -> None:
+    """The README's generalisation tables are what ``--show results/<name>`` prints of the committed results."""
+    from nm_gym.train.generalisation import format_summary
+
+    root = Path(__file__).resolve().parent.parent
+    readme = (root / "README.md").read_text()
+    assert f"--show results/{name}" in readme
+    for line in format_summary(json.loads((root / "results" / name).read_text())).splitlines():
+        assert line in readme, line
