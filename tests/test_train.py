@@ -99,7 +99,10 @@ def test_shipped_agent_is_the_protocol_recipe() -> None:
     base = seed_config(ProtocolSettings(), int(shipped["seed"]))
     base = make_config("ppo", {"nm_gain_rad_s_m3": shipped["nm_gain_rad_s_m3"], "nm_power_p": shipped["nm_power_p"]}, base=base)
     resolved = resolve_config(base).to_dict()
-    assert set(resolved) == set(shipped)
+    # A field added after the agent was shipped is missing from its config.json and loads as its default.
+    defaults = PPOConfig().to_dict()
+    assert set(shipped) <= set(resolved)
+    shipped = {**{name: defaults[name] for name in set(resolved) - set(shipped)}, **shipped}
     for name, value in resolved.items():
         if name in _BOOKKEEPING_FIELDS:
             continue
@@ -220,6 +223,44 @@ def test_nm_power_residual_zero_action_is_nm_p_and_resolves_to_nm_p_star() -> No
     assert config.nm_power_p == p_star > 0.0 and config.nm_gain_rad_s_m3 == pytest.approx(config.nm_gain_fraction * k_star)
     with pytest.raises(NmGymError, match="nm_base"):
         make_config("ppo", {"nm_base": "nm-2"})
+
+
+def test_search_residual_zero_action_is_the_search_schedule(tmp_path: Path) -> None:
+    from nm_gym.baselines.policies import PhaseModulatedNMPower
+
+    kwargs = matched_torque_env_kwargs(SHORT_TASK)
+    k, p, a, b = 2.0, 0.4, [0.1, -0.2], [0.05, 0.3]
+    env = NaturalMotionResidual(gym.make(nm_gym.ENV_ID, **kwargs), k, power_p=p, observe=False, phase_cos=a, phase_sin=b)
+    ref = gym.make(nm_gym.ENV_ID, **kwargs)
+    schedule = PhaseModulatedNMPower.from_env(ref, k, p, a, b)
+    env.reset(seed=0)
+    ref_obs, _ = ref.reset(seed=0)
+    for _ in range(60):  # the zero action sends the phase-modulated schedule's action, step after step
+        expected = schedule(ref_obs)
+        env.step(np.zeros(1, dtype=np.float32))
+        ref_obs, *_ = ref.step(expected)
+        assert env.unwrapped._command == pytest.approx(ref.unwrapped._command, rel=1e-6)
+    with pytest.raises(NmGymError, match="phase_cos"):
+        NaturalMotionResidual(gym.make(nm_gym.ENV_ID, **kwargs), k, phase_cos=[0.1], phase_sin=[])
+    # nm_base "search": the resolved config holds the file's schedule, its k x nm_gain_fraction.
+    file = tmp_path / "search.json"
+    file.write_text(json.dumps({"best": {"k": k, "p": p, "a": a, "b": b, "distance_m": 1.0}}))
+    config = resolve_config(make_config("ppo", {"nm_base": "search", "nm_base_file": str(file), "env_kwargs": SHORT_TASK}))
+    assert (config.nm_power_p, config.nm_phase_cos, config.nm_phase_sin) == (p, a, b)
+    assert config.nm_gain_rad_s_m3 == pytest.approx(config.nm_gain_fraction * k)
+    # Bad input names the field or the file.
+    for overrides, needle in (
+        ({"nm_base": "search"}, "nm_base_file"),
+        ({"nm_base_file": str(file)}, "nm_base_file"),
+        ({"nm_phase_cos": [0.1], "nm_phase_sin": []}, "nm_phase_cos"),
+        ({"nm_phase_cos": [float("nan")], "nm_phase_sin": [0.0]}, "nm_phase_cos"),
+    ):
+        with pytest.raises(NmGymError, match=needle):
+            make_config("ppo", overrides)
+    (tmp_path / "bad.json").write_text("{}")
+    for name in ("bad.json", "missing.json"):
+        with pytest.raises(NmGymError, match=name):
+            resolve_config(make_config("ppo", {"nm_base": "search", "nm_base_file": str(tmp_path / name), "env_kwargs": SHORT_TASK}))
 
 
 @pytest.mark.slow

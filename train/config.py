@@ -32,7 +32,7 @@ TORQUE_CAP_SETUPS = ("matched-torque", "tasks")
 # The env id the ``tasks`` set-up trains on (and the only set-up it allows).
 TASKS_ENV_ID = nm_gym.PATH_TRACKING_ENV_ID
 # The speed profiles a natural-motion residual can correct (TrainConfig.nm_base).
-NM_BASES = ("nm-3", "nm-p*", "nm-p")
+NM_BASES = ("nm-3", "nm-p*", "nm-p", "search")
 # How the set-up's cap is handled (TrainConfig.constraint; nm_gym.train.lagrangian).
 CONSTRAINTS = ("none", "lagrangian")
 
@@ -68,7 +68,14 @@ class TrainConfig:
             given ``nm_power_p``, ``k`` calibrated to the set-up's torque cap). Set-up ``tasks``:
             ``k`` is recalibrated to each task's cap on reset
             (:func:`nm_gym.train.references.task_nm_power_gain`) and ``nm_gain_rad_s_m3`` records
-            the gain on the study's task.
+            the gain on the study's task. ``"search"``: the black-box search's best schedule
+            (``nm_base_file``, a results JSON of :mod:`nm_gym.baselines.search`): its ``k``, ``p``
+            and phase terms, resolved into ``nm_gain_rad_s_m3`` (x ``nm_gain_fraction``),
+            ``nm_power_p``, ``nm_phase_cos`` and ``nm_phase_sin``; not with set-up ``tasks``.
+        nm_base_file: ``nm_base="search"``: the search's results JSON (read when the config is resolved).
+        nm_phase_cos: ``nm-residual*``: cosine coefficients of the base's phase modulation
+            (:class:`nm_gym.train.wrappers.NaturalMotionResidual`'s ``phase_cos``; empty: none).
+        nm_phase_sin: ``nm-residual*``: the sine coefficients, as many as ``nm_phase_cos``.
         nm_power_p: ``nm-residual*``: the exponent ``p`` of the base (0: NM; ``nm-p*``: resolved; ``nm-p``: as given).
         log_gain_step: ``nm-residual*``: largest change of the log gain ``l`` per control step.
         log_gain_min: ``nm-residual*``: lower bound of ``l``.
@@ -126,6 +133,9 @@ class TrainConfig:
     nm_gain_fraction: float = 0.9
     nm_base: str = "nm-3"
     nm_power_p: float = 0.0
+    nm_base_file: str = ""
+    nm_phase_cos: list[float] = field(default_factory=list)
+    nm_phase_sin: list[float] = field(default_factory=list)
     log_gain_step: float = 0.02
     log_gain_min: float = math.log(0.25)
     log_gain_max: float = math.log(8.0)
@@ -197,7 +207,18 @@ class TrainConfig:
             _check(self, "nm_gain_fraction", lambda v: v > 0.0, "> 0")
             if self.nm_base not in NM_BASES:
                 raise NmGymError(f"nm_base must be one of {NM_BASES}, got {self.nm_base!r}")
-            if self.nm_base in ("nm-p*", "nm-p") and self.setup not in TORQUE_CAP_SETUPS:
+            if self.nm_base == "search" and self.setup == "tasks":
+                raise NmGymError('nm_base "search" is one task\'s schedule; setup "tasks" recalibrates the base per task ("nm-p")')
+            if self.nm_base == "search" and self.nm_gain_rad_s_m3 <= 0.0 and not self.nm_base_file:
+                raise NmGymError('nm_base "search" needs nm_base_file, a results JSON of nm_gym.baselines.search')
+            if self.nm_base != "search" and self.nm_base_file:
+                raise NmGymError(f'nm_base_file is read by nm_base "search" only, got nm_base {self.nm_base!r}')
+            phase = (self.nm_phase_cos, self.nm_phase_sin)
+            if not all(isinstance(v, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v) for v in phase) or len(phase[0]) != len(phase[1]):
+                raise NmGymError(f"nm_phase_cos and nm_phase_sin must be lists of finite numbers of one length, got {self.nm_phase_cos!r}, {self.nm_phase_sin!r}")
+            if self.nm_phase_cos and self.setup == "tasks":
+                raise NmGymError("nm_phase_cos / nm_phase_sin shape one task's schedule; not with setup \"tasks\"")
+            if self.nm_base in ("nm-p*", "nm-p", "search") and self.setup not in TORQUE_CAP_SETUPS:
                 raise NmGymError(f'nm_base {self.nm_base!r} needs a setup with a torque cap {TORQUE_CAP_SETUPS}, got {self.setup!r}')
             if self.setup == "tasks" and self.nm_base == "nm-3":
                 raise NmGymError('setup "tasks" recalibrates the base per task, which nm_base "nm-p*" and "nm-p" do (NM itself: "nm-p" with nm_power_p 0); got nm_base \'nm-3\'')

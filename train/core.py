@@ -17,6 +17,7 @@ A run lives in ``<runs_dir>/<env>__<algo>__<seed>__<unix time>/`` (the env id wi
 from __future__ import annotations
 
 import functools
+import math
 import json
 import re
 import time
@@ -69,14 +70,39 @@ def _new_run_dir(config: TrainConfig) -> Path:
     return path
 
 
+def search_schedule(path: str | Path) -> tuple[float, float, list[float], list[float]]:
+    """``(k, p, a, b)`` of the best feasible schedule in a results JSON of :mod:`nm_gym.baselines.search`.
+
+    Raises:
+        NmGymError: the file is missing or unreadable, has no feasible schedule, or its
+            ``p`` is outside [0, 1) (the residual's ``power_p``).
+    """
+    file = Path(path)
+    try:
+        best = json.loads(file.read_text())["best"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise NmGymError(f"nm_base_file {str(file)!r} is not a readable search results JSON ({type(exc).__name__}: {exc})") from None
+    if not best:
+        raise NmGymError(f"nm_base_file {str(file)!r} holds no feasible schedule")
+    try:
+        k, p, a, b = float(best["k"]), float(best["p"]), [float(x) for x in best["a"]], [float(x) for x in best["b"]]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise NmGymError(f"nm_base_file {str(file)!r}: its best schedule lacks k, p, a or b ({exc})") from None
+    if not (math.isfinite(k) and k > 0.0 and 0.0 <= p < 1.0 and len(a) == len(b)):
+        raise NmGymError(f"nm_base_file {str(file)!r}: need k > 0, p in [0, 1) and as many a as b, got k={k}, p={p}, a={a}, b={b}")
+    return k, p, a, b
+
+
 def resolve_config(config: TrainConfig) -> TrainConfig:
     """A copy of ``config`` whose ``env_kwargs`` are the set-up's, resolved (caps measured).
 
     ``"nm-residual"`` with ``nm_gain_rad_s_m3`` 0 also gets its gain: ``nm_gain_fraction``
     x NM-3's calibrated ``b`` in the resolved env kwargs (``nm_base="nm-p*"``: x NM-p*'s
     ``k``, and ``nm_power_p`` = ``p*``; ``"nm-p"``: x the ``k`` of NM-p at ``nm_power_p``
-    calibrated to the cap). Set-up ``tasks``: the same on the study's task (CS-1's cap) in
-    the family's base physics, for the record: each task's gain is set on reset.
+    calibrated to the cap; ``"search"``: x the ``k`` of the search's best schedule in
+    ``nm_base_file``, with its ``p`` and phase terms). Set-up ``tasks``: the same on the
+    study's task (CS-1's cap) in the family's base physics, for the record: each task's
+    gain is set on reset.
     """
     env_kwargs = setup_env_kwargs(config.setup, config.env_kwargs)
     overrides: dict[str, Any] = {"env_kwargs": env_kwargs}
@@ -85,7 +111,10 @@ def resolve_config(config: TrainConfig) -> TrainConfig:
 
         # Set-up "tasks": the study's task in the family's base physics gives p* and the recorded gain; k per task at reset.
         capped = matched_torque_env_kwargs(tasks_base_kwargs(env_kwargs)) if config.setup == "tasks" else env_kwargs
-        if config.nm_base == "nm-p":
+        if config.nm_base == "search":
+            k, p, a, b = search_schedule(config.nm_base_file)
+            overrides.update(nm_gain_rad_s_m3=config.nm_gain_fraction * k, nm_power_p=p, nm_phase_cos=a, nm_phase_sin=b)
+        elif config.nm_base == "nm-p":
             overrides["nm_gain_rad_s_m3"] = config.nm_gain_fraction * nm_power_gain(capped, config.nm_power_p)
         elif config.nm_base == "nm-p*":
             p, k, _ = nm_power_star(capped)
@@ -162,6 +191,8 @@ def make_agent_env(config: TrainConfig, training: bool = False, safety_margin: f
         observe_log_gain=config.observe_log_gain,
         nm_power_p=config.nm_power_p,
         gain_of_task=gain_of_task,
+        nm_phase_cos=config.nm_phase_cos,
+        nm_phase_sin=config.nm_phase_sin,
     )
 
 

@@ -210,6 +210,11 @@ class NaturalMotionResidual(gym.Wrapper):
         gain_of_task: called on every reset with the task of ``info["task"]`` (a
             :meth:`nm_gym.tasks.Task.to_dict`); returns that task's ``b`` (> 0, unit as
             ``b_rad_s_m3``). ``None``: ``b_rad_s_m3`` always.
+        phase_cos, phase_sin: ``(J,)`` Fourier coefficients of the path phase ``q*``
+            (dimensionless; empty: none): the base is multiplied by ``exp(sum_j
+            phase_cos[j-1] cos(j q*) + phase_sin[j-1] sin(j q*))``, so the zero action is
+            :class:`nm_gym.baselines.policies.PhaseModulatedNMPower` (e.g. the black-box
+            search's best schedule, :mod:`nm_gym.baselines.search`).
 
     Raises:
         NmGymError: bad arguments, a signed-rate env, a non-finite action, or (with
@@ -228,8 +233,15 @@ class NaturalMotionResidual(gym.Wrapper):
         observe: bool = True,
         power_p: float = 0.0,
         gain_of_task: Callable[[Mapping[str, Any]], float] | None = None,
+        phase_cos: Sequence[float] = (),
+        phase_sin: Sequence[float] = (),
     ) -> None:
         super().__init__(env)
+        ca, cb = np.asarray(phase_cos, dtype=np.float64), np.asarray(phase_sin, dtype=np.float64)
+        if ca.ndim != 1 or ca.shape != cb.shape or not (np.all(np.isfinite(ca)) and np.all(np.isfinite(cb))):
+            raise NmGymError(f"phase_cos and phase_sin must be finite 1-D sequences of one length, got {phase_cos!r}, {phase_sin!r}")
+        self.phase_cos, self.phase_sin = ca, cb
+        self._phase = 1.0 + 0.0j
         self.gain_of_task = gain_of_task
         self.observe = bool(observe)
         self.power_p = float(power_p)
@@ -266,6 +278,7 @@ class NaturalMotionResidual(gym.Wrapper):
 
     def _observation(self, observation: NDArray[np.float32]) -> NDArray[np.float32]:
         self._det_j_m3 = float(np.float64(observation[OBS_INDEX["det_j_scaled"]]) * DET_J_SCALE_M3)
+        self._phase = complex(float(observation[OBS_INDEX["cos_q_star"]]), float(observation[OBS_INDEX["sin_q_star"]]))
         if not self.observe:
             return observation
         extra = np.array([self.log_gain, math.exp(self.log_gain)], dtype=np.float32)
@@ -285,10 +298,17 @@ class NaturalMotionResidual(gym.Wrapper):
             self.b_rad_s_m3 = float(b)
         return self._observation(obs), info
 
+    def phase_factor(self) -> float:
+        """The base's phase modulation ``exp(sum_j a_j cos(j q*) + b_j sin(j q*))`` at the latest observation (1 without terms)."""
+        if self.phase_cos.size == 0:
+            return 1.0
+        powers = self._phase ** np.arange(1, self.phase_cos.size + 1)  # exp(i j q*)
+        return math.exp(float(powers.real @ self.phase_cos + powers.imag @ self.phase_sin))
+
     def nm_action(self) -> NDArray[np.float32]:
         """The env action of the current command ``b det J e^l`` (det J of the latest observation)."""
         det_j = self._det_j_m3 if self.power_p == 0.0 else math.copysign(abs(self._det_j_m3) ** (1.0 - self.power_p), self._det_j_m3)
-        self.command_rad_s = self.b_rad_s_m3 * det_j * math.exp(self.log_gain)
+        self.command_rad_s = self.b_rad_s_m3 * det_j * self.phase_factor() * math.exp(self.log_gain)
         return self._tracking_env.rate_to_action(self.command_rad_s)
 
     def target_log_gain(self, action: float) -> float:
@@ -355,6 +375,8 @@ def wrap_env(
     observe_log_gain: bool = True,
     nm_power_p: float = 0.0,
     gain_of_task: Callable[[Mapping[str, Any]], float] | None = None,
+    nm_phase_cos: Sequence[float] = (),
+    nm_phase_sin: Sequence[float] = (),
 ) -> gym.Env:
     """``env`` with the training interface.
 
@@ -371,13 +393,14 @@ def wrap_env(
         nm_gain_rad_s_m3, log_gain_step, log_gain_min, log_gain_max, log_gain_smoothing:
             ``b``, ``log_step``, ``log_min``, ``log_max``, ``smoothing`` of
             :class:`NaturalMotionResidual`; ``observe_log_gain`` its ``observe``,
-            ``nm_power_p`` its ``power_p``, ``gain_of_task`` its ``gain_of_task``.
+            ``nm_power_p`` its ``power_p``, ``gain_of_task`` its ``gain_of_task``,
+            ``nm_phase_cos`` / ``nm_phase_sin`` its ``phase_cos`` / ``phase_sin``.
     """
     if command_mode not in COMMAND_MODES:
         raise NmGymError(f"command_mode must be one of {COMMAND_MODES}, got {command_mode!r}")
     if command_mode.startswith("nm-residual"):
         target = command_mode == "nm-residual-target"
-        env = NaturalMotionResidual(env, nm_gain_rad_s_m3, log_gain_step, log_gain_min, log_gain_max, target=target, smoothing=log_gain_smoothing, observe=observe_log_gain, power_p=nm_power_p, gain_of_task=gain_of_task)
+        env = NaturalMotionResidual(env, nm_gain_rad_s_m3, log_gain_step, log_gain_min, log_gain_max, target=target, smoothing=log_gain_smoothing, observe=observe_log_gain, power_p=nm_power_p, gain_of_task=gain_of_task, phase_cos=nm_phase_cos, phase_sin=nm_phase_sin)
         return DropObservationFields(env, drop_obs_fields) if drop_obs_fields else env
     if drop_obs_fields:
         env = DropObservationFields(env, drop_obs_fields)
