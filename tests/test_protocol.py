@@ -182,3 +182,22 @@ def test_a_terminated_run_leaves_no_worker_training(tmp_path: Path) -> None:
     assert not any(alive(pid) for pid in workers)
     time.sleep(1.0)
     assert len(list(tmp_path.glob("*.pid"))) == 2  # no queued seed started after the signal
+
+
+def test_references_run_the_search_schedule_of_a_search_base_in_the_env(tmp_path: Path) -> None:
+    from nm_gym.baselines.policies import PhaseModulatedNMPower
+    from nm_gym.baselines.rollout import make_env, rollout
+
+    env_kwargs = {"duration": 10.0, "ramp_time": 2.0}
+    k, p, a, b = 2.0, 0.4, [0.1], [-0.05]
+    file = tmp_path / "search.json"
+    file.write_text(json.dumps({"best": {"k": k, "p": p, "a": a, "b": b, "distance_m": 99.0}}))
+    refs = protocol.references(env_kwargs, None, False, False, str(file))
+    env = make_env(env_kwargs)
+    try:
+        want = rollout(env, PhaseModulatedNMPower.from_env(env, k, p, a, b)).metrics.distance_m
+    finally:
+        env.close()
+    assert refs["search_m"] == pytest.approx(want) and refs["search_m"] != 99.0  # run again, not read from the file
+    assert refs["search"]["k"] == k and refs["search"]["file"] == str(file)
+    assert "search_m" not in protocol.references(env_kwargs, None, False, False)

@@ -273,11 +273,30 @@ def default_seed(rows: Sequence[Mapping[str, Any]]) -> int:
     return int(ordered[(len(ordered) - 1) // 2]["seed"])
 
 
-def references(env_kwargs: Mapping[str, Any], cap: float | None, want_ceiling: bool, want_nm_power: bool) -> dict[str, Any]:
-    """NM-3, NM-p* (if computable) and the time-optimal ceiling in the task of ``env_kwargs``."""
+def references(
+    env_kwargs: Mapping[str, Any], cap: float | None, want_ceiling: bool, want_nm_power: bool, search_file: str = ""
+) -> dict[str, Any]:
+    """NM-3, NM-p* (if computable), the time-optimal ceiling and (``search_file``) the search's schedule in the task of ``env_kwargs``.
+
+    ``search_file``: a results JSON of :mod:`nm_gym.baselines.search` (the ``search`` base's);
+    its best schedule is run again in this env (``search_m``), not read from the file.
+    """
     from nm_gym.train.references import nm_case, nm_power_star
 
     refs: dict[str, Any] = {"NM-3_m": nm_case("NM-3", env_kwargs)[1].distance_m, "NM-p*_m": None, "NM-p*": None, "ceiling_m": None}
+    if search_file:
+        from nm_gym.baselines.policies import PhaseModulatedNMPower
+        from nm_gym.baselines.rollout import make_env, rollout
+        from nm_gym.train.core import search_schedule
+
+        k, p, a, b = search_schedule(search_file)
+        env = make_env(env_kwargs)
+        try:
+            metrics = rollout(env, PhaseModulatedNMPower.from_env(env, k, p, a, b)).metrics
+        finally:
+            env.close()
+        refs["search_m"] = float(metrics.distance_m)
+        refs["search"] = {"file": search_file, "k": k, "p": p, "a": a, "b": b, "peak_joint_torque_nm": float(metrics.peak_joint_torque_nm)}
     if want_nm_power and cap is not None:
         try:
             import nm_gym.baselines.nm_power  # noqa: F401
@@ -307,7 +326,7 @@ def summarise(rows: list[dict[str, Any]], refs: Mapping[str, Any], settings: Pro
     """The JSON document: the rows, the references and the aggregates."""
     rows = sorted(rows, key=lambda r: r["seed"])
     aggregates: dict[str, Any] = {}
-    for name, key in (("learned_vs_nm3", "NM-3_m"), ("learned_vs_nm_p_star", "NM-p*_m")):
+    for name, key in (("learned_vs_nm3", "NM-3_m"), ("learned_vs_nm_p_star", "NM-p*_m"), ("learned_vs_search", "search_m")):
         if refs.get(key):
             aggregates[name] = aggregate([r["distance_m"] / refs[key] for r in rows], settings.n_resamples)
     aggregates["seeds_under_cap"] = int(sum(r["under_cap"] for r in rows))
@@ -334,7 +353,8 @@ def plot(doc: Mapping[str, Any], out: str | Path) -> Path:
     refs = doc["references"]
     fig, (ax_l, ax_r) = plt.subplots(1, 2, figsize=(12, 4.5), gridspec_kw={"width_ratios": [1, 2]})
     rows = doc["rows"]
-    for i, (name, key, label) in enumerate((("learned_vs_nm3", "NM-3_m", "learned / NM-3"), ("learned_vs_nm_p_star", "NM-p*_m", "learned / NM-p*"))):
+    pairs = (("learned_vs_nm3", "NM-3_m", "learned / NM-3"), ("learned_vs_nm_p_star", "NM-p*_m", "learned / NM-p*"), ("learned_vs_search", "search_m", "learned / search"))
+    for i, (name, key, label) in enumerate(pairs):
         if name not in doc["aggregates"]:
             continue
         agg = doc["aggregates"][name]
@@ -352,7 +372,7 @@ def plot(doc: Mapping[str, Any], out: str | Path) -> Path:
     for seed, curve in doc["curves"].items():
         if curve:
             ax_r.plot([c["timesteps"] for c in curve], [c["distance_m"] for c in curve], lw=0.9, label=f"seed {seed}")
-    for key, style, label in (("NM-3_m", "--", "NM-3"), ("NM-p*_m", "-.", "NM-p*"), ("ceiling_m", ":", "time-optimal ceiling (no ramp)")):
+    for key, style, label in (("NM-3_m", "--", "NM-3"), ("NM-p*_m", "-.", "NM-p*"), ("ceiling_m", ":", "time-optimal ceiling (no ramp)"), ("search_m", (0, (1, 1)), "search schedule")):
         if refs.get(key):
             ax_r.axhline(refs[key], color="k", ls=style, lw=1.0, label=f"{label} {refs[key]:.2f} m")
     ax_r.set_xlabel("env steps")
@@ -489,7 +509,8 @@ def run_protocol(settings: ProtocolSettings, show_progress: bool = True) -> dict
     worker_settings = replace(settings, config={k: v for k, v in resolved.to_dict().items() if k not in bookkeeping})
     rows = _run_all(worker_settings, progress)
     bar.close()
-    refs = references(resolved.env_kwargs, None if cap is None else cap[1], settings.ceiling, settings.nm_power)
+    search_file = resolved.nm_base_file if resolved.nm_base == "search" else ""
+    refs = references(resolved.env_kwargs, None if cap is None else cap[1], settings.ceiling, settings.nm_power, search_file)
     config = {k: v for k, v in resolved.to_dict().items() if k not in ("seed", "run_name", "runs_dir", "progress_bar")}
     doc = summarise(rows, refs, settings, config)
     out = Path(settings.out)
@@ -550,7 +571,10 @@ def format_summary(doc: Mapping[str, Any]) -> str:
             f"{v['training_episodes_over_cap']}/{v['training_episodes']} | {r['wall_s']:.0f} | {r['steps']} |"
         )
     lines.append("")
-    lines.append(f"NM-3 {refs['NM-3_m']:.3f} m; NM-p* {refs['NM-p*_m'] if refs['NM-p*_m'] is None else round(refs['NM-p*_m'], 3)} m; ceiling {refs['ceiling_m']}")
+    lines.append(
+        f"NM-3 {refs['NM-3_m']:.3f} m; NM-p* {refs['NM-p*_m'] if refs['NM-p*_m'] is None else round(refs['NM-p*_m'], 3)} m; ceiling {refs['ceiling_m']}"
+        + (f"; the search's schedule (the base at full gain) {refs['search_m']:.3f} m" if refs.get("search_m") else "")
+    )
     for name, agg in doc["aggregates"].items():
         if isinstance(agg, dict):
             lines.append(
