@@ -8,11 +8,14 @@ Examples::
     python -m nm_gym.baselines.evaluate --policy nmp --k 4.04 --p 0.4
     python -m nm_gym.baselines.evaluate --policy nmp --match peak-torque --rate 0.279 --p 0.4
     python -m nm_gym.baselines.evaluate --policy cs --rate 0.2 --env-kwargs '{"kp": 10}' --json out.json
+    python -m nm_gym.baselines.evaluate --policy search --search-file results/search_warm_0.json --gain-fraction 0.95
 
 ``--match`` calibrates b so that NM's distance, peak joint speed or peak joint torque
 equals that of the CS run at ``--rate`` (for ``--policy nmp``, NM-p's k at the given ``--p``:
 ``qdot* = k sgn(det J) |det J|^(1-p)``). Bad arguments (a bad ``--json`` path included)
-exit with code 2 and a message before any run.
+exit with code 2 and a message before any run. ``--policy search`` runs the best schedule of
+a :mod:`nm_gym.baselines.search` results file (NM-p times its phase harmonics), its ``k``
+scaled by ``--gain-fraction`` (1: the schedule as found).
 """
 
 from __future__ import annotations
@@ -49,12 +52,14 @@ class EvaluateSettings:
     """One evaluation (saved in the ``--json`` output).
 
     Attributes:
-        policy: ``"cs"``, ``"nm"`` or ``"nmp"`` (NM-p).
+        policy: ``"cs"``, ``"nm"``, ``"nmp"`` (NM-p) or ``"search"`` (a search's best schedule).
         rate_rad_s: CS's rate, or the CS rate NM (NM-p) is calibrated against (``--match``).
         b: NM's gain ((rad/s)/m^3), unless calibrated.
         match: ``"distance"``, ``"peak-speed"`` or ``"peak-torque"`` to calibrate b (NM-p: k).
         k: NM-p's gain ((rad/s)/m^(3(1-p))), unless calibrated.
         p: NM-p's exponent in [0, 1].
+        search_file: ``search``: the results JSON of :mod:`nm_gym.baselines.search`.
+        gain_fraction: ``search``: the factor on the schedule's ``k`` (> 0).
         env_kwargs: env keyword arguments (empty: the study's settings).
         tolerance: relative tolerance of the calibration.
         json_path: where to write the result, if anywhere.
@@ -69,10 +74,23 @@ class EvaluateSettings:
     json_path: Path | None = None
     k: float | None = None
     p: float | None = None
+    search_file: Path | None = None
+    gain_fraction: float = 1.0
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:
             raise NmGymError(f"policy must be one of {list(POLICIES)}, got {self.policy!r}")
+        if self.policy == "search":
+            if self.search_file is None:
+                raise NmGymError("--policy search needs --search-file, a results JSON of nm_gym.baselines.search")
+            given = [name for name, v in (("--rate", self.rate_rad_s), ("--b", self.b), ("--k", self.k), ("--p", self.p), ("--match", self.match)) if v is not None]
+            if given:
+                raise NmGymError(f"--policy search takes its k, p and phase terms from --search-file; got {', '.join(given)}")
+            if not (math.isfinite(self.gain_fraction) and self.gain_fraction > 0.0):
+                raise NmGymError(f"--gain-fraction must be a positive finite number, got {self.gain_fraction!r}")
+            return
+        if self.search_file is not None or self.gain_fraction != 1.0:
+            raise NmGymError("--search-file and --gain-fraction apply to --policy search only")
         if self.k is not None and not math.isfinite(self.k):
             raise NmGymError(f"--k must be a finite number, got {self.k!r}")
         if self.policy == "nmp":
@@ -127,7 +145,7 @@ class EvaluateSettings:
 
 
 # --policy choices: CS, NM (eq. 8), NM-p (k sgn(det J) |det J|^(1-p)).
-POLICIES: tuple[str, ...] = ("cs", "nm", "nmp")
+POLICIES: tuple[str, ...] = ("cs", "nm", "nmp", "search")
 
 
 @dataclass(frozen=True)
@@ -140,6 +158,7 @@ class EvaluateResult:
     reference: EpisodeMetrics | None = None  # the CS run calibrated against
     calibration: Calibration | None = None
     k: float | None = None
+    schedule: dict[str, Any] | None = None  # search: the schedule run (k = gain_fraction x the file's), p, a, b
 
     def to_dict(self) -> dict[str, Any]:
         """The ``--json`` content: metrics, plus the rule, rate and gain used (``k`` and ``p`` for NM-p)."""
@@ -147,6 +166,8 @@ class EvaluateResult:
         out: dict[str, Any] = {"policy": s.policy, "match": s.match, "rate_rad_s": s.rate_rad_s, "b": self.b}
         if s.policy == "nmp":
             out.update({"k": self.k, "p": s.p})
+        if s.policy == "search" and self.schedule is not None:
+            out.update({"search_file": str(s.search_file), "gain_fraction": s.gain_fraction, **self.schedule})
         out.update(self.metrics.to_dict())
         out["env_kwargs"] = s.env_kwargs
         if self.calibration is not None and self.reference is not None:
@@ -171,6 +192,12 @@ def make_policy(
     """
     if settings.policy == "cs":
         return ConstantSpeed.from_env(env, settings.rate_rad_s)
+    if settings.policy == "search":
+        from nm_gym.baselines.policies import PhaseModulatedNMPower
+        from nm_gym.baselines.search import best_schedule
+
+        k, p, a, b = best_schedule(settings.search_file)
+        return PhaseModulatedNMPower.from_env(env, settings.gain_fraction * k, p, a, b)
     if settings.match is None:
         if settings.policy == "nmp":
             return NaturalMotionPower.from_env(env, settings.k, settings.p)
@@ -186,6 +213,9 @@ def evaluate(settings: EvaluateSettings, env: gym.Env, log: Callable[[str], None
         NmGymError: a bad rate or b; ``CalibrationError`` if ``--match`` cannot be met.
     """
     policy = make_policy(settings, env)
+    if settings.policy == "search":
+        schedule = {"k": policy.k, "p": policy.p, "a": policy.a.tolist(), "b": policy.b.tolist()}
+        return EvaluateResult(settings, rollout(env, policy).metrics, None, k=policy.k, schedule=schedule)
     if policy is not None:
         return EvaluateResult(settings, rollout(env, policy).metrics, settings.b, k=settings.k)
     reference = rollout(env, ConstantSpeed.from_env(env, settings.rate_rad_s)).metrics
@@ -219,6 +249,12 @@ def format_result(result: EvaluateResult) -> str:
         rule = f"CS, qdot* = {s.rate_rad_s} rad/s"
     elif s.policy == "nmp":
         rule = f"NM-p, qdot* = k sgn(det J) |det J|^(1-p), k = {result.k:.6g} (rad/s)/m^(3(1-p)), p = {s.p:g}"
+    elif s.policy == "search":
+        sch = result.schedule or {}
+        rule = (
+            f"search schedule of {s.search_file}: NM-p x exp(sum_j a_j cos(j q*) + b_j sin(j q*)), k = {result.k:.6g} "
+            f"({s.gain_fraction:g} x the file's), p = {sch.get('p', float('nan')):.4g}, {len(sch.get('a', []))} harmonics"
+        )
     else:
         rule = f"NM, qdot* = b det J, b = {result.b:.6g} (rad/s)/m^3"
     lines = [rule]
@@ -253,8 +289,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--policy",
         required=True,
         choices=POLICIES,
-        help="cs: constant path rate; nm: qdot* = b det J; nmp: qdot* = k sgn(det J) |det J|^(1-p)",
+        help="cs: constant path rate; nm: qdot* = b det J; nmp: qdot* = k sgn(det J) |det J|^(1-p); search: a search's best schedule",
     )
+    parser.add_argument("--search-file", default=None, help="--policy search: a results JSON of nm_gym.baselines.search")
+    parser.add_argument("--gain-fraction", type=float, default=1.0, help="--policy search: factor on the schedule's k (default 1)")
     parser.add_argument(
         "--rate", type=float, default=None, help="CS path rate (rad/s); with --match, the CS run to calibrate against"
     )
@@ -289,6 +327,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             match=args.match,
             k=args.k,
             p=args.p,
+            search_file=None if args.search_file is None else Path(args.search_file),
+            gain_fraction=args.gain_fraction,
             env_kwargs=parse_env_kwargs(args.env_kwargs),
             json_path=None if args.json_path is None else check_output_file("--json", args.json_path),
         )

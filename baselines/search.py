@@ -273,6 +273,29 @@ def run_search(settings: SearchSettings, *, progress: bool = True) -> SearchResu
     )
 
 
+def best_schedule(path: str | Path) -> tuple[float, float, list[float], list[float]]:
+    """``(k, p, a, b)`` of the best feasible schedule in a results JSON of :mod:`nm_gym.baselines.search`.
+
+    Raises:
+        NmGymError: the file is missing or unreadable, has no feasible schedule, or its
+            ``p`` is outside [0, 1) (as the residual's ``power_p`` needs).
+    """
+    file = Path(path)
+    try:
+        best = json.loads(file.read_text())["best"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise NmGymError(f"search results {str(file)!r} is not a readable search results JSON ({type(exc).__name__}: {exc})") from None
+    if not best:
+        raise NmGymError(f"search results {str(file)!r} holds no feasible schedule")
+    try:
+        k, p, a, b = float(best["k"]), float(best["p"]), [float(x) for x in best["a"]], [float(x) for x in best["b"]]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise NmGymError(f"search results {str(file)!r}: its best schedule lacks k, p, a or b ({exc})") from None
+    if not (math.isfinite(k) and k > 0.0 and 0.0 <= p < 1.0 and len(a) == len(b)):
+        raise NmGymError(f"search results {str(file)!r}: need k > 0, p in [0, 1) and as many a as b, got k={k}, p={p}, a={a}, b={b}")
+    return k, p, a, b
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command's argument parser."""
     parser = argparse.ArgumentParser(

@@ -337,6 +337,11 @@ def _evaluate(*args: str) -> subprocess.CompletedProcess[str]:
         (["--policy", "cs", "--rate", "0.2", "--env-kwargs", "{radius: 1"], "JSON"),
         (["--policy", "cs", "--rate", "0.2", "--env-kwargs", '{"radiuss": 0.2}'], "radiuss"),
         (["--policy", "cs", "--rate", "0.2", "--env-kwargs", '{"radius": -1}'], "radius"),
+        (["--policy", "search"], "--search-file"),
+        (["--policy", "search", "--search-file", "/nonexistent/s.json"], "/nonexistent/s.json"),
+        (["--policy", "search", "--search-file", "results/search_warm_0.json", "--k", "2"], "--k"),
+        (["--policy", "search", "--search-file", "results/search_warm_0.json", "--gain-fraction", "0"], "--gain-fraction"),
+        (["--policy", "nm", "--b", "3", "--gain-fraction", "0.9"], "--gain-fraction"),
     ],
 )
 def test_evaluate_rejects_bad_arguments(args: list[str], needle: str) -> None:
@@ -366,6 +371,25 @@ def test_evaluate_match_writes_json(tmp_path: Path) -> None:
     assert data["env_kwargs"] == SHORT_ENV
     reference = data["calibration"]["reference_cs"]["distance_m"]
     assert abs(data["distance_m"] / reference - 1.0) <= TOLERANCE
+
+
+def test_evaluate_runs_a_search_schedule_scaled_by_the_gain_fraction(tmp_path: Path) -> None:
+    from nm_gym.baselines.policies import PhaseModulatedNMPower
+
+    schedule = {"k": 2.0, "p": 0.4, "a": [0.1, -0.05], "b": [0.02, 0.0]}
+    search_file = tmp_path / "search.json"
+    search_file.write_text(json.dumps({"best": {**schedule, "distance_m": 99.0}}))
+    path = tmp_path / "out.json"
+    proc = _evaluate("--policy", "search", "--search-file", str(search_file), "--gain-fraction", "0.9", "--env-kwargs", json.dumps(SHORT_ENV), "--json", str(path))
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(path.read_text())
+    env = make_env(SHORT_ENV)
+    try:
+        want = rollout(env, PhaseModulatedNMPower.from_env(env, 0.9 * 2.0, 0.4, schedule["a"], schedule["b"])).metrics
+    finally:
+        env.close()
+    assert data["k"] == pytest.approx(1.8) and data["gain_fraction"] == 0.9 and data["a"] == schedule["a"]
+    assert data["distance_m"] == pytest.approx(want.distance_m) and data["distance_m"] != 99.0
 
 
 @pytest.mark.parametrize("flag", LIMIT_FLAGS)

@@ -17,7 +17,6 @@ A run lives in ``<runs_dir>/<env>__<algo>__<seed>__<unix time>/`` (the env id wi
 from __future__ import annotations
 
 import functools
-import math
 import json
 import re
 import time
@@ -70,29 +69,6 @@ def _new_run_dir(config: TrainConfig) -> Path:
     return path
 
 
-def search_schedule(path: str | Path) -> tuple[float, float, list[float], list[float]]:
-    """``(k, p, a, b)`` of the best feasible schedule in a results JSON of :mod:`nm_gym.baselines.search`.
-
-    Raises:
-        NmGymError: the file is missing or unreadable, has no feasible schedule, or its
-            ``p`` is outside [0, 1) (the residual's ``power_p``).
-    """
-    file = Path(path)
-    try:
-        best = json.loads(file.read_text())["best"]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise NmGymError(f"nm_base_file {str(file)!r} is not a readable search results JSON ({type(exc).__name__}: {exc})") from None
-    if not best:
-        raise NmGymError(f"nm_base_file {str(file)!r} holds no feasible schedule")
-    try:
-        k, p, a, b = float(best["k"]), float(best["p"]), [float(x) for x in best["a"]], [float(x) for x in best["b"]]
-    except (KeyError, TypeError, ValueError) as exc:
-        raise NmGymError(f"nm_base_file {str(file)!r}: its best schedule lacks k, p, a or b ({exc})") from None
-    if not (math.isfinite(k) and k > 0.0 and 0.0 <= p < 1.0 and len(a) == len(b)):
-        raise NmGymError(f"nm_base_file {str(file)!r}: need k > 0, p in [0, 1) and as many a as b, got k={k}, p={p}, a={a}, b={b}")
-    return k, p, a, b
-
-
 def resolve_config(config: TrainConfig) -> TrainConfig:
     """A copy of ``config`` whose ``env_kwargs`` are the set-up's, resolved (caps measured).
 
@@ -112,7 +88,9 @@ def resolve_config(config: TrainConfig) -> TrainConfig:
         # Set-up "tasks": the study's task in the family's base physics gives p* and the recorded gain; k per task at reset.
         capped = matched_torque_env_kwargs(tasks_base_kwargs(env_kwargs)) if config.setup == "tasks" else env_kwargs
         if config.nm_base == "search":
-            k, p, a, b = search_schedule(config.nm_base_file)
+            from nm_gym.baselines.search import best_schedule
+
+            k, p, a, b = best_schedule(config.nm_base_file)
             overrides.update(nm_gain_rad_s_m3=config.nm_gain_fraction * k, nm_power_p=p, nm_phase_cos=a, nm_phase_sin=b)
         elif config.nm_base == "nm-p":
             overrides["nm_gain_rad_s_m3"] = config.nm_gain_fraction * nm_power_gain(capped, config.nm_power_p)

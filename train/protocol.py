@@ -287,9 +287,9 @@ def references(
     if search_file:
         from nm_gym.baselines.policies import PhaseModulatedNMPower
         from nm_gym.baselines.rollout import make_env, rollout
-        from nm_gym.train.core import search_schedule
+        from nm_gym.baselines.search import best_schedule
 
-        k, p, a, b = search_schedule(search_file)
+        k, p, a, b = best_schedule(search_file)
         env = make_env(env_kwargs)
         try:
             metrics = rollout(env, PhaseModulatedNMPower.from_env(env, k, p, a, b)).metrics
