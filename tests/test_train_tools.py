@@ -120,6 +120,24 @@ def test_evaluate_a_run_writes_its_metrics_and_references(tiny_run: Path, tmp_pa
     assert moved["references"]["CS-1"]["distance_m"] < data["references"]["CS-1"]["distance_m"]
 
 
+def test_evaluate_runs_a_search_schedule_next_to_the_agent(tiny_run: Path, tmp_path: Path) -> None:
+    from nm_gym.baselines.policies import PhaseModulatedNMPower
+    from nm_gym.baselines.rollout import make_env, rollout
+
+    search_file = tmp_path / "search.json"
+    search_file.write_text(json.dumps({"best": {"k": 2.0, "p": 0.4, "a": [0.1], "b": [0.0], "distance_m": 99.0}}))
+    out = tmp_path / "eval.json"
+    assert evaluate.main(["--agent", str(tiny_run), "--no-ceiling", "--no-nm-power", "--search", str(search_file), "--json", str(out), "--pareto", ""]) == 0
+    data = json.loads(out.read_text())
+    env = make_env(load_agent(tiny_run).config.env_kwargs)
+    try:
+        want = rollout(env, PhaseModulatedNMPower.from_env(env, 2.0, 0.4, [0.1], [0.0])).metrics.distance_m
+    finally:
+        env.close()
+    assert data["references"]["search"]["distance_m"] == pytest.approx(want) and data["references"]["search"]["file"] == str(search_file)
+    assert data["ratios"]["distance_vs_search"] == pytest.approx(data["learned"]["distance_m"] / want)
+
+
 def test_evaluate_refuses_bad_input_with_exit_2(tiny_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     def refused(*argv: str) -> str:
         with pytest.raises(SystemExit) as exit_info:
@@ -131,6 +149,7 @@ def test_evaluate_refuses_bad_input_with_exit_2(tiny_run: Path, tmp_path: Path, 
     assert str(missing) in refused("--agent", str(tiny_run), "--env-kwargs", str(missing))
     assert "radius" in refused("--agent", str(tiny_run), "--env-kwargs", '{"radius": -1}')
     assert "nope.zip" in refused("--agent", str(tiny_run), "--model-file", "nope.zip")
+    assert str(missing) in refused("--agent", str(tiny_run), "--search", str(missing))
     with pytest.raises(SystemExit) as exit_info:  # an output that cannot be written, before any run
         evaluate.main(["--agent", str(tiny_run), "--json", str(tmp_path), "--pareto", ""])
     assert exit_info.value.code == 2 and "--json" in capsys.readouterr().err

@@ -67,6 +67,9 @@ class AgentEvalSettings:
             next to it (empty: none; only in the study's physics).
         ceiling: compute the time-optimal ceiling (toppra, a few seconds).
         seed: reset seed of the episode.
+        search_file: a results JSON of :mod:`nm_gym.baselines.search`: its best schedule is
+            run in the agent's env as the reference ``search`` (empty: none; not for a
+            task-family agent).
     """
 
     agent: str = SHIPPED_AGENT
@@ -77,6 +80,7 @@ class AgentEvalSettings:
     ceiling: bool = True
     nm_power: bool = True
     seed: int = 0
+    search_file: str = ""
 
 
 @dataclass
@@ -169,12 +173,26 @@ def evaluate_agent(settings: AgentEvalSettings) -> Evaluation:
     if settings.nm_power and cap is not None and cap[0] == "peak_joint_torque_nm":
         p, k, nm_p = nm_power_star(env_kwargs)
         refs["NM-p*"] = {"rule": "nm-p", "rate_rad_s": None, "b": None, "p": p, "k": k, **nm_p.to_dict()}
+    if settings.search_file:
+        from nm_gym.baselines.policies import PhaseModulatedNMPower
+        from nm_gym.baselines.rollout import make_env, rollout
+        from nm_gym.baselines.search import best_schedule
+
+        k, p, a, b = best_schedule(settings.search_file)
+        env = make_env(env_kwargs)
+        try:
+            searched = rollout(env, PhaseModulatedNMPower.from_env(env, k, p, a, b)).metrics
+        finally:
+            env.close()
+        refs["search"] = {"rule": "search", "rate_rad_s": None, "b": None, "p": p, "k": k, "file": settings.search_file, **searched.to_dict()}
     ratios = {
         "distance_vs_cs1": metrics["distance_m"] / refs["CS-1"]["distance_m"],
         "distance_vs_nm3": metrics["distance_m"] / refs["NM-3"]["distance_m"],
     }
     if "NM-p*" in refs:
         ratios["distance_vs_nm_p_star"] = metrics["distance_m"] / refs["NM-p*"]["distance_m"]
+    if "search" in refs:
+        ratios["distance_vs_search"] = metrics["distance_m"] / refs["search"]["distance_m"]
     if ceiling:
         ratios["distance_vs_ceiling"] = metrics["distance_m"] / ceiling
     if ramp_ceiling:
@@ -206,6 +224,8 @@ def evaluate_task_agent(agent: Any, settings: AgentEvalSettings) -> Evaluation:
     from nm_gym.tasks import Task
     from nm_gym.train.setups import check_tasks_env_kwargs
 
+    if settings.search_file:
+        raise NmGymError("--search runs one task's schedule; a task-family agent is compared with its task's own references")
     task_dict = settings.env_kwargs.get("task", agent.config.env_kwargs.get("task"))
     if task_dict is None:
         raise NmGymError('a task-family agent runs on one task: --env-kwargs \'{"task": {...}}\' (a nm_gym.tasks.Task dict)')
@@ -270,7 +290,7 @@ def learned_json(ev: Evaluation) -> dict[str, Any]:
         "ramp_aware_ceiling_m": ev.ramp_aware_ceiling_m,
         "ratios": ev.ratios,
         "references": {
-            c: {k: m[k] for k in ("rule", "rate_rad_s", "b", "p", "k", *EPISODE_METRICS) if k in m}
+            c: {k: m[k] for k in ("rule", "rate_rad_s", "b", "p", "k", "file", *EPISODE_METRICS) if k in m}
             for c, m in ev.references.items()
         },
         "reference_source": reference_source(ev),
@@ -333,6 +353,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-nm-power", dest="nm_power", action="store_false", help="skip NM-p*, the best power law under the cap"
     )
     p.add_argument("--seed", type=int, default=d.seed, help="reset seed of the episode")
+    p.add_argument("--search", dest="search_file", default=d.search_file, help="also run this search results file's best schedule (nm_gym.baselines.search)")
     return p
 
 
@@ -352,10 +373,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             ceiling=args.ceiling,
             nm_power=args.nm_power,
             seed=args.seed,
+            search_file=args.search_file,
         )
         for option, path in (("--json", settings.json_out), ("--pareto", settings.pareto_out)):
             if path:
                 check_output_file(option, path)
+        if settings.search_file:
+            from nm_gym.baselines.search import best_schedule
+
+            best_schedule(settings.search_file)  # a bad --search file fails before any run
         ev = evaluate_agent(settings)
     except NmGymError as exc:
         parser.error(str(exc))
