@@ -283,7 +283,7 @@ def format_result(result: EvaluateResult) -> str:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m nm_gym.baselines.evaluate",
-        description="Evaluate a constant-speed (cs), natural-motion (nm) or power-law (nmp) speed profile on nm_gym/PA10CircleTracking-v0.",
+        description="Evaluate a constant-speed (cs), natural-motion (nm), power-law (nmp) or searched (search) speed profile on nm_gym/PA10CircleTracking-v0.",
     )
     parser.add_argument(
         "--policy",

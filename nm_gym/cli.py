@@ -17,7 +17,7 @@ import nm_gym
 COMMANDS: dict[str, tuple[str, str | None, str]] = {
     "soak": ("nm_gym.soak", None, "long randomised env runs that check the env's invariants"),
     "reproduce": ("nm_gym.baselines.reproduce", "baselines", "the study's Table 1 and figures into results/"),
-    "evaluate": ("nm_gym.baselines.evaluate", "baselines", "one scripted speed profile (CS, NM or NM-p)"),
+    "evaluate": ("nm_gym.baselines.evaluate", "baselines", "one scripted speed profile (CS, NM, NM-p or a search's schedule)"),
     "search": ("nm_gym.baselines.search", "baselines", "black-box (CEM) search of a phase-modulated NM-p schedule under CS-1's torque"),
     "time-optimal": ("nm_gym.baselines.time_optimal", "baselines", "the time-optimal ceiling (toppra)"),
     "sweep": ("nm_gym.baselines.singular_sweep", "baselines", "CS, DLS, NM and the ceiling as the path nears the singularity"),
