@@ -296,6 +296,24 @@ def best_schedule(path: str | Path) -> tuple[float, float, list[float], list[flo
     return k, p, a, b
 
 
+def run_best_schedule(path: str | Path, env_kwargs: Mapping[str, Any] | None = None, gain_fraction: float = 1.0) -> tuple[dict[str, Any], EpisodeMetrics]:
+    """Run the best schedule of a search results file (``k`` x ``gain_fraction``) once in the env of ``env_kwargs``.
+
+    Returns:
+        ``({"k", "p", "a", "b"}, metrics)``: the schedule run and its episode.
+
+    Raises:
+        NmGymError: as :func:`best_schedule`, or bad env kwargs.
+    """
+    k, p, a, b = best_schedule(path)
+    env = make_env(dict(env_kwargs or {}))
+    try:
+        metrics = rollout(env, PhaseModulatedNMPower.from_env(env, gain_fraction * k, p, a, b)).metrics
+    finally:
+        env.close()
+    return {"k": gain_fraction * k, "p": p, "a": a, "b": b}, metrics
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command's argument parser."""
     parser = argparse.ArgumentParser(

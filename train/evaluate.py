@@ -174,17 +174,10 @@ def evaluate_agent(settings: AgentEvalSettings) -> Evaluation:
         p, k, nm_p = nm_power_star(env_kwargs)
         refs["NM-p*"] = {"rule": "nm-p", "rate_rad_s": None, "b": None, "p": p, "k": k, **nm_p.to_dict()}
     if settings.search_file:
-        from nm_gym.baselines.policies import PhaseModulatedNMPower
-        from nm_gym.baselines.rollout import make_env, rollout
-        from nm_gym.baselines.search import best_schedule
+        from nm_gym.baselines.search import run_best_schedule
 
-        k, p, a, b = best_schedule(settings.search_file)
-        env = make_env(env_kwargs)
-        try:
-            searched = rollout(env, PhaseModulatedNMPower.from_env(env, k, p, a, b)).metrics
-        finally:
-            env.close()
-        refs["search"] = {"rule": "search", "rate_rad_s": None, "b": None, "p": p, "k": k, "file": settings.search_file, **searched.to_dict()}
+        schedule, searched = run_best_schedule(settings.search_file, env_kwargs)
+        refs["search"] = {"rule": "search", "rate_rad_s": None, "b": None, "p": schedule["p"], "k": schedule["k"], "file": settings.search_file, **searched.to_dict()}
     ratios = {
         "distance_vs_cs1": metrics["distance_m"] / refs["CS-1"]["distance_m"],
         "distance_vs_nm3": metrics["distance_m"] / refs["NM-3"]["distance_m"],

@@ -285,18 +285,11 @@ def references(
 
     refs: dict[str, Any] = {"NM-3_m": nm_case("NM-3", env_kwargs)[1].distance_m, "NM-p*_m": None, "NM-p*": None, "ceiling_m": None}
     if search_file:
-        from nm_gym.baselines.policies import PhaseModulatedNMPower
-        from nm_gym.baselines.rollout import make_env, rollout
-        from nm_gym.baselines.search import best_schedule
+        from nm_gym.baselines.search import run_best_schedule
 
-        k, p, a, b = best_schedule(search_file)
-        env = make_env(env_kwargs)
-        try:
-            metrics = rollout(env, PhaseModulatedNMPower.from_env(env, k, p, a, b)).metrics
-        finally:
-            env.close()
+        schedule, metrics = run_best_schedule(search_file, env_kwargs)
         refs["search_m"] = float(metrics.distance_m)
-        refs["search"] = {"file": search_file, "k": k, "p": p, "a": a, "b": b, "peak_joint_torque_nm": float(metrics.peak_joint_torque_nm)}
+        refs["search"] = {"file": search_file, **schedule, "peak_joint_torque_nm": float(metrics.peak_joint_torque_nm)}
     if want_nm_power and cap is not None:
         try:
             import nm_gym.baselines.nm_power  # noqa: F401
