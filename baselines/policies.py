@@ -249,6 +249,17 @@ class NaturalMotionPower(_ScriptedPolicy):
 _COS_INDEX, _SIN_INDEX = OBS_INDEX["cos_q_star"], OBS_INDEX["sin_q_star"]
 
 
+def phase_modulation(cos_q: ArrayLike, sin_q: ArrayLike, a: ArrayLike, b: ArrayLike) -> NDArray[np.float64]:
+    """``exp(sum_{j=1..J} a_j cos(j q*) + b_j sin(j q*))`` (n,) from ``cos q*``, ``sin q*`` (n,), via de Moivre.
+
+    ``a``, ``b``: (J,) dimensionless coefficients (J = 0: ones).
+    """
+    ca, cb = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    z = np.asarray(cos_q, dtype=np.float64) + 1j * np.asarray(sin_q, dtype=np.float64)
+    powers = z[:, None] ** np.arange(1, ca.size + 1)[None, :]  # (n, J): exp(i j q*)
+    return np.exp(powers.real @ ca + powers.imag @ cb)
+
+
 class PhaseModulatedNMPower(NaturalMotionPower):
     """NM-p modulated by the path phase: ``qdot* = NM-p(k, p) exp(sum_j a_j cos(j q*) + b_j sin(j q*))``.
 
@@ -295,9 +306,7 @@ class PhaseModulatedNMPower(NaturalMotionPower):
         base = super().commanded_rate(obs)
         if self.a.size == 0:
             return base
-        z = obs[:, _COS_INDEX] + 1j * obs[:, _SIN_INDEX]
-        powers = z[:, None] ** np.arange(1, self.a.size + 1)[None, :]  # (n, J): exp(i j q*)
-        return base * np.exp(powers.real @ self.a + powers.imag @ self.b)
+        return base * phase_modulation(obs[:, _COS_INDEX], obs[:, _SIN_INDEX], self.a, self.b)
 
     def __repr__(self) -> str:
         return (

@@ -302,8 +302,9 @@ class NaturalMotionResidual(gym.Wrapper):
         """The base's phase modulation ``exp(sum_j a_j cos(j q*) + b_j sin(j q*))`` at the latest observation (1 without terms)."""
         if self.phase_cos.size == 0:
             return 1.0
-        powers = self._phase ** np.arange(1, self.phase_cos.size + 1)  # exp(i j q*)
-        return math.exp(float(powers.real @ self.phase_cos + powers.imag @ self.phase_sin))
+        from nm_gym.baselines.policies import phase_modulation
+
+        return float(phase_modulation([self._phase.real], [self._phase.imag], self.phase_cos, self.phase_sin)[0])
 
     def nm_action(self) -> NDArray[np.float32]:
         """The env action of the current command ``b det J e^l`` (det J of the latest observation)."""
