@@ -80,6 +80,7 @@ def test_training_env_has_no_torque_termination_and_evaluation_keeps_it() -> Non
         ({"constraint": "lagrangian", "lagrangian_lr": 0.0}, "lagrangian_lr"),
         ({"constraint": "lagrangian", "lagrangian_init": -1.0}, "lagrangian_init"),
         ({"constraint": "lagrangian", "lagrangian_init": 5.0, "lagrangian_max": 1.0}, "lagrangian_max"),
+        ({"constraint": "lagrangian", "lagrangian_source": "eval"}, "lagrangian_source"),
     ],
 )
 def test_bad_constraint_settings_are_refused(overrides: dict, field: str) -> None:
@@ -110,3 +111,62 @@ def test_ppo_lagrangian_smoke_run_logs_the_multiplier_and_episode_costs(tmp_path
         episodes = list(csv.DictReader(f))
     assert episodes and all(float(e["episode_cost"]) > 0 and e["joint_torque_limit"] == "False" for e in episodes)
     assert result.model.get_env().get_attr("multiplier") == [pytest.approx(log[-1]["multiplier"])] * 2
+
+
+def test_callback_updates_from_the_deterministic_cost_when_given() -> None:
+    from nm_gym.train.lagrangian import LagrangianCallback
+
+    class _Envs:
+        def env_method(self, name: str, value: float) -> None:
+            self.sent = value
+
+    class _Model:
+        def __init__(self) -> None:
+            self.envs = _Envs()
+            self.logger = type("Logger", (), {"record": lambda *a, **k: None})()
+
+        def get_env(self) -> _Envs:
+            return self.envs
+
+    model = _Model()
+
+    def make(deterministic_cost):  # noqa: ANN001, ANN202
+        cb = LagrangianCallback(LagrangeMultiplier(2.0, 10.0, 0.02, 50.0), None, deterministic_cost)
+        cb.model = model
+        cb._costs = [0.5, 0.5]  # training episodes far over budget
+        cb._on_rollout_end()
+        return cb
+
+    seen = []
+    det = make(lambda m: seen.append(m) or 0.0)
+    assert seen == [model] and det.entries[-1]["deterministic_episode_cost"] == 0.0
+    assert model.envs.sent == det.entries[-1]["multiplier"]  # sent to the training envs
+    assert det.entries[-1]["multiplier"] == pytest.approx(2.0 + 10.0 * (0.0 - 0.02))  # the deterministic cost, not the training ones
+    assert det.entries[-1]["mean_episode_cost"] == 0.5  # still logged
+    train = make(None)
+    assert train.entries[-1]["multiplier"] == pytest.approx(2.0 + 10.0 * (0.5 - 0.02)) and "deterministic_episode_cost" not in train.entries[-1]
+
+
+@pytest.mark.slow
+def test_deterministic_source_updates_the_multiplier_from_the_deterministic_episode(tmp_path: Path) -> None:
+    """With lagrangian_source "deterministic" each update reads one deterministic episode's cost, equal to a rerun of it."""
+    from nm_gym.train.agent import load_agent
+    from nm_gym.train.lagrangian import deterministic_episode_cost
+
+    result = main(
+        "ppo",
+        [
+            *("--constraint", "lagrangian", "--lagrangian-source", "deterministic", "--cost-cap-fraction", "0.5"),
+            *("--n-steps", "100", "--batch-size", "50", "--n-epochs", "1", "--total-timesteps", "400"),
+            *("--eval-freq", "0", "--checkpoint-freq", "0", "--progress-bar", "false", "--net-arch", "[8]"),
+            *("--env-kwargs", json.dumps(SHORT_TASK), "--runs-dir", str(tmp_path), "--tensorboard", "false"),
+        ],
+    )
+    log = json.loads((result.run_dir / "lagrangian.json").read_text())
+    assert len(log) == 2 and all("deterministic_episode_cost" in e for e in log)
+    # Half the cap: the deterministic episode passes it, so the multiplier rises from it.
+    assert log[0]["deterministic_episode_cost"] > 0.0 and log[-1]["multiplier"] > log[0]["multiplier"] > 2.0
+    env = make_agent_env(load_agent(result.run_dir).config, training=True)
+    assert deterministic_episode_cost(result.model, env) == deterministic_episode_cost(result.model, env) > 0.0  # deterministic
+    with pytest.raises(NmGymError, match="lagrangian_source"):
+        make_config("ppo", {"constraint": "lagrangian", "lagrangian_source": "deterministic", "setup": "tasks", "env_id": nm_gym.PATH_TRACKING_ENV_ID})

@@ -35,6 +35,8 @@ TASKS_ENV_ID = nm_gym.PATH_TRACKING_ENV_ID
 NM_BASES = ("nm-3", "nm-p*", "nm-p", "search")
 # How the set-up's cap is handled (TrainConfig.constraint; nm_gym.train.lagrangian).
 CONSTRAINTS = ("none", "lagrangian")
+# What the multiplier's update reads (TrainConfig.lagrangian_source).
+LAGRANGIAN_SOURCES = ("training", "deterministic")
 
 # Observation fields the agent does not see by default: the joint rates and the last
 # command respond to the agent's own command within the step (an algebraic feedback
@@ -120,6 +122,11 @@ class TrainConfig:
         lagrangian_init: ``lagrangian``: initial multiplier ``lambda`` (Metres of distance per unit of episode cost, >= 0).
         lagrangian_lr: ``lagrangian``: step of ``lambda`` per unit of mean episode cost above the budget, per rollout (> 0).
         lagrangian_max: ``lagrangian``: upper clip of ``lambda`` (>= ``lagrangian_init``).
+        lagrangian_source: ``lagrangian``: what the multiplier's update reads, one of
+            :data:`LAGRANGIAN_SOURCES`: ``"training"`` (the rollout's finished training
+            episodes' mean cost) or ``"deterministic"`` (one episode of the deterministic
+            policy per rollout, :func:`nm_gym.train.lagrangian.deterministic_episode_cost`;
+            matched-torque only).
     """
 
     algo: str = ""
@@ -175,6 +182,7 @@ class TrainConfig:
     lagrangian_init: float = 2.0
     lagrangian_lr: float = 10.0
     lagrangian_max: float = 50.0
+    lagrangian_source: str = "training"
 
     def validate(self) -> None:
         """Raise :class:`NmGymError` on an inconsistent setting, naming it."""
@@ -188,6 +196,10 @@ class TrainConfig:
             _check(self, "lagrangian_init", lambda v: v >= 0.0, ">= 0")
             _check(self, "lagrangian_lr", lambda v: v > 0.0, "> 0")
             _check(self, "lagrangian_max", lambda v: v >= self.lagrangian_init, f">= lagrangian_init ({self.lagrangian_init})")
+            if self.lagrangian_source not in LAGRANGIAN_SOURCES:
+                raise NmGymError(f"lagrangian_source must be one of {LAGRANGIAN_SOURCES}, got {self.lagrangian_source!r}")
+            if self.lagrangian_source == "deterministic" and self.setup == "tasks":
+                raise NmGymError('lagrangian_source "deterministic" runs one task\'s episode; setup "tasks" draws a task per episode')
         if self.setup not in SETUP_NAMES:
             raise NmGymError(f"setup must be one of {SETUP_NAMES}, got {self.setup!r}")
         if self.command_mode not in COMMAND_MODES:

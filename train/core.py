@@ -325,7 +325,13 @@ def _callbacks(config: TrainConfig, run_dir: Path, eval_env: VecEnv | None) -> t
         from nm_gym.train.lagrangian import LagrangeMultiplier, LagrangianCallback
 
         multiplier = LagrangeMultiplier(config.lagrangian_init, config.lagrangian_lr, config.cost_limit, config.lagrangian_max)
-        callbacks.append(LagrangianCallback(multiplier, run_dir / "lagrangian.json"))
+        deterministic_cost = None
+        if config.lagrangian_source == "deterministic":
+            from nm_gym.train.lagrangian import deterministic_episode_cost
+
+            # The deterministic episode runs in an env like a training env (cost, no termination at the cap).
+            deterministic_cost = functools.partial(deterministic_episode_cost, env=make_agent_env(config, training=True))
+        callbacks.append(LagrangianCallback(multiplier, run_dir / "lagrangian.json", deterministic_cost))
     if config.checkpoint_freq > 0:
         callbacks.append(
             CheckpointCallback(

@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, SupportsFloat
@@ -184,15 +184,28 @@ class LagrangianCallback(BaseCallback):
     :meth:`LagrangeMultiplier.update` at the end of the rollout, sends the new value to
     every training env (``set_multiplier``) and logs it.
 
+    With ``deterministic_cost`` the update reads instead the cost of one episode of the
+    *deterministic* policy, run at the end of each rollout (``deterministic_cost(model)``):
+    the constraint is then held by the policy that is evaluated and reported, not by its
+    noisy training episodes (which still pay ``lambda c`` in their reward).
+
     Args:
         multiplier: the multiplier (its ``value`` is the one the envs start with).
         log_path: JSON file with one entry per update (``None``: none).
+        deterministic_cost: ``model -> episode cost`` of a deterministic episode
+            (:func:`deterministic_episode_cost`); ``None``: the training episodes' costs.
     """
 
-    def __init__(self, multiplier: LagrangeMultiplier, log_path: Path | None = None) -> None:
+    def __init__(
+        self,
+        multiplier: LagrangeMultiplier,
+        log_path: Path | None = None,
+        deterministic_cost: Callable[[Any], float] | None = None,
+    ) -> None:
         super().__init__()
         self.multiplier = multiplier
         self.log_path = log_path
+        self.deterministic_cost = deterministic_cost
         self.entries: list[dict[str, Any]] = []
         self._costs: list[float] = []
 
@@ -207,7 +220,8 @@ class LagrangianCallback(BaseCallback):
 
     def _on_rollout_end(self) -> None:
         costs, self._costs = self._costs, []
-        value = self.multiplier.update(costs)
+        deterministic = None if self.deterministic_cost is None else float(self.deterministic_cost(self.model))
+        value = self.multiplier.update(costs if deterministic is None else [deterministic])
         self.training_env.env_method("set_multiplier", value)
         self.logger.record("lagrangian/multiplier", value)
         if costs:
@@ -219,8 +233,28 @@ class LagrangianCallback(BaseCallback):
                 "episodes": len(costs),
                 "mean_episode_cost": float(np.mean(costs)) if costs else None,
                 "episodes_over_cap": int(sum(c > 0.0 for c in costs)),
+                **({} if deterministic is None else {"deterministic_episode_cost": deterministic}),
                 "multiplier": value,
             }
         )
         if self.log_path is not None:
             self.log_path.write_text(json.dumps(self.entries, indent=1) + "\n")
+
+
+def deterministic_episode_cost(model: Any, env: gym.Env) -> float:
+    """The episode cost of one deterministic episode of ``model`` in ``env`` (a :class:`PeakTorqueCost`-wrapped agent env).
+
+    Observations are normalised with the model's VecNormalize statistics (not updated),
+    as in its training envs; the env is reset with seed 0 (the study's task is
+    deterministic).
+    """
+    vec_normalize = model.get_vec_normalize_env()
+    obs, _ = env.reset(seed=0)
+    info: dict[str, Any] = {}
+    done = False
+    while not done:
+        x = vec_normalize.normalize_obs(obs[None, :]) if vec_normalize is not None else obs[None, :]
+        action, _ = model.predict(x, deterministic=True)
+        obs, _, terminated, truncated, info = env.step(action[0])
+        done = terminated or truncated
+    return float(info["episode_cost"])
