@@ -242,6 +242,11 @@ class NaturalMotionResidual(gym.Wrapper):
             raise NmGymError(f"phase_cos and phase_sin must be finite 1-D sequences of one length, got {phase_cos!r}, {phase_sin!r}")
         self.phase_cos, self.phase_sin = ca, cb
         self._phase = 1.0 + 0.0j
+        self._modulation = None  # the phase modulation, resolved once when there are terms
+        if ca.size:
+            from nm_gym.baselines.policies import phase_modulation
+
+            self._modulation = phase_modulation
         self.gain_of_task = gain_of_task
         self.observe = bool(observe)
         self.power_p = float(power_p)
@@ -278,7 +283,8 @@ class NaturalMotionResidual(gym.Wrapper):
 
     def _observation(self, observation: NDArray[np.float32]) -> NDArray[np.float32]:
         self._det_j_m3 = float(np.float64(observation[OBS_INDEX["det_j_scaled"]]) * DET_J_SCALE_M3)
-        self._phase = complex(float(observation[OBS_INDEX["cos_q_star"]]), float(observation[OBS_INDEX["sin_q_star"]]))
+        if self._modulation is not None:
+            self._phase = complex(float(observation[OBS_INDEX["cos_q_star"]]), float(observation[OBS_INDEX["sin_q_star"]]))
         if not self.observe:
             return observation
         extra = np.array([self.log_gain, math.exp(self.log_gain)], dtype=np.float32)
@@ -300,11 +306,9 @@ class NaturalMotionResidual(gym.Wrapper):
 
     def phase_factor(self) -> float:
         """The base's phase modulation ``exp(sum_j a_j cos(j q*) + b_j sin(j q*))`` at the latest observation (1 without terms)."""
-        if self.phase_cos.size == 0:
+        if self._modulation is None:
             return 1.0
-        from nm_gym.baselines.policies import phase_modulation
-
-        return float(phase_modulation([self._phase.real], [self._phase.imag], self.phase_cos, self.phase_sin)[0])
+        return float(self._modulation([self._phase.real], [self._phase.imag], self.phase_cos, self.phase_sin)[0])
 
     def nm_action(self) -> NDArray[np.float32]:
         """The env action of the current command ``b det J e^l`` (det J of the latest observation)."""
