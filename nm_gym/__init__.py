@@ -31,7 +31,7 @@ if PATH_TRACKING_ENV_ID not in registry:
 # [project.optional-dependencies] in pyproject.toml; a test holds the two together).
 EXTRAS: dict[str, tuple[str, ...]] = {
     "baselines": ("toppra", "matplotlib"),
-    "train": ("stable_baselines3", "torch", "tensorboard", "yaml", "tqdm", "rich", "toppra", "matplotlib"),
+    "train": ("stable_baselines3", "sb3_contrib", "torch", "tensorboard", "yaml", "tqdm", "rich", "toppra", "matplotlib"),
     "bench": ("imageio",),
     "sweeps": ("ray",),
 }

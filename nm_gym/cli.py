@@ -24,7 +24,7 @@ COMMANDS: dict[str, tuple[str, str | None, str]] = {
     "nm-at-p": ("nm_gym.baselines.nm_at_p", "baselines", "natural motion at the singular point P: theory table and figure"),
     "task-references": ("nm_gym.baselines.task_references", "baselines", "CS, NM under the cap and the ceiling per held-out task"),
     "bench": ("nm_gym.benchmark", "bench", "env steps per second next to Pusher-v5 and Reacher-v5"),
-    "train": ("nm_gym.train.run", "train", "train an SB3 agent (--algo ppo|sac)"),
+    "train": ("nm_gym.train.run", "train", "train an SB3 agent (--algo ppo|sac|ars)"),
     "train-evaluate": ("nm_gym.train.evaluate", "train", "a trained agent against the scripted references"),
     "ship": ("nm_gym.train.ship", "train", "copy a run's model into train/agents/"),
     "plots": ("nm_gym.train.plots", "train", "a run's training curve"),

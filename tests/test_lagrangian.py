@@ -73,7 +73,8 @@ def test_training_env_has_no_torque_termination_and_evaluation_keeps_it() -> Non
 @pytest.mark.parametrize(
     ("overrides", "field"),
     [
-        ({"constraint": "penalty"}, "constraint"),
+        ({"constraint": "barrier"}, "constraint"),
+        ({"constraint": "penalty", "cost_penalty": -1.0}, "cost_penalty"),
         ({"constraint": "lagrangian", "setup": "default"}, "setup"),
         ({"constraint": "lagrangian", "cost_limit": -0.1}, "cost_limit"),
         ({"constraint": "lagrangian", "cost_cap_fraction": 1.5}, "cost_cap_fraction"),
@@ -130,7 +131,7 @@ def test_callback_updates_from_the_deterministic_cost_when_given() -> None:
 
     model = _Model()
 
-    def make(deterministic_cost):  # noqa: ANN001, ANN202
+    def make(deterministic_cost):
         cb = LagrangianCallback(LagrangeMultiplier(2.0, 10.0, 0.02, 50.0), None, deterministic_cost)
         cb.model = model
         cb._costs = [0.5, 0.5]  # training episodes far over budget

@@ -34,7 +34,13 @@ TASKS_ENV_ID = nm_gym.PATH_TRACKING_ENV_ID
 # The speed profiles a natural-motion residual can correct (TrainConfig.nm_base).
 NM_BASES = ("nm-3", "nm-p*", "nm-p", "search")
 # How the set-up's cap is handled (TrainConfig.constraint; nm_gym.train.lagrangian).
-CONSTRAINTS = ("none", "lagrangian")
+CONSTRAINTS = ("none", "lagrangian", "penalty")
+# The constraints whose training env charges the cap as a cost instead of ending the episode.
+COST_CONSTRAINTS = ("lagrangian", "penalty")
+# ARS's policies (ARSConfig.policy): sb3-contrib's policy names.
+ARS_POLICIES = {"linear": "LinearPolicy", "mlp": "MlpPolicy"}
+# ARS's step-size schedules (ARSConfig.lr_schedule).
+LR_SCHEDULES = ("constant", "linear")
 # What the multiplier's update reads (TrainConfig.lagrangian_source).
 LAGRANGIAN_SOURCES = ("training", "deterministic")
 
@@ -47,13 +53,24 @@ DEFAULT_DROP_OBS_FIELDS = (
     "last_command",
 )
 
+# What ARS's linear policy does not see on top of the default: the joint angles (functions of
+# the path phase on a fixed path), the work and the peak joint speed. Random search's
+# gradient estimate degrades with the number of parameters (Mania et al. 2018); on pilot
+# seed 100 the reduced observation learnt faster (train/README.md, "ARS").
+ARS_DROP_OBS_FIELDS = (
+    *DEFAULT_DROP_OBS_FIELDS,
+    *(f"q_{n}" for n in ("S1", "S2", "E1", "E2", "W1", "W2")),
+    "work",
+    "peak_joint_speed",
+)
+
 
 @dataclass
 class TrainConfig:
     """Settings shared by every algorithm.
 
     Attributes:
-        algo: ``"ppo"`` or ``"sac"`` (set by the subclass).
+        algo: ``"ppo"``, ``"sac"`` or ``"ars"`` (set by the subclass).
         setup: training set-up (:data:`SETUP_NAMES`, :func:`nm_gym.train.setups.setup_env_kwargs`);
             ``"tasks"`` goes with ``env_id`` :data:`TASKS_ENV_ID` (the task family) and only with it.
         env_id: Gymnasium id of the env.
@@ -85,6 +102,10 @@ class TrainConfig:
         log_gain_smoothing: ``nm-residual-target``: fraction of the distance to the target ``l`` moves per step.
         observe_log_gain: ``nm-residual*``: append ``l`` and ``exp(l)`` to the observation.
         drop_obs_fields: observation fields the agent does not see (:class:`nm_gym.train.wrappers.DropObservationFields`).
+        obs_phase_harmonics: ``J``: the observation carries the path phase's harmonics
+            ``cos(j q*)``, ``sin(j q*)`` for ``j = 1..J`` (the env's own ``cos q*``, ``sin q*``
+            are ``j = 1``; ``J > 1`` appends ``j = 2..J``, :class:`nm_gym.train.wrappers.PhaseHarmonics`),
+            the features of the search's schedule for a policy that is linear in its observation.
         seed: seed of torch/numpy/random and of the envs (env ``i``: ``seed + i``; eval env: ``seed + 10_000``).
         total_timesteps: env steps to train for, over all envs (a resumed run counts the checkpoint's).
         n_envs: parallel training envs.
@@ -112,13 +133,17 @@ class TrainConfig:
         use_sde: generalised state-dependent exploration.
         sde_sample_freq: resample the gSDE noise every n steps (-1: once per rollout).
         resume_from: checkpoint this run continued from (set by ``--resume``).
-        constraint: ``"none"`` (the set-up's cap ends the episode and charges its penalty) or
+        constraint: ``"none"`` (the set-up's cap ends the episode and charges its penalty),
             ``"lagrangian"`` (PPO-Lagrangian, :mod:`nm_gym.train.lagrangian`: the training env
-            runs without the torque termination and PPO sees ``r - lambda c``; matched-torque only).
+            runs without the torque termination and PPO sees ``r - lambda c``, ``lambda``
+            updated per rollout) or ``"penalty"`` (the same cost-mode training env with a
+            fixed ``lambda = cost_penalty``: an exact penalty, for ARS's deterministic episodes).
         cost_limit: ``lagrangian``: budget ``d`` of the mean training episode cost, the
             fraction by which an episode's peak joint torque passes ``cost_cap_fraction x cap``
             (dimensionless, >= 0).
-        cost_cap_fraction: ``lagrangian``: the cost is measured against this fraction of the cap (in (0, 1]).
+        cost_cap_fraction: ``lagrangian``/``penalty``: the cost is measured against this fraction of the cap (in (0, 1]).
+        cost_penalty: ``penalty``: the fixed multiplier (Metres of distance per unit of episode
+            cost, >= 0; a 1 % excess over ``cost_cap_fraction`` x cap costs ``0.01 cost_penalty`` m).
         lagrangian_init: ``lagrangian``: initial multiplier ``lambda`` (Metres of distance per unit of episode cost, >= 0).
         lagrangian_lr: ``lagrangian``: step of ``lambda`` per unit of mean episode cost above the budget, per rollout (> 0).
         lagrangian_max: ``lagrangian``: upper clip of ``lambda`` (>= ``lagrangian_init``).
@@ -149,6 +174,7 @@ class TrainConfig:
     log_gain_smoothing: float = 0.05
     observe_log_gain: bool = False
     drop_obs_fields: list[str] = field(default_factory=lambda: list(DEFAULT_DROP_OBS_FIELDS))
+    obs_phase_harmonics: int = 1
     seed: int = 0
     total_timesteps: int = 300_000
     n_envs: int = 2
@@ -179,6 +205,7 @@ class TrainConfig:
     constraint: str = "none"
     cost_limit: float = 0.02
     cost_cap_fraction: float = 0.97
+    cost_penalty: float = 20.0
     lagrangian_init: float = 2.0
     lagrangian_lr: float = 10.0
     lagrangian_max: float = 50.0
@@ -188,11 +215,14 @@ class TrainConfig:
         """Raise :class:`NmGymError` on an inconsistent setting, naming it."""
         if self.constraint not in CONSTRAINTS:
             raise NmGymError(f"constraint must be one of {CONSTRAINTS}, got {self.constraint!r}")
-        if self.constraint == "lagrangian":
+        if self.constraint in COST_CONSTRAINTS:
             if self.setup not in TORQUE_CAP_SETUPS:
-                raise NmGymError(f'constraint "lagrangian" needs a setup with a torque cap {TORQUE_CAP_SETUPS}, got {self.setup!r}')
-            _check(self, "cost_limit", lambda v: v >= 0.0, ">= 0")
+                raise NmGymError(f'constraint {self.constraint!r} needs a setup with a torque cap {TORQUE_CAP_SETUPS}, got {self.setup!r}')
             _check(self, "cost_cap_fraction", lambda v: 0.0 < v <= 1.0, "in (0, 1]")
+        if self.constraint == "penalty":
+            _check(self, "cost_penalty", lambda v: v >= 0.0, ">= 0")
+        if self.constraint == "lagrangian":
+            _check(self, "cost_limit", lambda v: v >= 0.0, ">= 0")
             _check(self, "lagrangian_init", lambda v: v >= 0.0, ">= 0")
             _check(self, "lagrangian_lr", lambda v: v > 0.0, "> 0")
             _check(self, "lagrangian_max", lambda v: v >= self.lagrangian_init, f">= lagrangian_init ({self.lagrangian_init})")
@@ -243,7 +273,7 @@ class TrainConfig:
             raise NmGymError(f'vec_env must be "dummy" or "subproc", got {self.vec_env!r}')
         if self.activation not in ("tanh", "relu"):
             raise NmGymError(f'activation must be "tanh" or "relu", got {self.activation!r}')
-        for name in ("total_timesteps", "n_envs", "batch_size", "n_eval_episodes", "torch_threads"):
+        for name in ("total_timesteps", "n_envs", "batch_size", "n_eval_episodes", "torch_threads", "obs_phase_harmonics"):
             _check(self, name, lambda v: v >= 1, ">= 1")
         for name in ("eval_freq", "checkpoint_freq"):
             _check(self, name, lambda v: v >= 0, ">= 0")
@@ -254,6 +284,10 @@ class TrainConfig:
         if not all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in self.net_arch):
             raise NmGymError(f"net_arch must be a list of positive layer sizes, got {self.net_arch!r}")
         check_device(self.device)
+
+    def policy_name(self) -> str:
+        """The SB3 policy the model is built with."""
+        return "MlpPolicy"
 
     def policy_kwargs(self) -> dict[str, Any]:
         """``policy_kwargs`` of the SB3 model."""
@@ -403,6 +437,104 @@ class SACConfig(TrainConfig):
         }
 
 
+@dataclass
+class ARSConfig(TrainConfig):
+    """ARS run (Augmented Random Search, Mania, Guy & Recht 2018; sb3-contrib's ``ARS``).
+
+    ARS perturbs the policy's parameters ``theta`` along ``n_delta`` random directions
+    ``delta_i``, runs one *deterministic* episode of each ``theta +- delta_std delta_i``, and
+    steps along the ``n_top`` best directions' return differences, scaled by their return
+    std. No action noise: the episodes it learns from are those of the policies it
+    evaluates, so a constraint needs no margin for exploration noise. The env is
+    deterministic, so one episode per candidate is its exact return (``n_envs`` 1).
+
+    The extra fields are sb3-contrib ARS's arguments of the same name; ``learning_rate``
+    is its step size.
+
+    Attributes:
+        policy: ``"linear"`` (a linear map of the normalised observation, ARS's own) or
+            ``"mlp"`` (``net_arch`` / ``activation``), :data:`ARS_POLICIES`.
+        with_bias: the policy has a bias (the linear policy's constant action).
+        n_delta: random directions per update (the update runs ``2 n_delta`` episodes).
+        n_top: best directions used in the update (<= ``n_delta``).
+        delta_std: the perturbation's scale (parameter units, > 0).
+        zero_policy: start from all-zero parameters (the residual's base).
+        lr_schedule: ``"constant"`` or ``"linear"`` (the step size falls linearly from
+            ``learning_rate`` to 0 over ``total_timesteps``, so the last updates barely move
+            the final policy), :data:`LR_SCHEDULES`.
+        feasible_steps: > 0: after each update the new policy's own deterministic training
+            episode must keep the constraint (no episode cost, no limit end), else the step
+            is halved, up to this many times, then dropped
+            (:class:`nm_gym.train.random_search.FeasibleStepARS`); 0: sb3-contrib's ARS.
+    """
+
+    algo: str = "ars"
+    constraint: str = "penalty"
+    nm_base: str = "nm-p*"
+    nm_gain_fraction: float = 0.95
+    cost_cap_fraction: float = 0.98
+    log_gain_smoothing: float = 0.2
+    obs_phase_harmonics: int = 4
+    drop_obs_fields: list[str] = field(default_factory=lambda: list(ARS_DROP_OBS_FIELDS))
+    n_envs: int = 1
+    norm_reward: bool = False
+    total_timesteps: int = 1_200_000
+    eval_freq: int = 24_000
+    checkpoint_freq: int = 200_000
+    learning_rate: float = 0.01
+    policy: str = "linear"
+    with_bias: bool = True
+    n_delta: int = 8
+    n_top: int = 8
+    delta_std: float = 0.005
+    zero_policy: bool = True
+    lr_schedule: str = "constant"
+    feasible_steps: int = 0
+
+    def validate(self) -> None:
+        super().validate()
+        if self.policy not in ARS_POLICIES:
+            raise NmGymError(f"policy must be one of {tuple(ARS_POLICIES)}, got {self.policy!r}")
+        if self.constraint == "lagrangian":
+            raise NmGymError('ARS takes constraint "none" or "penalty" (a fixed multiplier); "lagrangian" updates it from stochastic rollouts ARS does not have')
+        if self.norm_reward:
+            raise NmGymError("norm_reward must be false for ARS: it ranks raw episode returns (a running reward scale would change them between candidates)")
+        if self.n_envs != 1:
+            raise NmGymError(f"n_envs must be 1 for ARS (one deterministic episode per candidate), got {self.n_envs!r}")
+        if self.use_sde:
+            raise NmGymError("use_sde is a stochastic policy's exploration; ARS explores in parameter space")
+        for name in ("n_delta", "n_top"):
+            _check(self, name, lambda v: v >= 1, ">= 1")
+        _check(self, "n_top", lambda v: v <= self.n_delta, f"<= n_delta ({self.n_delta})")
+        _check(self, "delta_std", lambda v: v > 0.0, "> 0")
+        if isinstance(self.feasible_steps, bool) or not isinstance(self.feasible_steps, int) or self.feasible_steps < 0:
+            raise NmGymError(f"feasible_steps must be an integer >= 0, got {self.feasible_steps!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise NmGymError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+
+    def policy_name(self) -> str:
+        return ARS_POLICIES[self.policy]
+
+    def policy_kwargs(self) -> dict[str, Any]:
+        import torch.nn as nn
+
+        if self.policy == "linear":
+            return {"with_bias": self.with_bias}
+        return {"net_arch": list(self.net_arch), "activation_fn": {"tanh": nn.Tanh, "relu": nn.ReLU}[self.activation], "with_bias": self.with_bias}
+
+    def algo_kwargs(self) -> dict[str, Any]:
+        from stable_baselines3.common.utils import LinearSchedule
+
+        return {
+            "learning_rate": LinearSchedule(self.learning_rate, 0.0, 1.0) if self.lr_schedule == "linear" else self.learning_rate,
+            "n_delta": self.n_delta,
+            "n_top": self.n_top,
+            "delta_std": self.delta_std,
+            "zero_policy": self.zero_policy,
+            "feasible_steps": self.feasible_steps,
+        }
+
+
 def _check(config: TrainConfig, name: str, ok: typing.Callable[[float], bool], want: str) -> None:
     """Raise :class:`NmGymError` unless field ``name`` is a finite number with ``ok(value)``."""
     value = getattr(config, name)
@@ -431,11 +563,11 @@ def check_device(device: str) -> str:
     return device
 
 
-CONFIG_CLASSES: dict[str, type[TrainConfig]] = {"ppo": PPOConfig, "sac": SACConfig}
+CONFIG_CLASSES: dict[str, type[TrainConfig]] = {"ppo": PPOConfig, "sac": SACConfig, "ars": ARSConfig}
 
 
 def config_class(algo: str) -> type[TrainConfig]:
-    """The config dataclass of ``algo`` (``"ppo"`` or ``"sac"``)."""
+    """The config dataclass of ``algo`` (``"ppo"``, ``"sac"`` or ``"ars"``)."""
     try:
         return CONFIG_CLASSES[algo]
     except KeyError:

@@ -41,11 +41,13 @@ from nm_gym.envs.circle_tracking import EPISODE_METRICS, LIMIT_FLAGS
 from nm_gym.errors import NmGymError
 from nm_gym.model import JOINT_SPEED_LIMITS_RAD_S
 from nm_gym.params import EnvParams
-from nm_gym.train.config import TrainConfig, load_config, make_config
+from nm_gym.train.config import COST_CONSTRAINTS, TrainConfig, load_config, make_config
+from nm_gym.train.random_search import FeasibleStepARS
 from nm_gym.train.setups import cap_of, matched_torque_env_kwargs, setup_env_kwargs, tasks_base_kwargs
 from nm_gym.train.wrappers import wrap_env
 
-ALGOS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC}
+# "ars": sb3-contrib's ARS, with the optional feasibility-checked step (feasible_steps 0: ARS itself).
+ALGOS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC, "ars": FeasibleStepARS}
 
 # Episode figures and limit flags the Monitor records (and the callbacks log): env info keys.
 INFO_KEYWORDS = (*EPISODE_METRICS, *LIMIT_FLAGS)
@@ -107,10 +109,12 @@ def make_agent_env(config: TrainConfig, training: bool = False, safety_margin: f
 
     Args:
         config: the run's (resolved) config.
-        training: build the *training* env. With ``constraint="lagrangian"`` that env runs
-            without the torque termination, behind :class:`nm_gym.train.lagrangian.PeakTorqueCost`
-            (cost against ``cost_cap_fraction`` x the set-up's cap); evaluation envs
-            (``training=False``) always keep the set-up's cap as a termination.
+        training: build the *training* env. With ``constraint="lagrangian"`` or ``"penalty"``
+            that env runs without the torque termination, behind
+            :class:`nm_gym.train.lagrangian.PeakTorqueCost` (cost against ``cost_cap_fraction``
+            x the set-up's cap; its multiplier ``lagrangian_init``, updated by the callback,
+            or the fixed ``cost_penalty``); evaluation envs (``training=False``) always keep
+            the set-up's cap as a termination.
         safety_margin: put :class:`nm_gym.train.safety.LimitShield` (the one-step safety
             layer, keeping ``1 - safety_margin`` of the limits) between the env and the
             action wrapper; ``None``: no layer.
@@ -124,7 +128,9 @@ def make_agent_env(config: TrainConfig, training: bool = False, safety_margin: f
         gain_of_task = functools.partial(
             task_base_gain, p=config.nm_power_p, fraction=config.nm_gain_fraction, base_kwargs=tasks_base_kwargs(config.env_kwargs)
         )
-    if training and config.constraint == "lagrangian" and config.setup == "tasks":
+    constrained = training and config.constraint in COST_CONSTRAINTS
+    multiplier = config.lagrangian_init if config.constraint == "lagrangian" else config.cost_penalty
+    if constrained and config.setup == "tasks":
         from nm_gym.train.lagrangian import PeakTorqueCost
 
         # The speed limits are charged against the same fraction as the cap: the env's cost_speed is relative to them.
@@ -134,19 +140,19 @@ def make_agent_env(config: TrainConfig, training: bool = False, safety_margin: f
         base: gym.Env = PeakTorqueCost(
             gym.make(config.env_id, **{**config.env_kwargs, "limit_mode": "cost", "joint_speed_limits": fractional}),
             None,
-            config.lagrangian_init,
+            multiplier,
             cap_fraction=config.cost_cap_fraction,
         )
-    elif training and config.constraint == "lagrangian":
+    elif constrained:
         from nm_gym.train.lagrangian import PeakTorqueCost
 
         cap = cap_of(config.setup, config.env_kwargs)
         if cap is None:
-            raise NmGymError(f"constraint lagrangian needs a torque cap in env_kwargs, got {config.env_kwargs!r}")
+            raise NmGymError(f"constraint {config.constraint} needs a torque cap in env_kwargs, got {config.env_kwargs!r}")
         base = PeakTorqueCost(
             gym.make(config.env_id, **{**config.env_kwargs, "joint_torque_limits": None}),
             cap[1],
-            config.lagrangian_init,
+            multiplier,
             cap_fraction=config.cost_cap_fraction,
         )
     else:
@@ -171,6 +177,7 @@ def make_agent_env(config: TrainConfig, training: bool = False, safety_margin: f
         gain_of_task=gain_of_task,
         nm_phase_cos=config.nm_phase_cos,
         nm_phase_sin=config.nm_phase_sin,
+        obs_phase_harmonics=config.obs_phase_harmonics,
     )
 
 
@@ -180,7 +187,7 @@ def make_env_fn(config: TrainConfig, monitor_file: str | None, training: bool = 
     ``training``: see :func:`make_agent_env`; a constrained training env's Monitor also
     records ``episode_cost``.
     """
-    keywords = (*INFO_KEYWORDS, "episode_cost") if training and config.constraint == "lagrangian" else INFO_KEYWORDS
+    keywords = (*INFO_KEYWORDS, "episode_cost") if training and config.constraint in COST_CONSTRAINTS else INFO_KEYWORDS
 
     def _init() -> gym.Env:
         return Monitor(make_agent_env(config, training), filename=monitor_file, info_keywords=keywords)
@@ -430,7 +437,7 @@ def train(config: TrainConfig) -> RunResult:
     venv = normalize(make_vec_env(config, config.n_envs, run_dir / "monitor", training=True), config, training=True)
     algo_cls = ALGOS[config.algo]
     model = algo_cls(
-        "MlpPolicy",
+        config.policy_name(),
         venv,
         policy_kwargs=config.policy_kwargs(),
         seed=config.seed,
@@ -493,11 +500,13 @@ def checkpoint_data(checkpoint: str | Path) -> dict[str, Any]:
 
 
 def checkpoint_algo(data: dict[str, Any]) -> str | None:
-    """``"ppo"`` / ``"sac"`` from a model zip's :func:`checkpoint_data` (their own hyperparameters), else ``None``."""
+    """``"ppo"`` / ``"sac"`` / ``"ars"`` from a model zip's :func:`checkpoint_data` (their own hyperparameters), else ``None``."""
     if "n_epochs" in data and "gae_lambda" in data:
         return "ppo"
     if "learning_starts" in data and "tau" in data:
         return "sac"
+    if "n_delta" in data and "delta_std_schedule" in data:
+        return "ars"
     return None
 
 
@@ -560,7 +569,7 @@ def resume(checkpoint: str | Path, overrides: dict[str, Any] | None = None, algo
 
 
 def run_cli(algo: str | None, argv: list[str] | None = None) -> int:
-    """``python -m nm_gym.train.ppo|sac|run``: :func:`main`; a bad option exits 2 with its message.
+    """``python -m nm_gym.train.ppo|sac|ars|run``: :func:`main`; a bad option exits 2 with its message.
 
     Returns:
         0 when the run finished.
@@ -598,10 +607,10 @@ def main(algo: str | None, argv: list[str] | None = None) -> RunResult:
                 path = args[args.index("--resume") + 1]
                 known.algo = load_config(checkpoint_files(path)[3]).algo
             elif "-h" in args or "--help" in args:
-                print("usage: python -m nm_gym.train.run --algo ppo|sac [options]  (--algo ppo --help lists the options)")
+                print("usage: python -m nm_gym.train.run --algo ppo|sac|ars [options]  (--algo ppo --help lists the options)")
                 raise SystemExit(0)
             else:
-                pre.error("--algo ppo|sac is required")
+                pre.error("--algo ppo|sac|ars is required")
         algo = known.algo
     overrides, resume_path = parse_overrides(algo, args)
     if resume_path is not None:

@@ -1,4 +1,4 @@
-"""Train either algorithm: ``python -m nm_gym.train.run --algo ppo|sac [--field value ...]``.
+"""Train any algorithm: ``python -m nm_gym.train.run --algo ppo|sac|ars [--field value ...]``.
 
 ``--resume CHECKPOINT.zip`` without ``--algo`` takes the algorithm from the
 checkpoint's ``config.json``.

@@ -366,6 +366,41 @@ class DropObservationFields(gym.ObservationWrapper):
         return observation[self.keep]
 
 
+class PhaseHarmonics(gym.ObservationWrapper):
+    """Append the path phase's harmonics ``cos(j q*)``, ``sin(j q*)``, ``j = 2..J``, to the observation.
+
+    The env observes ``cos q*`` and ``sin q*`` (``j = 1``); the higher harmonics are their
+    complex powers ``(cos q* + i sin q*)^j`` (de Moivre, as
+    :func:`nm_gym.baselines.policies.phase_modulation`). With them a policy that is
+    linear in its observation can shape its log gain like the black-box search's
+    schedule, ``sum_j a_j cos(j q*) + b_j sin(j q*)``.
+
+    Args:
+        env: the nm_gym env (possibly wrapped), with the 23-field observation first.
+        harmonics: ``J`` (>= 2).
+
+    Raises:
+        NmGymError: ``harmonics`` is not an integer >= 2.
+    """
+
+    def __init__(self, env: gym.Env, harmonics: int) -> None:
+        super().__init__(env)
+        if isinstance(harmonics, bool) or not isinstance(harmonics, int) or harmonics < 2:
+            raise NmGymError(f"harmonics must be an integer >= 2 (1 is the env's own cos q*, sin q*), got {harmonics!r}")
+        self.harmonics = harmonics
+        space = _box(env)
+        n = 2 * (harmonics - 1)
+        self._powers = np.arange(2, harmonics + 1)
+        self.observation_space = gym.spaces.Box(
+            np.concatenate([space.low, -np.ones(n, space.dtype)]), np.concatenate([space.high, np.ones(n, space.dtype)]), dtype=space.dtype
+        )
+
+    def observation(self, observation: NDArray[np.float32]) -> NDArray[np.float32]:
+        z = complex(float(observation[OBS_INDEX["cos_q_star"]]), float(observation[OBS_INDEX["sin_q_star"]])) ** self._powers
+        extra = np.column_stack([z.real, z.imag]).ravel()  # cos 2q*, sin 2q*, cos 3q*, ...
+        return np.concatenate([observation, extra.astype(observation.dtype)])
+
+
 def wrap_env(
     env: gym.Env,
     command_step_rad_s: float,
@@ -382,6 +417,7 @@ def wrap_env(
     gain_of_task: Callable[[Mapping[str, Any]], float] | None = None,
     nm_phase_cos: Sequence[float] = (),
     nm_phase_sin: Sequence[float] = (),
+    obs_phase_harmonics: int = 1,
 ) -> gym.Env:
     """``env`` with the training interface.
 
@@ -400,13 +436,19 @@ def wrap_env(
             :class:`NaturalMotionResidual`; ``observe_log_gain`` its ``observe``,
             ``nm_power_p`` its ``power_p``, ``gain_of_task`` its ``gain_of_task``,
             ``nm_phase_cos`` / ``nm_phase_sin`` its ``phase_cos`` / ``phase_sin``.
+        obs_phase_harmonics: ``J`` > 1: :class:`PhaseHarmonics` appends the phase's
+            harmonics 2..J (before the dropped fields go, so they stay).
     """
     if command_mode not in COMMAND_MODES:
         raise NmGymError(f"command_mode must be one of {COMMAND_MODES}, got {command_mode!r}")
     if command_mode.startswith("nm-residual"):
         target = command_mode == "nm-residual-target"
         env = NaturalMotionResidual(env, nm_gain_rad_s_m3, log_gain_step, log_gain_min, log_gain_max, target=target, smoothing=log_gain_smoothing, observe=observe_log_gain, power_p=nm_power_p, gain_of_task=gain_of_task, phase_cos=nm_phase_cos, phase_sin=nm_phase_sin)
+        if obs_phase_harmonics > 1:
+            env = PhaseHarmonics(env, obs_phase_harmonics)
         return DropObservationFields(env, drop_obs_fields) if drop_obs_fields else env
+    if obs_phase_harmonics > 1:
+        env = PhaseHarmonics(env, obs_phase_harmonics)
     if drop_obs_fields:
         env = DropObservationFields(env, drop_obs_fields)
     if command_step_rad_s > 0.0:

@@ -1,0 +1,84 @@
+"""ARS whose every update keeps the constraint: sb3-contrib's ARS with a feasibility-checked step.
+
+ARS (Mania, Guy & Recht 2018) never runs the policy it updates: it runs ``theta +-
+delta_std delta_i`` and moves ``theta`` along their return differences. Near the cap the
+step can carry ``theta`` over it, and the last update decides the final model (measured:
+one of eight protocol seeds' final models ended 0.14 % over the cap, ``train/README.md``,
+"ARS"). :class:`FeasibleStepARS` runs the updated ``theta``'s own deterministic episode
+in the training env after every update (one episode per ``2 n_delta``); if that episode
+has a positive constraint cost (``info["episode_cost"]``: its peak torque passed
+``cost_cap_fraction`` x the cap) or a limit ended it, the step is halved and the episode
+run again, up to ``feasible_steps`` times; if no halved step keeps the constraint,
+``theta`` stays where it was. A line search on feasibility, as in trust-region methods'
+backtracking; it never chooses among iterates by their distance. Those episodes are
+training episodes (counted in the steps, recorded by the Monitor).
+
+With ``feasible_steps=0`` it is sb3-contrib's ARS, update for update.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sb3_contrib import ARS
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+
+from nm_gym.envs.circle_tracking import LIMIT_FLAGS
+from nm_gym.errors import NmGymError
+
+
+class FeasibleStepARS(ARS):
+    """sb3-contrib's :class:`~sb3_contrib.ARS` whose updates keep the training env's constraint.
+
+    Args:
+        *args: :class:`~sb3_contrib.ARS`'s.
+        feasible_steps: halvings of a step whose policy breaks the constraint before the
+            step is dropped (>= 0; 0: plain ARS).
+        **kwargs: :class:`~sb3_contrib.ARS`'s.
+    """
+
+    def __init__(self, *args: Any, feasible_steps: int = 0, **kwargs: Any) -> None:
+        if isinstance(feasible_steps, bool) or not isinstance(feasible_steps, int) or feasible_steps < 0:
+            raise NmGymError(f"feasible_steps must be an integer >= 0, got {feasible_steps!r}")
+        self.feasible_steps = feasible_steps
+        # (update, halvings tried, kept: True / False) of every checked update.
+        self.feasibility_log: list[tuple[int, int, bool]] = []
+        super().__init__(*args, **kwargs)
+
+    def _central_episode_feasible(self, callback: BaseCallback) -> bool:
+        """Run the current ``theta``'s deterministic episode in the training env: no cost and no limit end?"""
+        ends: list[dict[str, Any]] = []
+
+        def on_step(locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
+            self._trigger_callback(locals_, globals_, callback=callback, n_envs=self.env.num_envs)
+            if locals_["done"]:
+                ends.append(locals_["info"])
+
+        evaluate_policy(self.policy, self.env, n_eval_episodes=1, deterministic=True, callback=on_step, warn=False)
+        info = ends[-1]
+        return float(info.get("episode_cost", 0.0)) <= 0.0 and not any(info.get(flag, False) for flag in LIMIT_FLAGS)
+
+    def _do_one_update(self, callback: BaseCallback, async_eval: Any) -> None:
+        if self.feasible_steps == 0:
+            super()._do_one_update(callback, async_eval)
+            return
+        previous = self.weights.clone()
+        super()._do_one_update(callback, async_eval)
+        step = self.weights - previous
+        for halvings in range(self.feasible_steps + 1):
+            if self._central_episode_feasible(callback):
+                self.feasibility_log.append((self._n_updates, halvings, True))
+                self.logger.record("train/step_halvings", halvings)
+                return
+            step = step / 2.0
+            self.weights = previous + step
+            self.policy.load_from_vector(self.weights.cpu())
+        self.weights = previous
+        self.policy.load_from_vector(self.weights.cpu())
+        self.feasibility_log.append((self._n_updates, self.feasible_steps + 1, False))
+        self.logger.record("train/step_halvings", self.feasible_steps + 1)
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "feasibility_log"]
+
