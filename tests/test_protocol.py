@@ -201,3 +201,20 @@ def test_references_run_the_search_schedule_of_a_search_base_in_the_env(tmp_path
     assert refs["search_m"] == pytest.approx(want) and refs["search_m"] != 99.0  # run again, not read from the file
     assert refs["search"]["k"] == k and refs["search"]["file"] == str(file)
     assert "search_m" not in protocol.references(env_kwargs, None, False, False)
+
+
+@pytest.mark.parametrize("name", ["rl_protocol.json", "rl_protocol_search.json", "rl_protocol_ars.json"])
+def test_readme_tables_are_what_show_prints_of_the_committed_results(name: str, capsys: pytest.CaptureFixture[str]) -> None:
+    root = Path(__file__).resolve().parents[1]
+    assert protocol.main(["--show", str(root / "results" / name)]) == 0
+    block = [line.strip() for line in capsys.readouterr().out.splitlines()]
+    readme = [line.strip() for line in (root / "README.md").read_text().splitlines()]
+    assert any(readme[i : i + len(block)] == block for i in range(len(readme))), f"README.md does not hold --show {name}"
+
+
+def test_show_names_a_file_it_cannot_read(tmp_path: Path) -> None:
+    (tmp_path / "other.json").write_text('{"rows": []}')
+    for path in (tmp_path / "missing.json", tmp_path / "other.json"):
+        with pytest.raises(SystemExit) as exit_info:
+            protocol.main(["--show", str(path)])
+        assert exit_info.value.code == 2

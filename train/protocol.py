@@ -1,12 +1,14 @@
 """The seed protocol: N seeds of one configuration, each seed's FINAL model evaluated once.
 
-``python -m nm_gym.train.protocol [--seeds 0-7] [--total-timesteps 100000] [--config JSON]
+``python -m nm_gym.train.protocol [--seeds 0-7] [--algo ppo|sac|ars] [--total-timesteps N] [--config JSON]
 [--workers 2] [--backend local|ray] [--address ADDR] [--out results/rl_protocol.json]
-[--figure results/rl_protocol.png] [--agents-dir train/agents/protocol] [--runs-dir runs/protocol]``
+[--figure results/rl_protocol.png] [--agents-dir train/agents/protocol] [--runs-dir runs/protocol]``;
+``--show results/rl_protocol.json`` prints an existing results file's table.
 
-Every seed trains the same PPO configuration (the PPOConfig defaults with ``--config``
-on top; default :data:`DEFAULT_CONFIG`, PPO-Lagrangian on the NM-p* residual) for the
-same budget. Its *final* model (``model.zip``, never a checkpoint chosen
+Every seed trains the same configuration (``--algo``'s config defaults, PPO's by default,
+with ``--config`` on top; default :data:`DEFAULT_CONFIG`: PPO-Lagrangian on the NM-p*
+residual, or ``--algo ars``: ARS on it, :class:`nm_gym.train.config.ARSConfig`) for the
+same budget (``--total-timesteps``; default the algorithm's config default). Its *final* model (``model.zip``, never a checkpoint chosen
 on an evaluation) runs one deterministic episode in the terminate-mode env of its task
 (the set-up's cap ends the episode, as in every comparison of this project). The env
 is deterministic, so that episode *is* the evaluation, which is why no checkpoint may
@@ -69,9 +71,8 @@ CONFIDENCE_LEVEL = 0.95
 # on the NM-p* residual, chosen on validation seed 100 against the terminate + penalty recipe
 # and the NM base (train/README.md, "What we learnt"); no checkpoints (none is ever chosen);
 # 100k steps per seed fit 8 seeds into an hour on 2 shared cores.
-# On top of PPOConfig's defaults (the shipped recipe): bookkeeping only, none of it changes training.
+# On top of the config defaults (PPOConfig's: the shipped recipe): bookkeeping only, none of it changes training.
 DEFAULT_CONFIG: dict[str, Any] = {"eval_freq": 10_000, "checkpoint_freq": 0, "tensorboard": False}
-DEFAULT_TOTAL_TIMESTEPS = 100_000
 # Files of a seed's final model copied into --agents-dir/<seed>/.
 AGENT_FILES = ("model.zip", "vecnormalize.pkl", "config.json", "summary.json")
 
@@ -82,9 +83,10 @@ class ProtocolSettings:
 
     Attributes:
         seeds: the training seeds (>= 2 distinct).
-        total_timesteps: env steps per seed.
-        config: PPO config fields on top of the defaults (``nm_gym.train.config.PPOConfig``);
-            default :data:`DEFAULT_CONFIG`.
+        total_timesteps: env steps per seed (0: the algorithm's config default, PPO's 100k).
+        config: config fields on top of the algorithm's defaults (``nm_gym.train.config.PPOConfig``,
+            ``ARSConfig``, ...); default :data:`DEFAULT_CONFIG`.
+        algo: the algorithm (``"ppo"``, ``"sac"``, ``"ars"``).
         workers: seeds trained at once (local backend).
         backend: ``"local"`` (process pool) or ``"ray"`` (Ray tasks).
         address: Ray cluster address (empty: a local ``ray.init()``).
@@ -98,8 +100,9 @@ class ProtocolSettings:
     """
 
     seeds: list[int] = field(default_factory=lambda: list(range(8)))
-    total_timesteps: int = DEFAULT_TOTAL_TIMESTEPS
+    total_timesteps: int = 0
     config: dict[str, Any] = field(default_factory=lambda: dict(DEFAULT_CONFIG))
+    algo: str = "ppo"
     workers: int = 2
     backend: str = "local"
     address: str = ""
@@ -117,8 +120,12 @@ class ProtocolSettings:
             raise NmGymError(f"seeds must be >= 2 distinct non-negative integers, got {self.seeds!r}")
         for name in ("total_timesteps", "workers", "n_resamples"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise NmGymError(f"{name} must be an integer >= 1, got {value!r}")
+            least, note = (0, " (0: the algorithm's default)") if name == "total_timesteps" else (1, "")
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise NmGymError(f"{name} must be an integer >= {least}{note}, got {value!r}")
+        from nm_gym.train.config import config_class
+
+        config_class(self.algo)  # names the algorithm when unknown
         if self.backend not in BACKENDS:
             raise NmGymError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.address and self.backend != "ray":
@@ -126,22 +133,28 @@ class ProtocolSettings:
         for name in ("seed", "total_timesteps", "runs_dir", "run_name", "progress_bar", "algo"):
             if name in self.config:
                 raise NmGymError(f"config must not set {name!r} (the protocol sets it), got {self.config!r}")
-        seed_config(self, self.seeds[0])  # validates every field of the PPO config
+        seed_config(self, self.seeds[0])  # validates every field of the algorithm's config
+
+    def steps_per_seed(self) -> int:
+        """``total_timesteps``, or (0) the algorithm's config default."""
+        from nm_gym.train.config import config_class
+
+        return self.total_timesteps or int(config_class(self.algo)().total_timesteps)
 
 
 def seed_config(settings: ProtocolSettings, seed: int) -> Any:
-    """The validated PPO config of one seed (the protocol's bookkeeping fields set)."""
+    """The validated config of one seed (the protocol's bookkeeping fields set)."""
     from nm_gym.train.config import make_config
 
     overrides = {
         **settings.config,
         "seed": seed,
-        "total_timesteps": settings.total_timesteps,
+        "total_timesteps": settings.steps_per_seed(),
         "runs_dir": settings.runs_dir,
         "run_name": f"seed_{seed}",
         "progress_bar": False,
     }
-    return make_config("ppo", overrides)
+    return make_config(settings.algo, overrides)
 
 
 def training_violations(run_dir: Path) -> dict[str, int]:
@@ -484,6 +497,7 @@ def run_protocol(settings: ProtocolSettings, show_progress: bool = True) -> dict
     from nm_gym.train.core import resolve_config
 
     settings.validate()
+    settings = replace(settings, total_timesteps=settings.steps_per_seed())  # the record holds the budget
     check_output_file("--out", settings.out)
     if settings.figure:
         check_output_file("--figure", settings.figure)
@@ -539,7 +553,7 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def parse_config(text: str) -> dict[str, Any]:
-    """``--config``: a JSON object of PPO config fields.
+    """``--config``: a JSON object of config fields.
 
     Raises:
         NmGymError: not JSON, or not an object, naming the text.
@@ -549,7 +563,7 @@ def parse_config(text: str) -> dict[str, Any]:
     except json.JSONDecodeError as exc:
         raise NmGymError(f"--config is not valid JSON ({exc}): {text!r}") from None
     if not isinstance(config, dict):
-        raise NmGymError(f"--config must be a JSON object of PPO config fields, got {text!r}")
+        raise NmGymError(f"--config must be a JSON object of config fields, got {text!r}")
     return config
 
 
@@ -583,8 +597,9 @@ def build_parser() -> argparse.ArgumentParser:
     d = ProtocolSettings()
     p = argparse.ArgumentParser(prog="python -m nm_gym.train.protocol", description=__doc__.splitlines()[0])
     p.add_argument("--seeds", default="0-7", help="seeds: a range 0-7 or a list 0,3,5")
-    p.add_argument("--total-timesteps", type=int, default=d.total_timesteps, help="env steps per seed")
-    p.add_argument("--config", default=json.dumps(DEFAULT_CONFIG), help="PPO config fields on top of the PPOConfig defaults, as JSON")
+    p.add_argument("--algo", default=d.algo, help="ppo, sac or ars (sb3-contrib's ARS)")
+    p.add_argument("--total-timesteps", type=int, default=d.total_timesteps, help="env steps per seed (0: the algorithm's config default)")
+    p.add_argument("--config", default=json.dumps(DEFAULT_CONFIG), help="config fields on top of the algorithm's config defaults, as JSON")
     p.add_argument("--workers", type=int, default=d.workers, help="seeds at once (local backend)")
     p.add_argument("--backend", choices=BACKENDS, default=d.backend, help="local process pool or Ray tasks")
     p.add_argument("--address", default=d.address, help="Ray cluster address (empty: local ray.init())")
@@ -595,6 +610,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-resamples", type=int, default=d.n_resamples, help="bootstrap resamples")
     p.add_argument("--no-ceiling", dest="ceiling", action="store_false", help="skip the time-optimal ceiling")
     p.add_argument("--no-nm-power", dest="nm_power", action="store_false", help="skip NM-p*")
+    p.add_argument("--show", default="", help="only print the table of an existing results JSON (e.g. results/rl_protocol.json)")
     return p
 
 
@@ -602,11 +618,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry; returns 0, or exits 2 on bad input."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.show:
+        path = Path(args.show)
+        if not path.is_file():
+            parser.error(f"--show: no results file {str(path)!r}")
+        try:
+            print(format_summary(json.loads(path.read_text())))
+        except (ValueError, KeyError, TypeError) as exc:  # bad JSON or text, or another file's keys
+            parser.error(f"--show: {str(path)!r} is not a protocol results file ({type(exc).__name__}: {exc})")
+        return 0
     try:
         settings = ProtocolSettings(
             seeds=parse_seeds(args.seeds),
             total_timesteps=args.total_timesteps,
             config=parse_config(args.config),
+            algo=args.algo,
             workers=args.workers,
             backend=args.backend,
             address=args.address,
