@@ -88,19 +88,33 @@ def test_references_run_in_every_physics_field_and_nothing_else() -> None:
     assert cs_metrics({"w_torque": 3.0}) is cs_metrics()  # one cached run
 
 
-def test_shipped_agent_is_the_protocol_recipe() -> None:
-    """The shipped agent is a seed of the protocol's default configuration: every field but the bookkeeping ones matches."""
-    from nm_gym.train.agent import resolve_agent_dir
-    from nm_gym.train.protocol import ProtocolSettings, seed_config
+# The protocol results file behind each shipped protocol directory (its settings name the recipe).
+SHIPPED_PROTOCOL_RESULTS = {"protocol": "rl_protocol.json", "protocol_ars": "rl_protocol_ars.json", "protocol_ars_feasible": "rl_protocol_ars_feasible.json"}
 
-    shipped = json.loads((resolve_agent_dir(SHIPPED_AGENT) / "config.json").read_text())
+
+@pytest.mark.parametrize("agents", sorted(SHIPPED_PROTOCOL_RESULTS))
+def test_shipped_protocol_agents_are_their_protocol_recipe(agents: str) -> None:
+    """A protocol's default seed is a seed of that protocol's configuration: every field but the bookkeeping ones matches."""
+    import dataclasses
+
+    from nm_gym.train.agent import resolve_agent_dir
+    from nm_gym.train.config import config_class
+    from nm_gym.train.protocol import DEFAULT_CONFIG, ProtocolSettings, seed_config
+
+    assert SHIPPED_AGENT in SHIPPED_PROTOCOL_RESULTS  # the default agent is a protocol's
+    shipped = json.loads((resolve_agent_dir(agents) / "config.json").read_text())
+    results = Path(__file__).resolve().parents[1] / "results" / SHIPPED_PROTOCOL_RESULTS[agents]
+    recorded = json.loads(results.read_text())
+    names = {f.name for f in dataclasses.fields(ProtocolSettings)}
+    settings = ProtocolSettings(**{k: v for k, v in recorded["settings"].items() if k in names})
+    assert settings.algo == shipped["algo"] and recorded["default_seed"] == shipped["seed"]
     # NM-p*'s exponent and gain are calibrated numbers of the physics: taken from the shipped
     # config (resolving them again costs a minute); the shipped agent's test measures it anew.
-    base = seed_config(ProtocolSettings(), int(shipped["seed"]))
-    base = make_config("ppo", {"nm_gain_rad_s_m3": shipped["nm_gain_rad_s_m3"], "nm_power_p": shipped["nm_power_p"]}, base=base)
+    base = seed_config(settings, int(shipped["seed"]))
+    base = make_config(settings.algo, {"nm_gain_rad_s_m3": shipped["nm_gain_rad_s_m3"], "nm_power_p": shipped["nm_power_p"]}, base=base)
     resolved = resolve_config(base).to_dict()
     # A field added after the agent was shipped is missing from its config.json and loads as its default.
-    defaults = PPOConfig().to_dict()
+    defaults = config_class(settings.algo)().to_dict()
     assert set(shipped) <= set(resolved)
     shipped = {**{name: defaults[name] for name in set(resolved) - set(shipped)}, **shipped}
     for name, value in resolved.items():
@@ -117,6 +131,9 @@ def test_shipped_agent_is_the_protocol_recipe() -> None:
             assert value == pytest.approx(shipped[name], rel=0.0, abs=1e-9), name
         else:
             assert value == shipped[name], name
+    if agents == "protocol":  # the PPO protocol's recipe is PPOConfig's defaults (the protocol adds bookkeeping only)
+        recipe = {**PPOConfig().to_dict(), **DEFAULT_CONFIG}
+        assert all(recipe[name] == value for name, value in recorded["settings"]["config"].items())
     # No machine paths in what is shipped.
     for path in AGENTS_DIR.rglob("config.json"):  # shipped agents and the protocol's seeds
         config = json.loads(path.read_text())

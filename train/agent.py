@@ -27,9 +27,11 @@ from nm_gym.train.config import TrainConfig, load_config
 from nm_gym.train.core import ALGOS, checkpoint_algo, checkpoint_data, make_agent_env
 
 AGENTS_DIR = Path(__file__).resolve().parent / "agents"
-# The agent shipped for the matched-torque comparison: the seed protocol's directory, which
-# resolves to its default seed (train/agents/protocol/default.json; nm_gym.train.protocol).
-SHIPPED_AGENT = "protocol"
+# The agent shipped for the matched-torque comparison: a seed protocol's directory, which
+# resolves to its default seed (default.json; nm_gym.train.protocol). The feasibility-checked
+# ARS protocol: every seed under the cap and above NM-p* (train/README.md, "ARS"); the PPO
+# protocol's agents stay in train/agents/protocol.
+SHIPPED_AGENT = "protocol_ars_feasible"
 
 
 @dataclass

@@ -1,9 +1,10 @@
 """One dataclass per training run (CleanRL's ``Args``), saved as ``config.json`` with the run.
 
-:class:`PPOConfig` and :class:`SACConfig` share :class:`TrainConfig`'s fields (run,
-env, normalisation, callbacks) and add their algorithm's hyperparameters. The defaults
-are the recipe of the shipped agent (``train/agents/``; why each choice, see
-``train/README.md``, "What we learnt"). :func:`parse_overrides` and :func:`make_config`
+:class:`PPOConfig`, :class:`SACConfig` and :class:`ARSConfig` share :class:`TrainConfig`'s
+fields (run, env, normalisation, callbacks) and add their algorithm's hyperparameters.
+The defaults are the recipes of the seed protocols' agents (``train/agents/protocol``:
+PPO's; ``protocol_ars*``: ARS's, the shipped one with ``feasible_steps`` 3; why each
+choice, see ``train/README.md``, "What we learnt"). :func:`parse_overrides` and :func:`make_config`
 turn ``--field-name value`` command-line arguments into a validated config: every
 dataclass field is an option, dicts and lists are given as JSON.
 """
@@ -328,7 +329,7 @@ class PPOConfig(TrainConfig):
     """
 
     algo: str = "ppo"
-    # The shipped recipe (train/agents/protocol): PPO-Lagrangian on the NM-p* residual, 100k steps.
+    # The PPO protocol's recipe (train/agents/protocol): PPO-Lagrangian on the NM-p* residual, 100k steps.
     constraint: str = "lagrangian"
     nm_base: str = "nm-p*"
     total_timesteps: int = 100_000
