@@ -740,19 +740,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry; returns 0, or exits 2 on bad input."""
-    from nm_gym.train.protocol import parse_config, parse_seeds
+    from nm_gym.train.protocol import parse_config, parse_seeds, show_results
 
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.show:
-        path = Path(args.show)
-        if not path.is_file():
-            parser.error(f"--show: no results file {str(path)!r}")
-        try:
-            print(format_summary(json.loads(path.read_text())))
-        except (ValueError, KeyError, TypeError) as exc:  # bad JSON or text, or another file's keys
-            parser.error(f"--show: {str(path)!r} is not a generalisation results file ({type(exc).__name__}: {exc})")
-        return 0
+        return show_results(parser, args.show, format_summary, "generalisation")
     if args.score_run:
         try:
             curve = score_checkpoints(args.score_run, load_references(args.references, "validation", args.max_tasks))

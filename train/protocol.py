@@ -592,6 +592,18 @@ def format_summary(doc: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def show_results(parser: argparse.ArgumentParser, path_text: str, format_fn: Callable[[Mapping[str, Any]], str], kind: str) -> int:
+    """``--show``: print ``format_fn`` of a results JSON; a missing or foreign file is a parser error naming it."""
+    path = Path(path_text)
+    if not path.is_file():
+        parser.error(f"--show: no results file {str(path)!r}")
+    try:
+        print(format_fn(json.loads(path.read_text())))
+    except (ValueError, KeyError, TypeError) as exc:  # bad JSON or text, or another file's keys
+        parser.error(f"--show: {str(path)!r} is not a {kind} results file ({type(exc).__name__}: {exc})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command line of ``python -m nm_gym.train.protocol``."""
     d = ProtocolSettings()
@@ -619,14 +631,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.show:
-        path = Path(args.show)
-        if not path.is_file():
-            parser.error(f"--show: no results file {str(path)!r}")
-        try:
-            print(format_summary(json.loads(path.read_text())))
-        except (ValueError, KeyError, TypeError) as exc:  # bad JSON or text, or another file's keys
-            parser.error(f"--show: {str(path)!r} is not a protocol results file ({type(exc).__name__}: {exc})")
-        return 0
+        return show_results(parser, args.show, format_summary, "protocol")
     try:
         settings = ProtocolSettings(
             seeds=parse_seeds(args.seeds),
