@@ -517,11 +517,11 @@ class ARSConfig(TrainConfig):
         return ARS_POLICIES[self.policy]
 
     def policy_kwargs(self) -> dict[str, Any]:
-        import torch.nn as nn
-
         if self.policy == "linear":
             return {"with_bias": self.with_bias}
-        return {"net_arch": list(self.net_arch), "activation_fn": {"tanh": nn.Tanh, "relu": nn.ReLU}[self.activation], "with_bias": self.with_bias}
+        kwargs = super().policy_kwargs()
+        kwargs.pop("log_std_init")  # a deterministic policy: no action noise
+        return {**kwargs, "with_bias": self.with_bias}
 
     def algo_kwargs(self) -> dict[str, Any]:
         from stable_baselines3.common.utils import LinearSchedule

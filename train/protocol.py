@@ -17,7 +17,7 @@ be chosen on it: the training run's own periodic evaluations are only drawn, nev
 One row per seed goes to ``--out``: ``seed``, ``distance_m``, ``peak_joint_torque_nm``,
 ``cap``, ``under_cap`` (the episode kept every limit and its peak torque is ``<= cap``),
 ``violations`` (training episodes over the cap: cut by a limit, or, under
-``constraint="lagrangian"``, with a positive episode cost, i.e. over
+``constraint="lagrangian"`` or ``"penalty"``, with a positive episode cost, i.e. over
 ``cost_cap_fraction`` x cap; and of how many), ``wall_s``, ``steps``.
 The aggregates are the interquartile mean (IQM, rliable's statistic: the mean of the
 middle 50 %, ``scipy.stats.trim_mean(x, 0.25)``) and the mean of learned/NM-3 and
@@ -71,7 +71,7 @@ CONFIDENCE_LEVEL = 0.95
 # on the NM-p* residual, chosen on validation seed 100 against the terminate + penalty recipe
 # and the NM base (train/README.md, "What we learnt"); no checkpoints (none is ever chosen);
 # 100k steps per seed fit 8 seeds into an hour on 2 shared cores.
-# On top of the config defaults (PPOConfig's: the shipped recipe): bookkeeping only, none of it changes training.
+# On top of the config defaults (PPOConfig's: the PPO protocol's recipe): bookkeeping only, none of it changes training.
 DEFAULT_CONFIG: dict[str, Any] = {"eval_freq": 10_000, "checkpoint_freq": 0, "tensorboard": False}
 # Files of a seed's final model copied into --agents-dir/<seed>/.
 AGENT_FILES = ("model.zip", "vecnormalize.pkl", "config.json", "summary.json")
@@ -123,9 +123,6 @@ class ProtocolSettings:
             least, note = (0, " (0: the algorithm's default)") if name == "total_timesteps" else (1, "")
             if isinstance(value, bool) or not isinstance(value, int) or value < least:
                 raise NmGymError(f"{name} must be an integer >= {least}{note}, got {value!r}")
-        from nm_gym.train.config import config_class
-
-        config_class(self.algo)  # names the algorithm when unknown
         if self.backend not in BACKENDS:
             raise NmGymError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.address and self.backend != "ray":
@@ -133,7 +130,7 @@ class ProtocolSettings:
         for name in ("seed", "total_timesteps", "runs_dir", "run_name", "progress_bar", "algo"):
             if name in self.config:
                 raise NmGymError(f"config must not set {name!r} (the protocol sets it), got {self.config!r}")
-        seed_config(self, self.seeds[0])  # validates every field of the algorithm's config
+        seed_config(self, self.seeds[0])  # validates the algorithm's name and every field of its config
 
     def steps_per_seed(self) -> int:
         """``total_timesteps``, or (0) the algorithm's config default."""
@@ -161,7 +158,7 @@ def training_violations(run_dir: Path) -> dict[str, int]:
     """Training episodes of a run (its Monitor files) and how many went over the cap.
 
     An episode is over the cap when a limit flag ended it (terminate mode) or, under
-    ``constraint="lagrangian"``, when its ``episode_cost`` is positive.
+    ``constraint="lagrangian"`` or ``"penalty"``, when its ``episode_cost`` is positive.
     """
     from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 
