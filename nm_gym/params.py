@@ -53,6 +53,11 @@ RK4_REAL_STABILITY_LIMIT = 2.785
 # Bounds on sizes: beyond these an env is a mistake, not a setting.
 MAX_N_SUBSTEPS = 1000
 MAX_RENDER_SIZE_PX = 8192
+# The smallest blow-up bound on the joint speed (rad/s): a speed a motion can have. Below it
+# the rounding of a pose at rest (joint speeds ~1e-16 rad/s) would end an episode at reset.
+MIN_SINGULAR_JOINT_SPEED_RAD_S = 1e-6
+# The largest reward weight or penalty magnitude: beyond it a step's reward can overflow to inf.
+MAX_REWARD_WEIGHT = 1e6
 MAX_EPISODE_STEPS = 10_000_000
 # Largest uniform reset noise per active joint (Degrees). It keeps starts near the study's
 # pose; at this bound about one draw in five fails the start checks and is redrawn.
@@ -188,10 +193,17 @@ class EnvParams:
         put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 (frozen)
         for name in ("radius", "duration", "control_dt", "max_path_rate", "singular_joint_speed"):
             put(name, _positive(name, getattr(self, name)))
+        if self.singular_joint_speed < MIN_SINGULAR_JOINT_SPEED_RAD_S:
+            raise NmGymError(
+                f"singular_joint_speed must be >= {MIN_SINGULAR_JOINT_SPEED_RAD_S} rad/s (a joint speed a motion can have; "
+                f"the rounding of a pose at rest would pass a smaller bound), got {self.singular_joint_speed!r}"
+            )
         for name in ("ramp_time", "kp", "initial_qpos_noise_deg"):
             put(name, _non_negative(name, getattr(self, name)))
         for name in ("w_distance", "w_torque", "w_work", "w_speed", "violation_penalty"):
             put(name, _real(name, getattr(self, name)))
+            if abs(getattr(self, name)) > MAX_REWARD_WEIGHT:
+                raise NmGymError(f"{name} must lie in [-{MAX_REWARD_WEIGHT:g}, {MAX_REWARD_WEIGHT:g}] (a larger weight can overflow the reward), got {getattr(self, name)!r}")
         for name in ("ramp", "signed_rate", "gravity", "viscous_friction", "armature", "position_limits"):
             put(name, _flag(name, getattr(self, name)))
         put("n_substeps", _int_in("n_substeps", self.n_substeps, 1, MAX_N_SUBSTEPS))

@@ -169,6 +169,8 @@ def test_env_reads_its_settings_from_params() -> None:
         ("max_tracking_error_m", "0.01"),
         ("render_mode", "human"),
         ("singular_joint_speed", 0.0),
+        ("singular_joint_speed", 1e-291),
+        ("w_torque", 2e306),
     ],
 )
 def test_bad_values_raise_naming_the_argument(name: str, value: object) -> None:
