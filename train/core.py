@@ -35,6 +35,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Check
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.utils import set_random_seed
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
 import nm_gym  # noqa: F401  # registers the env
 from nm_gym.envs.circle_tracking import EPISODE_METRICS, LIMIT_FLAGS
@@ -181,6 +182,44 @@ def make_agent_env(config: TrainConfig, training: bool = False, safety_margin: f
     )
 
 
+class ShallowInfoDummyVecEnv(DummyVecEnv):
+    """SB3's :class:`~stable_baselines3.common.vec_env.DummyVecEnv` that copies the list of infos, not the infos.
+
+    ``DummyVecEnv.step_wait`` returns ``deepcopy`` of its info buffer so that a caller's
+    changes cannot reach the next step's infos; every env of this package returns a new
+    info dict on every step (and its wrappers write only into that dict), so a copy of the
+    list is enough. Observations, rewards and dones are unchanged (the same step, bit for
+    bit); measured on the ARS training env, the deep copy of the ~35-key info was about a
+    tenth of a training step.
+    """
+
+    def step_wait(self) -> VecEnvStepReturn:
+        for env_idx in range(self.num_envs):
+            obs, self.buf_rews[env_idx], terminated, truncated, self.buf_infos[env_idx] = self.envs[env_idx].step(  # type: ignore[assignment]
+                self.actions[env_idx]
+            )
+            self.buf_dones[env_idx] = terminated or truncated
+            self.buf_infos[env_idx]["TimeLimit.truncated"] = truncated and not terminated
+            if self.buf_dones[env_idx]:
+                self.buf_infos[env_idx]["terminal_observation"] = obs
+                obs, self.reset_infos[env_idx] = self.envs[env_idx].reset()
+            self._save_obs(env_idx, obs)
+        return self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones), list(self.buf_infos)
+
+
+class RunVecNormalize(VecNormalize):
+    """SB3's :class:`~stable_baselines3.common.vec_env.VecNormalize` that keeps return statistics only when it scales rewards.
+
+    With ``norm_reward`` false SB3 still updates the discounted-return statistics
+    (``ret_rms``) on every training step though nothing reads them; here they stay at
+    their initial values. Observations and their statistics are unchanged.
+    """
+
+    def _update_reward(self, reward: np.ndarray) -> None:
+        if self.norm_reward:
+            super()._update_reward(reward)
+
+
 def make_env_fn(config: TrainConfig, monitor_file: str | None, training: bool = False) -> Callable[[], gym.Env]:
     """A thunk that builds one Monitor-wrapped env (episode metrics as ``info_keywords``).
 
@@ -205,12 +244,12 @@ def make_vec_env(config: TrainConfig, n_envs: int, monitor_dir: Path | None, pre
     ]
     if config.vec_env == "subproc" and n_envs > 1:
         return SubprocVecEnv(fns)
-    return DummyVecEnv(fns)
+    return ShallowInfoDummyVecEnv(fns)
 
 
 def normalize(venv: VecEnv, config: TrainConfig, training: bool) -> VecNormalize:
-    """Wrap ``venv`` in VecNormalize (the eval env: frozen stats, raw rewards)."""
-    return VecNormalize(
+    """Wrap ``venv`` in :class:`RunVecNormalize` (the eval env: frozen stats, raw rewards)."""
+    return RunVecNormalize(
         venv,
         training=training,
         norm_obs=config.norm_obs,

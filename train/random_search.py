@@ -14,22 +14,80 @@ backtracking; it never chooses among iterates by their distance. Those episodes 
 training episodes (counted in the steps, recorded by the Monitor).
 
 With ``feasible_steps=0`` it is sb3-contrib's ARS, update for update.
+
+:class:`LeanLinearPolicy` is sb3-contrib's linear policy with a shorter ``predict`` for a
+batch of observations (the same actions, bit for bit): ARS calls ``predict`` once per env
+step of every candidate's episode, and SB3's generic ``predict`` (switching every module
+to eval mode, checking and reshaping the observation, finding the device by walking the
+parameters) cost more than the linear map itself.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
+import numpy as np
+import torch as th
+from gymnasium import spaces
 from sb3_contrib import ARS
+from sb3_contrib.ars.policies import ARSLinearPolicy
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.policies import BasePolicy
 
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 from nm_gym.errors import NmGymError
 
 
+class LeanLinearPolicy(ARSLinearPolicy):
+    """sb3-contrib's linear ARS policy whose ``predict`` of a batch of Box observations is short.
+
+    The actions are those of :meth:`stable_baselines3.common.policies.BasePolicy.predict`
+    (the same linear map in torch on the same float32 tensor, then the same clip to the
+    action bounds); any other input (one unbatched observation, another space) takes
+    SB3's ``predict``.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._device = self.device
+
+    def _apply(self, *args: Any, **kwargs: Any) -> LeanLinearPolicy:
+        # .to() / .cpu() / .cuda() move the parameters: read their device again.
+        moved = super()._apply(*args, **kwargs)
+        self._device = self.device
+        return moved
+
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        obs_space, action_space = self.observation_space, self.action_space
+        if not (
+            isinstance(observation, np.ndarray)
+            and isinstance(obs_space, spaces.Box)
+            and isinstance(action_space, spaces.Box)
+            and not self.squash_output
+            and observation.shape[1:] == obs_space.shape
+            and observation.ndim == len(obs_space.shape) + 1
+        ):
+            return super().predict(observation, state, episode_start, deterministic)
+        if self.training:
+            self.set_training_mode(False)
+        with th.no_grad():
+            # FlattenExtractor is the identity on a (batch, n) float tensor.
+            actions = self.action_net(th.as_tensor(observation, device=self._device).float()).cpu().numpy()
+        actions = actions.reshape((-1, *action_space.shape))
+        return np.clip(actions, action_space.low, action_space.high), state
+
+
 class FeasibleStepARS(ARS):
     """sb3-contrib's :class:`~sb3_contrib.ARS` whose updates keep the training env's constraint.
+
+    ``"LinearPolicy"`` builds a :class:`LeanLinearPolicy` (same actions, shorter ``predict``).
 
     Args:
         *args: :class:`~sb3_contrib.ARS`'s.
@@ -37,6 +95,8 @@ class FeasibleStepARS(ARS):
             step is dropped (>= 0; 0: plain ARS).
         **kwargs: :class:`~sb3_contrib.ARS`'s.
     """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {**ARS.policy_aliases, "LinearPolicy": LeanLinearPolicy}
 
     def __init__(self, *args: Any, feasible_steps: int = 0, **kwargs: Any) -> None:
         if isinstance(feasible_steps, bool) or not isinstance(feasible_steps, int) or feasible_steps < 0:
@@ -81,4 +141,3 @@ class FeasibleStepARS(ARS):
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "feasibility_log"]
-
