@@ -89,7 +89,12 @@ def test_references_run_in_every_physics_field_and_nothing_else() -> None:
 
 
 # The protocol results file behind each shipped protocol directory (its settings name the recipe).
-SHIPPED_PROTOCOL_RESULTS = {"protocol": "rl_protocol.json", "protocol_ars": "rl_protocol_ars.json", "protocol_ars_feasible": "rl_protocol_ars_feasible.json"}
+SHIPPED_PROTOCOL_RESULTS = {
+    "protocol": "rl_protocol.json",
+    "protocol_ars": "rl_protocol_ars.json",
+    "protocol_ars_feasible": "rl_protocol_ars_feasible.json",
+    "protocol_ars_1600k": "rl_protocol_ars_1600k.json",
+}
 
 
 @pytest.mark.parametrize("agents", sorted(SHIPPED_PROTOCOL_RESULTS))

@@ -29,9 +29,10 @@ from nm_gym.train.core import ALGOS, checkpoint_algo, checkpoint_data, make_agen
 AGENTS_DIR = Path(__file__).resolve().parent / "agents"
 # The agent shipped for the matched-torque comparison: a seed protocol's directory, which
 # resolves to its default seed (default.json; nm_gym.train.protocol). The feasibility-checked
-# ARS protocol: every seed under the cap and above NM-p* (train/README.md, "ARS"); the PPO
-# protocol's agents stay in train/agents/protocol.
-SHIPPED_AGENT = "protocol_ars_feasible"
+# ARS protocol at 1.6M steps: every seed under the cap, learned/NM-p* IQM 1.107 (README.md,
+# "Learned speed profiles"); the other protocols' agents stay beside it (protocol,
+# protocol_ars, protocol_ars_feasible).
+SHIPPED_AGENT = "protocol_ars_1600k"
 
 
 @dataclass
