@@ -220,3 +220,15 @@ def test_show_names_a_file_it_cannot_read(tmp_path: Path) -> None:
         with pytest.raises(SystemExit) as exit_info:
             protocol.main(["--show", str(path)])
         assert exit_info.value.code == 2
+
+
+def test_plot_redraws_a_results_files_figure_and_needs_the_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    results = Path(__file__).resolve().parents[1] / "results" / "rl_protocol_ars_1600k.json"
+    out = tmp_path / "figure.png"
+    assert protocol.main(["--show", str(results), "--plot", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+    assert f"wrote {out}" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exit_info:
+        protocol.main(["--plot", str(tmp_path / "other.png")])
+    assert exit_info.value.code == 2 and not (tmp_path / "other.png").exists()
+    assert "--show" in capsys.readouterr().err

@@ -3,7 +3,7 @@
 ``python -m nm_gym.train.protocol [--seeds 0-7] [--algo ppo|sac|ars] [--total-timesteps N] [--config JSON]
 [--workers 2] [--backend local|ray] [--address ADDR] [--out results/rl_protocol.json]
 [--figure results/rl_protocol.png] [--agents-dir train/agents/protocol] [--runs-dir runs/protocol]``;
-``--show results/rl_protocol.json`` prints an existing results file's table.
+``--show results/rl_protocol.json`` prints an existing results file's table (``--plot PNG`` also redraws its figure).
 
 Every seed trains the same configuration (``--algo``'s config defaults, PPO's by default,
 with ``--config`` on top; default :data:`DEFAULT_CONFIG`: PPO-Lagrangian on the NM-p*
@@ -380,12 +380,13 @@ def plot(doc: Mapping[str, Any], out: str | Path) -> Path:
             ax_r.axhline(refs[key], color="k", ls=style, lw=1.0, label=f"{label} {refs[key]:.2f} m")
     ax_r.set_xlabel("env steps")
     ax_r.set_ylabel("deterministic evaluation distance [m]")
-    ax_r.legend(loc="center right", fontsize=7, ncol=2)  # the curves sit between NM-3 and NM-p*, the ceiling far above
+    # Beside the axes: inside, any corner hides some seed's curve.
+    ax_r.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, borderaxespad=0.0)
     fig.suptitle(f"seed protocol: {len(rows)} seeds, final models ({doc['aggregates'].get('seeds_under_cap')} under the cap)")
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
+    fig.savefig(out, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return out
 
@@ -620,6 +621,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-ceiling", dest="ceiling", action="store_false", help="skip the time-optimal ceiling")
     p.add_argument("--no-nm-power", dest="nm_power", action="store_false", help="skip NM-p*")
     p.add_argument("--show", default="", help="only print the table of an existing results JSON (e.g. results/rl_protocol.json)")
+    p.add_argument("--plot", default="", help="with --show: also redraw that results file's figure into this PNG")
     return p
 
 
@@ -627,8 +629,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry; returns 0, or exits 2 on bad input."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.plot and not args.show:
+        parser.error("--plot redraws the figure of a results file: give the file with --show")
     if args.show:
-        return show_results(parser, args.show, format_summary, "protocol")
+        code = show_results(parser, args.show, format_summary, "protocol")
+        if args.plot:
+            print(f"wrote {plot(json.loads(Path(args.show).read_text()), args.plot)}")
+        return code
     try:
         settings = ProtocolSettings(
             seeds=parse_seeds(args.seeds),
