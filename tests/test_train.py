@@ -355,6 +355,18 @@ def test_resume_continues_from_checkpoint(ppo_run, tmp_path: Path) -> None:
         main("ppo", ["--resume", str(ckpt), "--setup", "default", "--runs-dir", str(tmp_path)])
 
 
+@pytest.mark.parametrize("agents", sorted(SHIPPED_PROTOCOL_RESULTS))
+def test_every_shipped_protocol_seed_is_its_results_row(agents: str) -> None:
+    """The committed protocol tables are what the shipped final models do: each seed's episode, run again."""
+    results = json.loads((Path(__file__).resolve().parents[1] / "results" / SHIPPED_PROTOCOL_RESULTS[agents]).read_text())
+    assert sorted(int(p.name) for p in (AGENTS_DIR / agents).iterdir() if p.is_dir()) == [r["seed"] for r in results["rows"]]
+    for row in results["rows"]:
+        metrics = load_agent(AGENTS_DIR / agents / str(row["seed"])).evaluate(seed=0)
+        assert metrics.distance_m == pytest.approx(row["distance_m"], rel=1e-6), row["seed"]
+        assert metrics.peak_joint_torque_nm == pytest.approx(row["peak_joint_torque_nm"], rel=1e-6), row["seed"]
+        assert row["under_cap"] == (metrics.peak_joint_torque_nm <= row["cap"] and not metrics.joint_torque_limit), row["seed"]
+
+
 @pytest.mark.skipif(not (resolve_agent_dir(SHIPPED_AGENT) / "model.zip").is_file(), reason="no shipped agent yet")
 def test_shipped_agent_keeps_the_cap_and_beats_nm3() -> None:
     agent = load_agent(SHIPPED_AGENT)
@@ -369,7 +381,7 @@ def test_shipped_agent_keeps_the_cap_and_beats_nm3() -> None:
     assert metrics.completed, metrics
     assert metrics.peak_joint_torque_nm <= cap
     assert nm3.peak_joint_torque_nm <= cap * (1.0 + 2e-3)  # baselines' calibration tolerance
-    assert metrics.distance_m > 1.2 * nm3.distance_m  # the target, 1.2 x NM-3; the shipped agent: 1.30 x NM-3
+    assert metrics.distance_m > 1.2 * nm3.distance_m  # the target, 1.2 x NM-3; the shipped agent: 1.50 x NM-3
 
 
 @pytest.mark.parametrize(
