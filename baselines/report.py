@@ -8,12 +8,16 @@
 * ``path.png``: the circle, P and the actual tip paths (top view);
 * ``pareto.png`` (+ ``pareto.json``, to redraw it with more points,
   :func:`nm_gym.baselines.plots.plot_pareto_from_json`): distance against peak joint
-  torque and peak joint speed for both families, the study's cases and TO-3.
+  torque and peak joint speed for both families, the study's cases and TO-3, and the
+  learned agent's point when ``learned.json`` (``python -m nm_gym.train.evaluate``) in the
+  same directory ran in the same physics (so a reproduction redraws the committed figure
+  as ``train.evaluate`` left it).
 """
 
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -22,6 +26,7 @@ from nm_gym.baselines.plots import ParetoPoint, pareto_data, plot_pareto, plot_p
 from nm_gym.baselines.study import STUDY_CASE_MATCH, STUDY_CASES
 from nm_gym.envs.circle_tracking import EPISODE_METRICS
 from nm_gym.errors import NmGymError
+from nm_gym.params import EnvParams
 
 if TYPE_CHECKING:
     from nm_gym.baselines.reproduce import Reproduction
@@ -150,6 +155,27 @@ def format_table(rep: Reproduction) -> str:
     return "\n".join(lines)
 
 
+def learned_point(out_dir: Path, env_kwargs: dict[str, Any]) -> ParetoPoint | None:
+    """The learned agent's Pareto point from ``out_dir/learned.json``, if it ran in ``env_kwargs``' physics.
+
+    ``learned.json`` is what ``python -m nm_gym.train.evaluate`` writes next to the
+    reproduction; a task-family agent's, one from other physics, or none gives ``None``. An
+    unreadable file is a warning naming it (the reproduction's own results stand).
+    """
+    path = out_dir / "learned.json"
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+        learned = doc["learned"]
+        same_physics = EnvParams.from_kwargs(doc["env_kwargs"]).physics_kwargs() == EnvParams.from_kwargs(env_kwargs).physics_kwargs()
+        point = ParetoPoint.styled("learned", learned)
+    except (ValueError, KeyError, TypeError, NmGymError) as exc:
+        warnings.warn(f"{str(path)!r} is not a learned.json of nm_gym.train.evaluate ({type(exc).__name__}: {exc}); pareto.png drawn without it", stacklevel=2)
+        return None
+    return point if same_physics and learned.get("setup") != "tasks" else None
+
+
 def write_results(rep: Reproduction) -> list[Path]:
     """Write ``table1.json``, ``table1.md``, the settings, ``pareto.json`` and (if asked) the figures.
 
@@ -186,6 +212,7 @@ def write_results(rep: Reproduction) -> list[Path]:
         }
         errors = {name: ep.metrics.max_tracking_error_m for name, ep in rep.episodes.items()}
         written.append(plot_path(rep.circle, tips, out / "path.png", errors))
-        written.append(plot_pareto(rep.sweeps, points, out / "pareto.png"))
+        learned = learned_point(out, rep.settings.env_kwargs)
+        written.append(plot_pareto(rep.sweeps, points, out / "pareto.png", [] if learned is None else [learned]))
     rep.written = written
     return written

@@ -174,3 +174,19 @@ def test_pareto_point_styles() -> None:
         ParetoPoint.styled("learned", {"distance_m": 1.0, "peak_joint_speed_rad_s": 0.5})
     # JSON round trip of a styled point, as pareto.json holds it.
     assert ParetoPoint(**json.loads(json.dumps(ParetoPoint.styled("TO-3", figures).to_dict()))).marker == "*"
+
+
+def test_reproductions_pareto_takes_the_learned_point_of_the_same_physics_only(tmp_path: Path) -> None:
+    figures = {"distance_m": 5.7, "peak_joint_speed_rad_s": 0.77, "peak_joint_torque_nm": 0.68, "name": "x", "setup": "matched-torque"}
+    path = tmp_path / "learned.json"
+    assert report.learned_point(tmp_path, {}) is None  # no learned.json
+    path.write_text(json.dumps({"learned": figures, "env_kwargs": {"joint_torque_limits": 0.72, "w_work": 0.2}}))
+    point = report.learned_point(tmp_path, {})
+    assert point == ParetoPoint.styled("learned", figures)  # caps and reward weights are not physics
+    assert report.learned_point(tmp_path, {"radius": 0.15}) is None  # the reproduction ran other physics
+    path.write_text(json.dumps({"learned": {**figures, "setup": "tasks"}, "env_kwargs": {}}))
+    assert report.learned_point(tmp_path, {}) is None  # a task-family agent's
+    for text in ("{not json", json.dumps({"learned": {"distance_m": 1.0}, "env_kwargs": {}}), json.dumps({"env_kwargs": {}})):
+        path.write_text(text)
+        with pytest.warns(UserWarning, match="learned.json"):
+            assert report.learned_point(tmp_path, {}) is None
