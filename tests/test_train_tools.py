@@ -204,3 +204,26 @@ def test_throughput_parts_are_positive_and_add_up_to_the_iteration() -> None:
     assert "| x |" in format_table({"x": r})
     with pytest.raises(NmGymError, match="iterations"):
         measure({}, iterations=0)
+
+
+def test_ars_throughput_times_sb3s_build_and_ours_on_the_same_episodes() -> None:
+    from nm_gym.train.throughput import format_ars_table, measure_ars
+
+    overrides = {"nm_base": "nm-3", "env_kwargs": {"duration": 10.0, "ramp_time": 2.0}}
+    results = {build: measure_ars(build, episodes=2, overrides=overrides) for build in ("sb3", "nm_gym")}
+    assert results["sb3"]["policy_class"] == "ARSLinearPolicy" and results["nm_gym"]["policy_class"] == "LeanLinearPolicy"
+    for r in results.values():
+        assert r["steps"] == 2 * 200  # two 10 s episodes of 0.05 s steps
+        parts = [r[k] for k in ("env_s", "vec_env_s", "normalize_s", "policy_s", "loop_other_s")]
+        assert all(p > 0.0 for p in parts) and sum(parts) == pytest.approx(r["total_s"])
+    assert results["sb3"]["mean_return"] == results["nm_gym"]["mean_return"]  # the same episodes
+    assert "| nm_gym | LeanLinearPolicy |" in format_ars_table(results)
+    with pytest.raises(NmGymError, match="build"):
+        measure_ars("fast")
+    with pytest.raises(NmGymError, match="episodes"):
+        measure_ars("sb3", episodes=0)
+    from nm_gym.train import throughput
+
+    with pytest.raises(SystemExit) as exit_info:
+        throughput.main(["--algo", "ars", "--episodes", "0"])
+    assert exit_info.value.code == 2

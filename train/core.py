@@ -189,8 +189,8 @@ class ShallowInfoDummyVecEnv(DummyVecEnv):
     changes cannot reach the next step's infos; every env of this package returns a new
     info dict on every step (and its wrappers write only into that dict), so a copy of the
     list is enough. Observations, rewards and dones are unchanged (the same step, bit for
-    bit); measured on the ARS training env, the deep copy of the ~35-key info was about a
-    tenth of a training step.
+    bit); ``python -m nm_gym.train.throughput --algo ars`` times the vec env's share of a
+    step with SB3's class and with this one.
     """
 
     def step_wait(self) -> VecEnvStepReturn:

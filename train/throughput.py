@@ -1,7 +1,7 @@
 """Where a PPO training step's time goes: env steps, policy calls, the rest of rollout collection, the update.
 
 ``python -m nm_gym.train.throughput [--iterations 1] [--variants default,envs4,subproc2,subproc4,threads2]
-[--out results/rl_throughput.json]``
+[--out results/rl_throughput.json]``; ``python -m nm_gym.train.throughput --algo ars [--episodes 5]``
 
 For each variant of the training set-up (the config defaults with a few fields changed:
 number of envs, ``n_steps`` so that a rollout keeps its size, dummy or subprocess vec
@@ -17,6 +17,19 @@ and trained for ``--iterations`` rollouts + updates, with timers on
 
 Each line reports env steps per second of the whole iteration. The figures depend on
 the machine and on what else runs on it (they are measured, never stored as facts).
+
+``--algo ars [--episodes 5] [--out results/rl_throughput_ars.json]`` times what an ARS
+update is made of, deterministic episodes of the ARS default config's training env
+(sb3's ``evaluate_policy``, as sb3-contrib's ARS runs its candidates), in two builds:
+``sb3`` (SB3's ``DummyVecEnv`` and ``VecNormalize``, sb3-contrib's ``ARSLinearPolicy``)
+and ``nm_gym`` (what :func:`nm_gym.train.core.train` builds: ``ShallowInfoDummyVecEnv``,
+``RunVecNormalize``, ``LeanLinearPolicy``), with timers on
+
+* ``env_s``: the Monitor-wrapped envs' ``step`` (the env and its wrappers);
+* ``vec_env_s``: the rest of the vec env's ``step_wait`` (its info copy, buffers);
+* ``normalize_s``: VecNormalize around it (statistics, normalisation);
+* ``policy_s``: the policy's ``predict``;
+* ``loop_other_s``: the rest of ``evaluate_policy`` (its loop, resets).
 """
 
 from __future__ import annotations
@@ -119,6 +132,84 @@ def measure(overrides: dict[str, Any], iterations: int = 1) -> dict[str, Any]:
     }
 
 
+ARS_BUILDS = ("sb3", "nm_gym")
+DEFAULT_OUT_ARS = Path("results/rl_throughput_ars.json")
+
+
+def measure_ars(build: str, episodes: int = 5, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Time ``episodes`` deterministic episodes of the ARS config's training env (defaults + ``overrides``) in ``build``.
+
+    Returns:
+        ``{"env_s", "vec_env_s", "normalize_s", "policy_s", "loop_other_s", "total_s",
+        "steps", "steps_per_s", "mean_return"}``.
+    """
+    import torch
+    from sb3_contrib import ARS
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.utils import set_random_seed
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from nm_gym.train.config import make_config
+    from nm_gym.train.core import ALGOS, ShallowInfoDummyVecEnv, make_env_fn, normalize, resolve_config
+
+    if build not in ARS_BUILDS:
+        raise NmGymError(f"build must be one of {ARS_BUILDS}, got {build!r}")
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise NmGymError(f"episodes must be an integer >= 1, got {episodes!r}")
+    config = resolve_config(make_config("ars", {**(overrides or {}), "eval_freq": 0, "checkpoint_freq": 0, "tensorboard": False, "progress_bar": False}))
+    torch.set_num_threads(config.torch_threads)
+    set_random_seed(config.seed)
+    totals = {"env_s": 0.0, "normalize_s": 0.0, "policy_s": 0.0}
+    fns = [make_env_fn(config, None, training=True)]
+    inner = DummyVecEnv(fns) if build == "sb3" else ShallowInfoDummyVecEnv(fns)
+    for env in inner.envs:
+        env.step = _timed(env.step, totals, "env_s")  # type: ignore[method-assign]
+    timed = TimedVecEnv(inner)
+    if build == "sb3":
+        venv: VecNormalize = VecNormalize(timed, norm_obs=config.norm_obs, norm_reward=False, clip_obs=config.clip_obs, gamma=config.gamma)
+        algo: type[ARS] = ARS
+    else:
+        venv = normalize(timed, config, training=True)  # type: ignore[arg-type]
+        algo = ALGOS["ars"]  # type: ignore[assignment]
+    venv.step_wait = _timed(venv.step_wait, totals, "normalize_s")  # type: ignore[method-assign]
+    kwargs = config.algo_kwargs()
+    if build == "sb3":
+        kwargs.pop("feasible_steps")  # FeasibleStepARS's (0 by default: ARS itself)
+    model = algo(config.policy_name(), venv, policy_kwargs=config.policy_kwargs(), seed=config.seed, **kwargs)
+    model.policy.predict = _timed(model.policy.predict, totals, "policy_s")  # type: ignore[method-assign]
+    t0 = time.perf_counter()
+    returns, lengths = evaluate_policy(model.policy, venv, n_eval_episodes=episodes, deterministic=True, return_episode_rewards=True, warn=False)
+    total_s = time.perf_counter() - t0
+    venv.close()
+    steps = int(sum(lengths))  # type: ignore[arg-type]
+    return {
+        "build": build,
+        "policy_class": type(model.policy).__name__,
+        "env_s": totals["env_s"],
+        "vec_env_s": timed.seconds - totals["env_s"],
+        "normalize_s": totals["normalize_s"] - timed.seconds,
+        "policy_s": totals["policy_s"],
+        "loop_other_s": total_s - totals["normalize_s"] - totals["policy_s"],
+        "total_s": total_s,
+        "steps": steps,
+        "steps_per_s": steps / total_s,
+        "mean_return": float(sum(returns) / len(returns)),  # type: ignore[arg-type]
+    }
+
+
+def format_ars_table(results: dict[str, dict[str, Any]]) -> str:
+    """A Markdown table of :func:`measure_ars` results, shares of the total in brackets."""
+    keys = ("env_s", "vec_env_s", "normalize_s", "policy_s", "loop_other_s")
+    lines = [
+        "| build | policy | env [s] | vec env [s] | VecNormalize [s] | predict [s] | loop [s] | steps/s | mean return |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in results.items():
+        share = [f"{r[k]:.2f} ({100 * r[k] / r['total_s']:.0f} %)" for k in keys]
+        lines.append(f"| {name} | {r['policy_class']} | {' | '.join(share)} | {r['steps_per_s']:.0f} | {r['mean_return']:.6f} |")
+    return "\n".join(lines)
+
+
 def format_table(results: dict[str, dict[str, Any]]) -> str:
     """A Markdown table of :func:`measure` results, shares of the total in brackets."""
     lines = [
@@ -137,10 +228,16 @@ def format_table(results: dict[str, dict[str, Any]]) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry; returns 0, or exits 2 on bad input."""
     p = argparse.ArgumentParser(prog="python -m nm_gym.train.throughput", description=__doc__.splitlines()[0])
-    p.add_argument("--iterations", type=int, default=1, help="rollouts + updates per variant")
-    p.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=f"comma-separated, of {sorted(VARIANTS)}")
-    p.add_argument("--out", default=str(DEFAULT_OUT), help="JSON output ('' for none)")
+    p.add_argument("--algo", choices=("ppo", "ars"), default="ppo", help="ppo: the config variants; ars: SB3's build against ours")
+    p.add_argument("--iterations", type=int, default=1, help="rollouts + updates per variant (ppo)")
+    p.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help=f"comma-separated, of {sorted(VARIANTS)} (ppo)")
+    p.add_argument("--episodes", type=int, default=5, help="deterministic episodes per build (ars)")
+    p.add_argument("--out", default=None, help=f"JSON output ('' for none; default {DEFAULT_OUT}, with --algo ars {DEFAULT_OUT_ARS})")
     args = p.parse_args(argv)
+    if args.out is None:
+        args.out = str(DEFAULT_OUT_ARS if args.algo == "ars" else DEFAULT_OUT)
+    if args.algo == "ars":
+        return _main_ars(p, args)
     names = [n for n in args.variants.split(",") if n]
     unknown = [n for n in names if n not in VARIANTS]
     if unknown or not names:
@@ -164,6 +261,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps({"iterations": args.iterations, "variants": {n: {"overrides": VARIANTS[n], **r} for n, r in results.items()}}, indent=1) + "\n")
+        print(f"wrote {out}")
+    return 0
+
+
+def _main_ars(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    if args.episodes < 1:
+        p.error(f"--episodes must be >= 1, got {args.episodes}")
+    if args.out:
+        from nm_gym.baselines.outputs import check_output_file
+
+        try:
+            check_output_file("--out", args.out)
+        except NmGymError as exc:
+            p.error(str(exc))
+    from tqdm import tqdm
+
+    results = {build: measure_ars(build, args.episodes) for build in tqdm(ARS_BUILDS, desc="builds", unit="build")}
+    print(format_ars_table(results))
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"episodes": args.episodes, "builds": results}, indent=1) + "\n")
         print(f"wrote {out}")
     return 0
 
