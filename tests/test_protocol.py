@@ -204,7 +204,15 @@ def test_references_run_the_search_schedule_of_a_search_base_in_the_env(tmp_path
 
 
 @pytest.mark.parametrize(
-    "name", ["rl_protocol.json", "rl_protocol_search.json", "rl_protocol_ars.json", "rl_protocol_ars_feasible.json", "rl_protocol_ars_1600k.json"]
+    "name",
+    [
+        "rl_protocol.json",
+        "rl_protocol_search.json",
+        "rl_protocol_ars.json",
+        "rl_protocol_ars_feasible.json",
+        "rl_protocol_ars_1600k.json",
+        "rl_protocol_ars_1600k_rep.json",
+    ],
 )
 def test_readme_tables_are_what_show_prints_of_the_committed_results(name: str, capsys: pytest.CaptureFixture[str]) -> None:
     root = Path(__file__).resolve().parents[1]
