@@ -236,37 +236,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.out is None:
         args.out = str(DEFAULT_OUT_ARS if args.algo == "ars" else DEFAULT_OUT)
-    if args.algo == "ars":
-        return _main_ars(p, args)
     names = [n for n in args.variants.split(",") if n]
-    unknown = [n for n in names if n not in VARIANTS]
-    if unknown or not names:
-        p.error(f"--variants must name some of {sorted(VARIANTS)}, got {args.variants!r}")
-    if args.iterations < 1:
-        p.error(f"--iterations must be >= 1, got {args.iterations}")
-    if args.out:
-        from nm_gym.baselines.outputs import check_output_file
-
-        try:
-            check_output_file("--out", args.out)
-        except NmGymError as exc:
-            p.error(str(exc))
-    from tqdm import tqdm
-
-    results = {}
-    for name in tqdm(names, desc="variants", unit="variant"):
-        results[name] = measure(VARIANTS[name], args.iterations)
-    print(format_table(results))
-    if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps({"iterations": args.iterations, "variants": {n: {"overrides": VARIANTS[n], **r} for n, r in results.items()}}, indent=1) + "\n")
-        print(f"wrote {out}")
-    return 0
-
-
-def _main_ars(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
-    if args.episodes < 1:
+    if args.algo == "ppo":
+        unknown = [n for n in names if n not in VARIANTS]
+        if unknown or not names:
+            p.error(f"--variants must name some of {sorted(VARIANTS)}, got {args.variants!r}")
+        if args.iterations < 1:
+            p.error(f"--iterations must be >= 1, got {args.iterations}")
+    elif args.episodes < 1:
         p.error(f"--episodes must be >= 1, got {args.episodes}")
     if args.out:
         from nm_gym.baselines.outputs import check_output_file
@@ -277,12 +254,18 @@ def _main_ars(p: argparse.ArgumentParser, args: argparse.Namespace) -> int:
             p.error(str(exc))
     from tqdm import tqdm
 
-    results = {build: measure_ars(build, args.episodes) for build in tqdm(ARS_BUILDS, desc="builds", unit="build")}
-    print(format_ars_table(results))
+    if args.algo == "ppo":
+        results = {name: measure(VARIANTS[name], args.iterations) for name in tqdm(names, desc="variants", unit="variant")}
+        print(format_table(results))
+        doc: dict[str, Any] = {"iterations": args.iterations, "variants": {n: {"overrides": VARIANTS[n], **r} for n, r in results.items()}}
+    else:
+        results = {build: measure_ars(build, args.episodes) for build in tqdm(ARS_BUILDS, desc="builds", unit="build")}
+        print(format_ars_table(results))
+        doc = {"episodes": args.episodes, "builds": results}
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps({"episodes": args.episodes, "builds": results}, indent=1) + "\n")
+        out.write_text(json.dumps(doc, indent=1) + "\n")
         print(f"wrote {out}")
     return 0
 
