@@ -247,9 +247,9 @@ def make_vec_env(config: TrainConfig, n_envs: int, monitor_dir: Path | None, pre
     return ShallowInfoDummyVecEnv(fns)
 
 
-def normalize(venv: VecEnv, config: TrainConfig, training: bool) -> VecNormalize:
-    """Wrap ``venv`` in :class:`RunVecNormalize` (the eval env: frozen stats, raw rewards)."""
-    return RunVecNormalize(
+def normalize(venv: VecEnv, config: TrainConfig, training: bool, cls: type[VecNormalize] | None = None) -> VecNormalize:
+    """Wrap ``venv`` in :class:`RunVecNormalize` (the eval env: frozen stats, raw rewards); ``cls``: another VecNormalize class."""
+    return (cls or RunVecNormalize)(
         venv,
         training=training,
         norm_obs=config.norm_obs,

@@ -165,12 +165,8 @@ def measure_ars(build: str, episodes: int = 5, overrides: dict[str, Any] | None 
     for env in inner.envs:
         env.step = _timed(env.step, totals, "env_s")  # type: ignore[method-assign]
     timed = TimedVecEnv(inner)
-    if build == "sb3":
-        venv: VecNormalize = VecNormalize(timed, norm_obs=config.norm_obs, norm_reward=False, clip_obs=config.clip_obs, gamma=config.gamma)
-        algo: type[ARS] = ARS
-    else:
-        venv = normalize(timed, config, training=True)  # type: ignore[arg-type]
-        algo = ALGOS["ars"]  # type: ignore[assignment]
+    venv = normalize(timed, config, training=True, cls=VecNormalize if build == "sb3" else None)  # type: ignore[arg-type]
+    algo: type[ARS] = ARS if build == "sb3" else ALGOS["ars"]  # type: ignore[assignment]
     venv.step_wait = _timed(venv.step_wait, totals, "normalize_s")  # type: ignore[method-assign]
     kwargs = config.algo_kwargs()
     if build == "sb3":
