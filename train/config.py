@@ -3,8 +3,8 @@
 :class:`PPOConfig`, :class:`SACConfig` and :class:`ARSConfig` share :class:`TrainConfig`'s
 fields (run, env, normalisation, callbacks) and add their algorithm's hyperparameters.
 The defaults are the recipes of the seed protocols' agents (``train/agents/protocol``:
-PPO's; ``protocol_ars*``: ARS's, the shipped one with ``feasible_steps`` 3; why each
-choice, see ``train/README.md``, "What we learnt"). :func:`parse_overrides` and :func:`make_config`
+PPO's; ``protocol_ars*``: ARS's, the shipped ``protocol_ars_1600k`` with ``feasible_steps``
+3 and 1.6M steps on top; why each choice, see ``train/README.md``, "What we learnt"). :func:`parse_overrides` and :func:`make_config`
 turn ``--field-name value`` command-line arguments into a validated config: every
 dataclass field is an option, dicts and lists are given as JSON.
 """

@@ -2,7 +2,7 @@
 
 ``python -m nm_gym.train.zoo [--out-dir DIR]`` writes ``train/hyperparams/nm_gym.yml``
 (PPO) and ``train/hyperparams/nm_gym_sac.yml`` (SAC) from the config defaults (the
-shipped agent's recipe), keyed by the env id as rl-zoo3 expects, with the
+PPO protocol's recipe), keyed by the env id as rl-zoo3 expects, with the
 matched-torque set-up's resolved env kwargs (the cap measured from CS-1 at generation
 time), the resolved natural-motion gain, VecNormalize, the action wrappers and the
 Monitor's episode metrics. Train with::
