@@ -29,8 +29,8 @@ from nm_gym.baselines.calibrate import (
     calibrate_nm_gain,
     initial_b_guess,
 )
-from nm_gym.baselines.policies import ConstantSpeed, NaturalMotion
-from nm_gym.baselines.rollout import Episode, EpisodeMetrics, Policy, TimeSeries, make_env, parse_env_kwargs, rollout
+from nm_gym.policies import ConstantSpeed, NaturalMotion
+from nm_gym.rollout import Episode, EpisodeMetrics, Policy, TimeSeries, make_env, parse_env_kwargs, rollout
 from nm_gym.baselines.study import STUDY_CASE_MATCH, STUDY_CASES, STUDY_CS_RATE_RAD_S
 from nm_gym.baselines.sweep import Sweep, run_sweep
 

@@ -19,8 +19,8 @@ from typing import Any
 import gymnasium as gym
 from scipy.optimize import brentq
 
-from nm_gym.baselines.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower
-from nm_gym.baselines.rollout import EpisodeMetrics, Policy, make_env, rollout
+from nm_gym.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower
+from nm_gym.rollout import EpisodeMetrics, Policy, make_env, rollout
 from nm_gym.baselines.study import STUDY_CASE_MATCH, STUDY_CS_RATE_RAD_S
 from nm_gym.errors import NmGymError, check_finite
 

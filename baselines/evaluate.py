@@ -40,9 +40,9 @@ from nm_gym.baselines.calibrate import (
     initial_b_guess,
     initial_k_guess,
 )
-from nm_gym.baselines.outputs import check_output_file
-from nm_gym.baselines.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower
-from nm_gym.baselines.rollout import EpisodeMetrics, make_env, parse_env_kwargs, rollout
+from nm_gym.outputs import check_output_file
+from nm_gym.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower
+from nm_gym.rollout import EpisodeMetrics, make_env, parse_env_kwargs, rollout
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 from nm_gym.errors import NmGymError
 
@@ -193,7 +193,7 @@ def make_policy(
     if settings.policy == "cs":
         return ConstantSpeed.from_env(env, settings.rate_rad_s)
     if settings.policy == "search":
-        from nm_gym.baselines.policies import PhaseModulatedNMPower
+        from nm_gym.policies import PhaseModulatedNMPower
         from nm_gym.baselines.search import best_schedule
 
         k, p, a, b = best_schedule(settings.search_file)

@@ -31,9 +31,9 @@ from matplotlib.figure import Figure
 from numpy.typing import NDArray
 
 from nm_gym.baselines.calibrate import calibrate_nm_gain
-from nm_gym.baselines.outputs import check_output_dir
-from nm_gym.baselines.policies import ConstantSpeed, NaturalMotion
-from nm_gym.baselines.rollout import make_env, rollout
+from nm_gym.outputs import check_output_dir
+from nm_gym.policies import ConstantSpeed, NaturalMotion
+from nm_gym.rollout import make_env, rollout
 from nm_gym.baselines.study import STUDY_CS_RATE_RAD_S
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 from nm_gym.errors import NmGymError, UnreachablePathError
@@ -355,7 +355,7 @@ def plot_near_p(series: Mapping[str, Any], title: str) -> Figure:
     """|det J| (log axis, sign by colour), path rate and joint speeds against time, one column per run.
 
     Args:
-        series: run label -> :class:`nm_gym.baselines.rollout.TimeSeries`.
+        series: run label -> :class:`nm_gym.rollout.TimeSeries`.
         title: the figure's title.
     """
     fig = Figure(figsize=(4.2 * len(series), 7.5), layout="constrained")

@@ -29,8 +29,8 @@ from nm_gym.baselines.calibrate import (
     calibrate_nm_power,
     initial_k_guess,
 )
-from nm_gym.baselines.policies import ConstantSpeed
-from nm_gym.baselines.rollout import EpisodeMetrics, make_env, rollout
+from nm_gym.policies import ConstantSpeed
+from nm_gym.rollout import EpisodeMetrics, make_env, rollout
 from nm_gym.baselines.study import STUDY_CS_RATE_RAD_S
 from nm_gym.errors import NmGymError
 from nm_gym.params import EnvParams

@@ -20,7 +20,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from numpy.typing import NDArray
 
-from nm_gym.baselines.rollout import EpisodeMetrics, TimeSeries
+from nm_gym.rollout import EpisodeMetrics, TimeSeries
 from nm_gym.baselines.sweep import Sweep
 from nm_gym.errors import NmGymError
 from nm_gym.model import ACTIVE_JOINT_NAMES

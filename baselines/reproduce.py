@@ -35,9 +35,9 @@ from nm_gym.baselines.calibrate import (
     calibrate_nm,
     initial_b_guess,
 )
-from nm_gym.baselines.outputs import check_output_dir
-from nm_gym.baselines.policies import ConstantSpeed, NaturalMotion
-from nm_gym.baselines.rollout import Episode, EpisodeMetrics, make_env, parse_env_kwargs, rollout
+from nm_gym.outputs import check_output_dir
+from nm_gym.policies import ConstantSpeed, NaturalMotion
+from nm_gym.rollout import Episode, EpisodeMetrics, make_env, parse_env_kwargs, rollout
 from nm_gym.baselines.study import STUDY_CASE_MATCH, STUDY_CASES, STUDY_CS_RATE_RAD_S, table1_ratios
 from nm_gym.baselines.sweep import Sweep, run_sweep
 from nm_gym.envs.circle_tracking import EPISODE_METRICS, LIMIT_FLAGS

@@ -3,7 +3,7 @@
 Mania, Guy, Recht, "Simple random search of static linear policies is competitive for
 reinforcement learning" (NeurIPS 2018) hold RL to this: a derivative-free search over a
 small policy class, one number per episode. Ours searches the schedule of
-:class:`~nm_gym.baselines.policies.PhaseModulatedNMPower`,
+:class:`~nm_gym.policies.PhaseModulatedNMPower`,
 
     ``qdot* = k sgn(det J) |det J|^(1-p) exp(sum_{j=1..J} a_j cos(j q*) + b_j sin(j q*))``,
 
@@ -40,9 +40,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nm_gym.baselines.calibrate import initial_k_guess
-from nm_gym.baselines.outputs import check_output_file
-from nm_gym.baselines.policies import ConstantSpeed, PhaseModulatedNMPower
-from nm_gym.baselines.rollout import EpisodeMetrics, make_env, parse_env_kwargs, rollout
+from nm_gym.outputs import check_output_file
+from nm_gym.policies import ConstantSpeed, PhaseModulatedNMPower
+from nm_gym.rollout import EpisodeMetrics, make_env, parse_env_kwargs, rollout
 from nm_gym.baselines.study import STUDY_CS_RATE_RAD_S
 from nm_gym.errors import NmGymError
 

@@ -39,9 +39,9 @@ from pathlib import Path
 from typing import Any
 
 from nm_gym.baselines.calibrate import calibrate_nm_gain
-from nm_gym.baselines.outputs import check_output_dir
-from nm_gym.baselines.policies import ConstantSpeed, NaturalMotion
-from nm_gym.baselines.rollout import EpisodeMetrics, make_env, rollout
+from nm_gym.outputs import check_output_dir
+from nm_gym.policies import ConstantSpeed, NaturalMotion
+from nm_gym.rollout import EpisodeMetrics, make_env, rollout
 from nm_gym.baselines.study import STUDY_CS_RATE_RAD_S
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 from nm_gym.errors import NmGymError

@@ -17,7 +17,7 @@ For every task (:mod:`nm_gym.tasks`) of the set, in the base env of the task
   under the cap; then replayed in the task's own env (cap and PA-10 speed limits on, as an
   agent meets them): ``in_task_env`` says how that episode ended.
 * **NM-p of the task** (``"nm_power"``): the power law ``qdot* = k sgn(det J) |det J|^(1-p)``
-  (:class:`nm_gym.baselines.policies.NaturalMotionPower`) at a fixed ``p``, by default p*
+  (:class:`nm_gym.policies.NaturalMotionPower`) at a fixed ``p``, by default p*
   of the study's task (:func:`study_nm_power`: NM-p*, the ``p`` that travels farthest under
   CS-1's peak torque there), with ``k_cap`` calibrated to the task's cap as NM-3's ``b``,
   then the largest ``k <= k_cap`` whose run in the task's own env keeps every limit (the
@@ -64,9 +64,9 @@ from nm_gym.baselines.calibrate import (
     initial_k_guess,
 )
 from nm_gym.baselines.nm_power import NmPowerResult, best_nm_power
-from nm_gym.baselines.outputs import check_output_file
-from nm_gym.baselines.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower
-from nm_gym.baselines.rollout import EpisodeMetrics, Policy, make_env, rollout
+from nm_gym.outputs import check_output_file
+from nm_gym.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower
+from nm_gym.rollout import EpisodeMetrics, Policy, make_env, rollout
 from nm_gym.baselines.study import STUDY_CS_RATE_RAD_S
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 from nm_gym.errors import NmGymError

@@ -1,10 +1,12 @@
 """nm_gym: natural-motion path tracking on a PA-10 arm, as a Gymnasium benchmark.
 
-``import nm_gym`` registers ``nm_gym/PA10CircleTracking-v0`` and
-``nm_gym/PA10PathTracking-v0`` (a new task every episode, :mod:`nm_gym.tasks`). The core install
-(``pip install nm-gym``) is the environment alone; ``nm_gym.baselines``,
-``nm_gym.train`` and ``nm_gym.benchmark`` need the extras of the same names
-(:data:`EXTRAS`), and say so on import when one is missing.
+``import nm_gym`` registers the suite (:mod:`nm_gym.benchmarks`): the configurable env
+``nm_gym/PA10CircleTracking-v1`` and the two benchmarks ``nm_gym/PA10MatchedTorque-v1``
+(the study's circle under CS-1's peak torque) and ``nm_gym/PA10PathFamily-v1`` (a new
+task every episode, :mod:`nm_gym.tasks`). The core install (``pip install nm-gym``) is the
+environment, its scripted policies (:mod:`nm_gym.policies`) and the score
+(:mod:`nm_gym.score`); ``nm_gym.baselines``, ``nm_gym.train`` and ``nm_gym.benchmark``
+need the extras of the same names (:data:`EXTRAS`), and say so on import when one is missing.
 """
 
 from __future__ import annotations
@@ -13,19 +15,17 @@ import importlib.util
 
 from gymnasium.envs.registration import register, registry
 
+from nm_gym.benchmarks import BENCHMARK_IDS, CONFIGURABLE_ENV_ID, MATCHED_TORQUE_ID, PATH_FAMILY_ID, registrations
 from nm_gym.errors import NmGymError
 
-__version__ = "0.1.0"
+__version__ = "1.0.0"
 
-ENV_ID = "nm_gym/PA10CircleTracking-v0"
+# The configurable env's id (the study's circle by default).
+ENV_ID = CONFIGURABLE_ENV_ID
 
-# A new task (path, distance to P, start, timing, torque cap) every episode: nm_gym.tasks.
-PATH_TRACKING_ENV_ID = "nm_gym/PA10PathTracking-v0"
-
-if ENV_ID not in registry:
-    register(id=ENV_ID, entry_point="nm_gym.envs.circle_tracking:PA10CircleTrackingEnv")
-if PATH_TRACKING_ENV_ID not in registry:
-    register(id=PATH_TRACKING_ENV_ID, entry_point="nm_gym.envs.path_tracking:PA10PathTrackingEnv")
+for _registration in registrations():
+    if _registration["id"] not in registry:
+        register(**_registration)
 
 # extra -> the top-level modules it provides (the distributions are listed under
 # [project.optional-dependencies] in pyproject.toml; a test holds the two together).
@@ -74,4 +74,14 @@ def require_extra(extra: str, package: str) -> None:
         )
 
 
-__all__ = ["ENV_ID", "EXTRAS", "PATH_TRACKING_ENV_ID", "MissingExtraError", "__version__", "missing_modules", "require_extra"]
+__all__ = [
+    "BENCHMARK_IDS",
+    "ENV_ID",
+    "EXTRAS",
+    "MATCHED_TORQUE_ID",
+    "PATH_FAMILY_ID",
+    "MissingExtraError",
+    "__version__",
+    "missing_modules",
+    "require_extra",
+]

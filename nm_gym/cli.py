@@ -15,6 +15,7 @@ import nm_gym
 
 # command -> (module, extra the module needs (None: the core install), one-line description)
 COMMANDS: dict[str, tuple[str, str | None, str]] = {
+    "score": ("nm_gym.evaluation", None, "score a scripted rule or a trained agent on a benchmark id"),
     "soak": ("nm_gym.soak", None, "long randomised env runs that check the env's invariants"),
     "reproduce": ("nm_gym.baselines.reproduce", "baselines", "the study's Table 1 and figures into results/"),
     "evaluate": ("nm_gym.baselines.evaluate", "baselines", "one scripted speed profile (CS, NM, NM-p or a search's schedule)"),

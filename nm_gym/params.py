@@ -8,6 +8,7 @@ defaults. Every field is tagged with its kind in ``metadata["kind"]``:
 * ``"action"``: the mapping from action to path rate;
 * ``"reward"``: reward weights;
 * ``"limits"``: what ends an episode early;
+* ``"score"``: the distance that scores 1 (:mod:`nm_gym.score`);
 * ``"render"``: rendering only.
 
 The env, the baselines and the training code read settings from here; nobody
@@ -45,7 +46,7 @@ DEFAULT_DLS_DAMPING = 0.02
 DEFAULT_DLS_THRESHOLD_M3 = 0.005
 DEFAULT_MAX_NM_GAIN = 50.0
 
-KINDS: tuple[str, ...] = ("physics", "action", "reward", "limits", "render")
+KINDS: tuple[str, ...] = ("physics", "action", "reward", "limits", "score", "render")
 
 # For e' = -kp e the order-4 two-derivative RK step is the RK4 stability polynomial
 # 1 + z + z^2/2 + z^3/6 + z^4/24 (z = -kp h); |R| <= 1 on the real axis for kp h below this.
@@ -59,6 +60,24 @@ MIN_SINGULAR_JOINT_SPEED_RAD_S = 1e-6
 # The largest reward weight or penalty magnitude: beyond it a step's reward can overflow to inf.
 MAX_REWARD_WEIGHT = 1e6
 MAX_EPISODE_STEPS = 10_000_000
+# Physical bounds, checked before any computation (a value past them is a mistake, and some
+# would otherwise cost minutes of IK before the path is found unreachable, or overflow an
+# observation). The arm reaches 1.345 m (the sum of the DH link lengths, nm_gym.model.DH_D_M).
+MAX_PATH_SIZE_M = 1.5  # radius (and the ellipse's other semi-axis), singular_distance_m
+MAX_DURATION_S = 3600.0  # an hour of motion: 72,000 control steps at the default control_dt
+MIN_CONTROL_DT_S, MAX_CONTROL_DT_S = 1e-4, 1.0
+MAX_PATH_RATE_BOUND_RAD_S = 100.0  # max_path_rate
+MAX_KP_1_S = 1e4
+# Per-joint caps: a torque limit within [1e-6, 1e4] N m (the PA-10's largest is 158 N m; the
+# observation bounds the running peak torque at 1e6 N m, the cost divides by the limit), a
+# speed limit within [1e-6, 100] rad/s (the observation bounds joint rates at 100 rad/s).
+MIN_JOINT_LIMIT, MAX_TORQUE_LIMIT_NM, MAX_SPEED_LIMIT_RAD_S = 1e-6, 1e4, 100.0
+MAX_SINGULAR_JOINT_SPEED_RAD_S = 1e3
+MAX_NM_GAIN_BOUND = 1e4  # max_nm_gain, (rad/s)/m^3
+MAX_DLS_DAMPING = 10.0  # m/rad
+MAX_TRACKING_ERROR_BOUND_M = 1.0
+# A score reference (the distance that scores 1) beyond this is no distance an episode travels.
+MAX_SCORE_CEILING_M = 1e6
 # Largest uniform reset noise per active joint (Degrees). It keeps starts near the study's
 # pose; at this bound about one draw in five fails the start checks and is redrawn.
 MAX_INITIAL_QPOS_NOISE_DEG = 10.0
@@ -69,6 +88,22 @@ MIN_ELLIPSE_RATIO, MAX_ELLIPSE_RATIO = 0.1, 10.0
 MAX_START_PHASE_RAD = 2.0 * math.pi
 # What crossing a joint speed or torque limit does: end the episode, or only cost (Safety-Gymnasium style).
 LIMIT_MODES: tuple[str, ...] = ("terminate", "cost")
+
+
+# (field, low, high, unit): the physical bounds of the numeric fields, checked after the types.
+_BOUNDS: tuple[tuple[str, float, float, str], ...] = (
+    ("radius", 0.0, MAX_PATH_SIZE_M, "m"),
+    ("singular_distance_m", 0.0, MAX_PATH_SIZE_M, "m"),
+    ("duration", 0.0, MAX_DURATION_S, "s"),
+    ("control_dt", MIN_CONTROL_DT_S, MAX_CONTROL_DT_S, "s"),
+    ("max_path_rate", 0.0, MAX_PATH_RATE_BOUND_RAD_S, "rad/s"),
+    ("kp", 0.0, MAX_KP_1_S, "1/s"),
+    ("singular_joint_speed", 0.0, MAX_SINGULAR_JOINT_SPEED_RAD_S, "rad/s"),
+    ("max_nm_gain", 0.0, MAX_NM_GAIN_BOUND, "(rad/s)/m^3"),
+    ("dls_damping", 0.0, MAX_DLS_DAMPING, "m/rad"),
+    ("max_tracking_error_m", 0.0, MAX_TRACKING_ERROR_BOUND_M, "m"),
+    ("score_ceiling_m", 0.0, MAX_SCORE_CEILING_M, "m"),
+)
 
 
 def _kind(kind: str, default: Any) -> Any:
@@ -87,17 +122,20 @@ def _numbers(name: str, value: object) -> list[float]:
     return [_real(f"{name}[{i}]", v) for i, v in enumerate(items)]
 
 
-def _per_joint(name: str, value: object) -> str | float | tuple[float, ...] | None:
-    """``"pa10"``, ``None``, a positive number, or 7 positive numbers (S1..W2)."""
+def _per_joint(name: str, value: object, high: float) -> str | float | tuple[float, ...] | None:
+    """``"pa10"``, ``None``, a number in [MIN_JOINT_LIMIT, high], or 7 such numbers (S1..W2)."""
     if value is None or (isinstance(value, str) and value == "pa10"):
         return value
     if isinstance(value, str):
         raise NmGymError(f'{name} must be "pa10", None, a number or 7 numbers (S1..W2), got {value!r}')
     if np.ndim(value) == 0:  # type: ignore[arg-type]
-        return _positive(name, value.item() if isinstance(value, np.ndarray | np.generic) else value)
+        number = _positive(name, value.item() if isinstance(value, np.ndarray | np.generic) else value)
+        if not MIN_JOINT_LIMIT <= number <= high:
+            raise NmGymError(f"{name} must lie in [{MIN_JOINT_LIMIT:g}, {high:g}], got {value!r}")
+        return number
     values = _numbers(name, value)
-    if len(values) != len(JOINT_NAMES) or min(values) <= 0.0:
-        raise NmGymError(f"{name} must be positive, one number or 7 (S1..W2), got {value!r}")
+    if len(values) != len(JOINT_NAMES) or not all(MIN_JOINT_LIMIT <= v <= high for v in values):
+        raise NmGymError(f"{name} must be one number or 7 (S1..W2), each in [{MIN_JOINT_LIMIT:g}, {high:g}], got {value!r}")
     return tuple(values)
 
 
@@ -183,6 +221,7 @@ class EnvParams:
     singular_joint_speed: float = _kind("limits", 50.0)
     max_tracking_error_m: float | None = _kind("limits", DEFAULT_MAX_TRACKING_ERROR_M)
     limit_mode: str = _kind("limits", "terminate")
+    score_ceiling_m: float | None = _kind("score", None)
     render_mode: str | None = _kind("render", None)
     width: int = _kind("render", 640)
     height: int = _kind("render", 480)
@@ -209,10 +248,12 @@ class EnvParams:
         put("n_substeps", _int_in("n_substeps", self.n_substeps, 1, MAX_N_SUBSTEPS))
         put("width", _int_in("width", self.width, 1, MAX_RENDER_SIZE_PX))
         put("height", _int_in("height", self.height, 1, MAX_RENDER_SIZE_PX))
-        put("joint_speed_limits", _per_joint("joint_speed_limits", self.joint_speed_limits))
-        put("joint_torque_limits", _per_joint("joint_torque_limits", self.joint_torque_limits))
+        put("joint_speed_limits", _per_joint("joint_speed_limits", self.joint_speed_limits, MAX_SPEED_LIMIT_RAD_S))
+        put("joint_torque_limits", _per_joint("joint_torque_limits", self.joint_torque_limits, MAX_TORQUE_LIMIT_NM))
         if self.max_tracking_error_m is not None:
             put("max_tracking_error_m", _positive("max_tracking_error_m", self.max_tracking_error_m))
+        if self.score_ceiling_m is not None:
+            put("score_ceiling_m", _positive("score_ceiling_m", self.score_ceiling_m))
         if not isinstance(self.path_shape, str) or self.path_shape not in PATH_SHAPES:
             raise NmGymError(f"path_shape must be one of {list(PATH_SHAPES)}, got {self.path_shape!r}")
         put("ellipse_ratio", _positive("ellipse_ratio", self.ellipse_ratio))
@@ -249,6 +290,12 @@ class EnvParams:
                 f"initial_qpos_noise_deg must be <= {MAX_INITIAL_QPOS_NOISE_DEG} deg, got {self.initial_qpos_noise_deg!r}"
             )
 
+        for name, low, high, unit in _BOUNDS:
+            value = getattr(self, name)
+            if value is not None and not low <= value <= high:
+                raise NmGymError(f"{name} must lie in [{low:g}, {high:g}] {unit}, got {value!r}")
+        if self.radius * self.ellipse_ratio > MAX_PATH_SIZE_M:
+            raise NmGymError(f"the ellipse's semi-axis along y_a, radius * ellipse_ratio = {self.radius * self.ellipse_ratio:g} m, must be <= {MAX_PATH_SIZE_M:g} m")
         if self.ramp and 2.0 * self.ramp_time > self.duration:
             raise NmGymError(f"2 * ramp_time ({self.ramp_time!r} s) must not exceed duration ({self.duration!r} s)")
         steps = self.duration / self.control_dt

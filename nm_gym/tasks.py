@@ -30,7 +30,6 @@ import argparse
 import dataclasses
 import json
 import math
-from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
@@ -39,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from nm_gym.envs.circle_tracking import PA10CircleTrackingEnv
+from nm_gym.envs.circle_tracking import check_geometry
 from nm_gym.errors import NmGymError, check_finite, check_positive
 from nm_gym.params import DEFAULT_CONTROL_DT_S, DEFAULT_DURATION_S, DEFAULT_RADIUS_M, DEFAULT_RAMP_TIME_S, EnvParams
 
@@ -49,9 +48,6 @@ TASK_SETS: tuple[str, ...] = ("validation", "test")
 TASK_SET_FORMAT = 1
 # How often TaskDistribution.sample redraws a task the env rejects before it gives up.
 MAX_TASK_DRAWS = 20
-# Validated tasks remembered per process (their keys), and env instances handed over.
-_MAX_REMEMBERED = 4096
-_MAX_HANDOVER = 4
 
 # The reward of a task's env, as train's matched-torque set-up: the distance alone (1/m),
 # and crossing the cap ends the episode and costs 5 m (about twice CS-1's distance; the
@@ -187,40 +183,12 @@ class Task:
 
 
 # -- validation against the env ------------------------------------------------------------------
-_validated: OrderedDict[str, None] = OrderedDict()
-_handover: OrderedDict[str, Any] = OrderedDict()
-
-
-def _kwargs_key(kwargs: Mapping[str, Any]) -> str:
-    return json.dumps(dict(kwargs), sort_keys=True)
-
-
 def _check_against_env(task: Task) -> None:
-    """Build the env's EnvParams and run its constructor checks (remembered per process)."""
-    key = task.key()
-    if key in _validated:
-        _validated.move_to_end(key)
-        return
-    kwargs = task.env_kwargs()
+    """Run the env's constructor checks of the task's settings (cached per process by the env's module)."""
     try:
-        env = PA10CircleTrackingEnv.from_params(EnvParams.from_kwargs(kwargs))
+        check_geometry(EnvParams.from_kwargs(task.env_kwargs()))
     except NmGymError as exc:
         raise type(exc)(f"task {task.to_dict()} cannot be followed: {exc}") from exc
-    _validated[key] = None
-    if len(_validated) > _MAX_REMEMBERED:
-        _validated.popitem(last=False)
-    _handover[_kwargs_key(kwargs)] = env
-    if len(_handover) > _MAX_HANDOVER:
-        _handover.popitem(last=False)
-
-
-def take_validated_env(env_kwargs: Mapping[str, Any]) -> PA10CircleTrackingEnv | None:
-    """The base env a task's validation built with exactly ``env_kwargs``, handed over once.
-
-    The path-tracking env reuses it instead of building the same env again; a second
-    caller gets ``None`` (and builds its own), so no two callers share an instance.
-    """
-    return _handover.pop(_kwargs_key(env_kwargs), None)
 
 
 # -- the distribution ----------------------------------------------------------------------------

@@ -374,7 +374,7 @@ def test_evaluate_match_writes_json(tmp_path: Path) -> None:
 
 
 def test_evaluate_runs_a_search_schedule_scaled_by_the_gain_fraction(tmp_path: Path) -> None:
-    from nm_gym.baselines.policies import PhaseModulatedNMPower
+    from nm_gym.policies import PhaseModulatedNMPower
 
     schedule = {"k": 2.0, "p": 0.4, "a": [0.1, -0.05], "b": [0.02, 0.0]}
     search_file = tmp_path / "search.json"

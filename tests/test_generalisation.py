@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 import nm_gym
-from nm_gym.baselines.policies import NaturalMotionPower
-from nm_gym.baselines.rollout import make_env, rollout
+from nm_gym.policies import NaturalMotionPower
+from nm_gym.rollout import make_env, rollout
 from nm_gym.errors import NmGymError
 from nm_gym.tasks import Task, load_task_set
 from nm_gym.train.config import make_config

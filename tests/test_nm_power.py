@@ -12,8 +12,8 @@ import pytest
 from nm_gym.baselines import evaluate
 from nm_gym.baselines.calibrate import calibrate_gain, calibrate_nm, calibrate_nm_power, initial_k_guess
 from nm_gym.baselines.nm_power import NmPowerResult, best_nm_power
-from nm_gym.baselines.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower, PhaseModulatedNMPower
-from nm_gym.baselines.rollout import make_env, rollout
+from nm_gym.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower, PhaseModulatedNMPower
+from nm_gym.rollout import make_env, rollout
 from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, OBS_INDEX, OBSERVATION_FIELDS
 from nm_gym.errors import NmGymError
 

@@ -185,8 +185,8 @@ def test_a_terminated_run_leaves_no_worker_training(tmp_path: Path) -> None:
 
 
 def test_references_run_the_search_schedule_of_a_search_base_in_the_env(tmp_path: Path) -> None:
-    from nm_gym.baselines.policies import PhaseModulatedNMPower
-    from nm_gym.baselines.rollout import make_env, rollout
+    from nm_gym.policies import PhaseModulatedNMPower
+    from nm_gym.rollout import make_env, rollout
 
     env_kwargs = {"duration": 10.0, "ramp_time": 2.0}
     k, p, a, b = 2.0, 0.4, [0.1], [-0.05]

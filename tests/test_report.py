@@ -17,7 +17,7 @@ import pytest
 
 from nm_gym.baselines import evaluate, report, reproduce
 from nm_gym.baselines import time_optimal as time_optimal_pkg
-from nm_gym.baselines.outputs import check_output_dir, check_output_file
+from nm_gym.outputs import check_output_dir, check_output_file
 from nm_gym.baselines.plots import POINT_STYLES, ParetoPoint
 from nm_gym.baselines.study import STUDY_CASE_MATCH, STUDY_CASES
 from nm_gym.baselines.time_optimal import command as time_optimal_command

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from nm_gym.baselines import search
-from nm_gym.baselines.policies import PhaseModulatedNMPower
-from nm_gym.baselines.rollout import EpisodeMetrics, make_env, rollout
+from nm_gym.policies import PhaseModulatedNMPower
+from nm_gym.rollout import EpisodeMetrics, make_env, rollout
 from nm_gym.baselines.search import SearchSettings, policy_of, run_search, score
 from nm_gym.errors import NmGymError
 
@@ -118,7 +118,7 @@ def test_search_rejects_bad_arguments(argv: list[str], needle: str, capsys) -> N
 
 
 def test_warm_start_draws_the_first_generation_around_the_given_nm_p() -> None:
-    from nm_gym.baselines.policies import NaturalMotionPower
+    from nm_gym.policies import NaturalMotionPower
 
     warm = dataclasses.replace(TINY, budget=3, initial_k=2.0, initial_p=0.3, initial_std=1e-9, min_std=1e-9, cap_nm=10.0)
     result = run_search(warm, progress=False)

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from nm_gym.baselines import task_references as refs
-from nm_gym.baselines.policies import NaturalMotionPower
-from nm_gym.baselines.rollout import EpisodeMetrics, make_env, rollout
+from nm_gym.policies import NaturalMotionPower
+from nm_gym.rollout import EpisodeMetrics, make_env, rollout
 from nm_gym.baselines.time_optimal import TimeOptimal
 from nm_gym.baselines.time_optimal.planner import planner_follows_env
 from nm_gym.errors import NmGymError

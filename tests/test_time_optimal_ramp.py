@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nm_gym.baselines.rollout import make_env
+from nm_gym.rollout import make_env
 from nm_gym.baselines.time_optimal import Caps, TimeOptimal, TimeOptimalPolicy
 from nm_gym.baselines.time_optimal.constraints import IntervalPathRateConstraint, PathRateConstraint
 from nm_gym.baselines.time_optimal.policy import RampedTimeOptimalPolicy, run_ramped_plan

@@ -11,8 +11,8 @@ import pytest
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import nm_gym
-from nm_gym.baselines.policies import ConstantSpeed, NaturalMotion
-from nm_gym.baselines.rollout import rollout
+from nm_gym.policies import ConstantSpeed, NaturalMotion
+from nm_gym.rollout import rollout
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 from nm_gym.errors import NmGymError
 from nm_gym.params import EnvParams
@@ -222,7 +222,7 @@ def test_nm_residual_zero_action_is_natural_motion() -> None:
 
 
 def test_nm_power_residual_zero_action_is_nm_p_and_resolves_to_nm_p_star() -> None:
-    from nm_gym.baselines.policies import NaturalMotionPower
+    from nm_gym.policies import NaturalMotionPower
     from nm_gym.train.references import nm_power_star
 
     kwargs = matched_torque_env_kwargs(SHORT_TASK)
@@ -248,7 +248,7 @@ def test_nm_power_residual_zero_action_is_nm_p_and_resolves_to_nm_p_star() -> No
 
 
 def test_search_residual_zero_action_is_the_search_schedule(tmp_path: Path) -> None:
-    from nm_gym.baselines.policies import PhaseModulatedNMPower
+    from nm_gym.policies import PhaseModulatedNMPower
 
     kwargs = matched_torque_env_kwargs(SHORT_TASK)
     k, p, a, b = 2.0, 0.4, [0.1, -0.2], [0.05, 0.3]

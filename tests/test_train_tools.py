@@ -121,8 +121,8 @@ def test_evaluate_a_run_writes_its_metrics_and_references(tiny_run: Path, tmp_pa
 
 
 def test_evaluate_runs_a_search_schedule_next_to_the_agent(tiny_run: Path, tmp_path: Path) -> None:
-    from nm_gym.baselines.policies import PhaseModulatedNMPower
-    from nm_gym.baselines.rollout import make_env, rollout
+    from nm_gym.policies import PhaseModulatedNMPower
+    from nm_gym.rollout import make_env, rollout
 
     search_file = tmp_path / "search.json"
     search_file.write_text(json.dumps({"best": {"k": 2.0, "p": 0.4, "a": [0.1], "b": [0.0], "distance_m": 99.0}}))

@@ -4,7 +4,7 @@ A saved agent is a directory (a run directory, or a shipped one under ``train/ag
 holding ``model.zip``, ``vecnormalize.pkl`` and ``config.json``; the env it acts in is
 the config's env (resolved kwargs) behind the config's action wrapper. The observation
 normalisation is applied inside :meth:`LoadedAgent.predict`, so a :class:`LoadedAgent`
-plugs into :func:`nm_gym.baselines.rollout.rollout` like a scripted policy.
+plugs into :func:`nm_gym.rollout.rollout` like a scripted policy.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecNormalize
 
-from nm_gym.baselines.rollout import EpisodeMetrics, rollout
+from nm_gym.rollout import EpisodeMetrics, rollout
 from nm_gym.errors import NmGymError
 from nm_gym.train.config import TrainConfig, load_config
 from nm_gym.train.core import ALGOS, checkpoint_algo, checkpoint_data, make_agent_env

@@ -33,7 +33,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from nm_gym.baselines.outputs import check_output_file
+from nm_gym.outputs import check_output_file
 from nm_gym.baselines.study import STUDY_CS_RATE_RAD_S
 from nm_gym.envs.circle_tracking import EPISODE_METRICS
 from nm_gym.errors import NmGymError

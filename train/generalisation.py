@@ -213,7 +213,7 @@ def evaluate_on_tasks(agent: Any, tasks: Sequence[Mapping[str, Any]], safety_mar
     limit ended it and its peak joint torque is <= the task's cap) and
     ``shield_steps`` (steps whose command the layer changed).
     """
-    from nm_gym.baselines.rollout import EpisodeMetrics
+    from nm_gym.rollout import EpisodeMetrics
     from nm_gym.baselines.task_references import limit_flag
 
     envs = [agent.make_env(safety_margin=safety_margin, task=dict(task)) for task in tasks]
@@ -615,7 +615,7 @@ def run_generalisation(settings: GeneralisationSettings, show_progress: bool = T
     """
     from tqdm import tqdm
 
-    from nm_gym.baselines.outputs import check_output_file
+    from nm_gym.outputs import check_output_file
     from nm_gym.train.core import resolve_config
 
     settings.validate()
@@ -685,8 +685,8 @@ def base_sweep(
     once in each validation task's env; the score is :func:`validation_score` (median
     learned/NM-3, 0 for a task over a limit).
     """
-    from nm_gym.baselines.policies import NaturalMotionPower
-    from nm_gym.baselines.rollout import make_env, rollout
+    from nm_gym.policies import NaturalMotionPower
+    from nm_gym.rollout import make_env, rollout
     from nm_gym.baselines.task_references import limit_flag
     from nm_gym.tasks import Task
     from nm_gym.train.references import task_nm_power_gain

@@ -491,7 +491,7 @@ def run_protocol(settings: ProtocolSettings, show_progress: bool = True) -> dict
     """
     from tqdm import tqdm
 
-    from nm_gym.baselines.outputs import check_output_file
+    from nm_gym.outputs import check_output_file
     from nm_gym.train.core import resolve_config
 
     settings.validate()

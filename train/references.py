@@ -3,7 +3,7 @@
 CS-1 is the study's constant path rate, 0.279 rad/s; the NM cases use ``qdot* = b det J``
 with ``b`` calibrated so that one figure matches CS-1's (NM-1: distance, NM-2: peak
 joint speed, NM-3: peak joint torque). The runs use the baselines' policies and rollout
-(:mod:`nm_gym.baselines.policies`, :mod:`nm_gym.baselines.rollout`) in the env built from the
+(:mod:`nm_gym.policies`, :mod:`nm_gym.rollout`) in the env built from the
 *physics* of the given env kwargs, with the joint speed and torque limits off, so a reference is never cut
 short by the very cap it defines. The NM gains come from
 :func:`nm_gym.baselines.calibrate.calibrate_nm_gain`.
@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 
 from nm_gym.baselines.calibrate import MATCH_METRICS, calibrate_nm_gain
-from nm_gym.baselines.policies import ConstantSpeed, NaturalMotion
-from nm_gym.baselines.rollout import EpisodeMetrics, make_env, rollout
+from nm_gym.policies import ConstantSpeed, NaturalMotion
+from nm_gym.rollout import EpisodeMetrics, make_env, rollout
 from nm_gym.baselines.study import STUDY_CASE_MATCH, STUDY_CS_RATE_RAD_S
 from nm_gym.errors import NmGymError
 from nm_gym.params import EnvParams
@@ -161,7 +161,7 @@ TASK_GAIN_RTOL = 0.02
 @functools.lru_cache(maxsize=4096)
 def _task_nm_power_gain(key: str, speed_key: str, p: float, cap_nm: float) -> float:
     from nm_gym.baselines.calibrate import initial_k_guess
-    from nm_gym.baselines.policies import NaturalMotionPower
+    from nm_gym.policies import NaturalMotionPower
 
     env = make_env(json.loads(key))
     try:

@@ -184,7 +184,7 @@ def layer_alone(rate_rad_s: float | None = None, margin: float = 0.0) -> dict[st
 
     ``rate_rad_s`` ``None``: full speed, the env's ``max_path_rate`` (action +1).
     """
-    from nm_gym.baselines.rollout import EpisodeMetrics
+    from nm_gym.rollout import EpisodeMetrics
     from nm_gym.train.setups import matched_torque_env_kwargs
 
     env = LimitShield(gym.make("nm_gym/PA10CircleTracking-v0", **matched_torque_env_kwargs({})), margin=margin)

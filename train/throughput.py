@@ -242,7 +242,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     elif args.episodes < 1:
         p.error(f"--episodes must be >= 1, got {args.episodes}")
     if args.out:
-        from nm_gym.baselines.outputs import check_output_file
+        from nm_gym.outputs import check_output_file
 
         try:
             check_output_file("--out", args.out)

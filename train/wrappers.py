@@ -166,7 +166,7 @@ class NaturalMotionResidual(gym.Wrapper):
     the latest observation (``det_j_scaled * DET_J_SCALE_M3``, m^3), mapped by the env's
     ``rate_to_action`` (so a negative det J commands 0, as NM does with
     ``signed_rate=False``). The zero action is therefore natural motion with gain ``b``
-    exactly (:class:`nm_gym.baselines.policies.NaturalMotion`), a safe start when ``b`` is a
+    exactly (:class:`nm_gym.policies.NaturalMotion`), a safe start when ``b`` is a
     little below NM-3's calibrated gain, and the command stays smooth: det J is smooth
     along the path and ``l`` moves by at most ``log_step`` per control step.
 
@@ -205,7 +205,7 @@ class NaturalMotionResidual(gym.Wrapper):
             time), and observing its own state is a feedback loop that makes policies
             dither (see train/README.md, "What we learnt").
         power_p: the exponent ``p`` of NM-p (in [0, 1)): the command is
-            ``c = b sgn(det J) |det J|^(1-p) e^l`` (:class:`nm_gym.baselines.policies.NaturalMotionPower`
+            ``c = b sgn(det J) |det J|^(1-p) e^l`` (:class:`nm_gym.policies.NaturalMotionPower`
             with ``k = b``); 0 (the default) is NM, ``b det J e^l``.
         gain_of_task: called on every reset with the task of ``info["task"]`` (a
             :meth:`nm_gym.tasks.Task.to_dict`); returns that task's ``b`` (> 0, unit as
@@ -213,7 +213,7 @@ class NaturalMotionResidual(gym.Wrapper):
         phase_cos, phase_sin: ``(J,)`` Fourier coefficients of the path phase ``q*``
             (dimensionless; empty: none): the base is multiplied by ``exp(sum_j
             phase_cos[j-1] cos(j q*) + phase_sin[j-1] sin(j q*))``, so the zero action is
-            :class:`nm_gym.baselines.policies.PhaseModulatedNMPower` (e.g. the black-box
+            :class:`nm_gym.policies.PhaseModulatedNMPower` (e.g. the black-box
             search's best schedule, :mod:`nm_gym.baselines.search`).
 
     Raises:
@@ -244,7 +244,7 @@ class NaturalMotionResidual(gym.Wrapper):
         self._phase = 1.0 + 0.0j
         self._modulation = None  # the phase modulation, resolved once when there are terms
         if ca.size:
-            from nm_gym.baselines.policies import phase_modulation
+            from nm_gym.policies import phase_modulation
 
             self._modulation = phase_modulation
         self.gain_of_task = gain_of_task
@@ -371,7 +371,7 @@ class PhaseHarmonics(gym.ObservationWrapper):
 
     The env observes ``cos q*`` and ``sin q*`` (``j = 1``); the higher harmonics are their
     complex powers ``(cos q* + i sin q*)^j`` (de Moivre, as
-    :func:`nm_gym.baselines.policies.phase_modulation`). With them a policy that is
+    :func:`nm_gym.policies.phase_modulation`). With them a policy that is
     linear in its observation can shape its log gain like the black-box search's
     schedule, ``sum_j a_j cos(j q*) + b_j sin(j q*)``.
 

@@ -12,7 +12,7 @@ import argparse
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from nm_gym.baselines.rollout import make_env, parse_env_kwargs
+from nm_gym.rollout import make_env, parse_env_kwargs
 from nm_gym.baselines.study import STUDY_CS_RATE_RAD_S
 from nm_gym.baselines.time_optimal.caps import Caps
 from nm_gym.baselines.time_optimal.planner import TimeOptimal

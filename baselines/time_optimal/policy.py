@@ -10,8 +10,8 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from nm_gym.baselines.policies import ConstantSpeed
-from nm_gym.baselines.rollout import make_env, rollout
+from nm_gym.policies import ConstantSpeed
+from nm_gym.rollout import make_env, rollout
 from nm_gym.baselines.study import STUDY_CS_RATE_RAD_S
 from nm_gym.baselines.time_optimal.planner import TimeOptimalPlan
 from nm_gym.envs.circle_tracking import OBS_INDEX, OBSERVATION_FIELDS

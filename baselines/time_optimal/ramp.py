@@ -428,7 +428,7 @@ def env_ramp_aware_ceiling(params: EnvParams, caps: Caps | None = None) -> tuple
     Raises:
         NmGymError: the planner's path or start differs from the env's, or no plan is feasible.
     """
-    from nm_gym.baselines.rollout import make_env
+    from nm_gym.rollout import make_env
     from nm_gym.baselines.time_optimal.planner import planner_follows_env
 
     planner = TimeOptimal.from_params(params)

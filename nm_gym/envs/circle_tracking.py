@@ -1,10 +1,11 @@
-"""``nm_gym/PA10CircleTracking-v0``: choose the speed along a circle near a singularity."""
+"""``nm_gym/PA10CircleTracking-v1``: choose the speed along a circle near a singularity (the configurable env)."""
 
 from __future__ import annotations
 
 import copy
 import math
 import weakref
+from collections import OrderedDict
 from itertools import pairwise
 from operator import gt, lt, truediv
 from typing import Any
@@ -35,6 +36,7 @@ from nm_gym.params import (  # noqa: F401 (DEFAULT_*: re-exported for baselines 
 )
 from nm_gym.path import EllipsePath, check_lap, make_path, move_tip
 from nm_gym.ramp import quintic_ramp
+from nm_gym.score import normalized_score
 from nm_gym.tracking import PathTracker, SingularityError
 
 # det J of the 6x6 tip Jacobian is in m^3 (three rows in m/rad, three in rad/rad); the
@@ -109,6 +111,18 @@ def _compiled_model(gravity: bool, viscous_friction: bool, armature: bool) -> mu
     if model is None:
         model = _compiled_models[key] = load_model(gravity=gravity, viscous_friction=viscous_friction, armature=armature, scene=True)
     return copy.deepcopy(model)
+
+
+# The path, nominal start pose and det J's sign there of recent settings, keyed by the fields
+# they depend on (the kinematics and the joint ranges are the same in every model variant):
+# building an env for settings seen before skips the IK and the lap check (~17 ms).
+_GEOMETRY_FIELDS = ("path_shape", "radius", "ellipse_ratio", "singular_distance_m", "start_phase_rad", "initial_qpos_deg")
+_MAX_CACHED_GEOMETRIES = 4096
+_geometry_cache: OrderedDict[tuple[Any, ...], tuple[EllipsePath, NDArray[np.float64], float]] = OrderedDict()
+
+
+def _geometry_key(params: EnvParams) -> tuple[Any, ...]:
+    return tuple(getattr(params, name) for name in _GEOMETRY_FIELDS)
 
 
 def _action_number(action: object) -> float:
@@ -303,6 +317,7 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     | singular_joint_speed | 50 | rad/s | limits | joint rate treated as unbounded: terminates with ``singular`` |
     | max_tracking_error_m | 0.01 | m | limits | tip position error that ends the episode with ``tracking_error_limit``; None: off |
     | limit_mode | terminate | | limits | "terminate": crossing a joint speed or torque limit ends the episode; "cost": it only costs (Episode end, Cost) |
+    | score_ceiling_m | None | m | score | the distance that scores 1 (the task's ramp-aware time-optimal ceiling): the last step's ``info["score"]``, :mod:`nm_gym.score`; None: no score |
     | render_mode | None | | render | None or "rgb_array" |
     | width | 640 | px | render | render width, 1 to 8192 |
     | height | 480 | px | render | render height, 1 to 8192 |
@@ -313,16 +328,19 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     ``libosmesa6``) set before mujoco is imported.
 
     ## Version history
-    v0: initial release. Since then, within v0 (the default task's figures are unchanged):
-    ``inverse_kinematics`` ("exact", the default, is the v0 loop), ``dls_damping``,
-    ``dls_threshold_m3`` and ``max_nm_gain``;
-    settings in ``EnvParams`` with strict checks (an unstable ``kp`` is refused); inner steps
-    checked between samples (``singular``); ``max_tracking_error_m`` and the
-    ``tracking_error_limit`` flag; perturbed starts checked and redrawn; the per-step
-    ``cost`` (``cost_torque``, ``cost_speed``) and ``limit_mode``; ``path_shape`` and
-    ``ellipse_ratio`` (the path interface, :class:`nm_gym.path.TipPath`);
-    ``singular_distance_m`` and ``start_phase_rad``; ``wrist_axis_distance_m`` and
-    ``min_wrist_axis_distance_m`` in ``info``. The defaults keep the study's task.
+    * v1: the version of the benchmark ids (``nm_gym.benchmarks``). The default task's
+      motion is v0's to the last digit; what changed since v0 was first released is what
+      non-default settings do: ``inverse_kinematics`` ("exact", the default, is v0's loop),
+      ``dls_damping``, ``dls_threshold_m3`` and ``max_nm_gain``; strict checks of every
+      setting with physical bounds (an unstable ``kp``, a radius beyond the arm's reach, a
+      cap past 1e4 N m are refused at once); inner steps checked between samples
+      (``singular``); ``max_tracking_error_m`` and the ``tracking_error_limit`` flag;
+      perturbed starts checked and redrawn; the per-step ``cost`` (``cost_torque``,
+      ``cost_speed``) and ``limit_mode``; ``path_shape``, ``ellipse_ratio``,
+      ``singular_distance_m`` and ``start_phase_rad``; ``wrist_axis_distance_m`` and
+      ``min_wrist_axis_distance_m`` in ``info``; ``score_ceiling_m`` and the last step's
+      ``info["score"]``; :meth:`configure` (new settings on the same physics).
+    * v0: initial release.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
@@ -363,6 +381,7 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         singular_joint_speed: float = _D.singular_joint_speed,
         max_tracking_error_m: float | None = _D.max_tracking_error_m,
         limit_mode: str = _D.limit_mode,
+        score_ceiling_m: float | None = _D.score_ceiling_m,
         render_mode: str | None = _D.render_mode,
         width: int = _D.width,
         height: int = _D.height,
@@ -380,85 +399,103 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         return env
 
     def _init_from_params(self, params: EnvParams) -> None:
-        self.params = p = params
-        # Plain copies of the settings: baselines, training code and the step path read them.
-        self.radius, self.duration, self.ramp_time, self.ramp = p.radius, p.duration, p.ramp_time, p.ramp
-        self.kp, self.control_dt, self.n_substeps, self.max_steps = p.kp, p.control_dt, p.n_substeps, p.max_steps
-        self.max_path_rate, self.signed_rate = p.max_path_rate, p.signed_rate
-        self.w_distance, self.w_torque, self.w_work, self.w_speed = p.w_distance, p.w_torque, p.w_work, p.w_speed
-        self.violation_penalty = p.violation_penalty
-        self.singular_joint_speed = p.singular_joint_speed
-        self.initial_qpos_noise_deg = p.initial_qpos_noise_deg
-        self.position_limits = p.position_limits
-        self.max_tracking_error_m = p.max_tracking_error_m
-        self.singular_distance_m, self.start_phase_rad = p.singular_distance_m, p.start_phase_rad
-        self.limit_mode = p.limit_mode
-        self._limits_terminate = p.limit_mode == "terminate"
-        self.speed_limits = p.joint_speed_limits_rad_s
-        self.torque_limits = p.joint_torque_limits_nm
-        self.render_mode = p.render_mode
-        self.width, self.height = p.width, p.height
-        q_deg = np.array(p.initial_qpos_deg, dtype=np.float64)
-        self.initial_qpos_deg = q_deg
-        gravity, viscous_friction, armature = p.gravity, p.viscous_friction, p.armature
-        # Action +1 is max_path_rate (rad/s), or max_nm_gain ((rad/s)/m^3) in the adjugate mode.
-        self.inverse_kinematics, self.command_scale = p.inverse_kinematics, p.command_scale
-        self._rate_map = rate_map(self.command_scale, p.signed_rate)
-
-        self.model = _compiled_model(gravity, viscous_friction, armature)
-        self.gravity, self.viscous_friction, self.armature = gravity, viscous_friction, armature
+        self.model = _compiled_model(params.gravity, params.viscous_friction, params.armature)
         self.kin = PA10Kinematics(self.model)
         self.joint_range_rad = np.array([self.model.joint(n).range for n in ACTIVE_JOINT_NAMES])
-        self._q0_nominal = np.deg2rad(q_deg[[JOINT_NAMES.index(n) for n in ACTIVE_JOINT_NAMES]])
-        bad = (self._q0_nominal < self.joint_range_rad[:, 0]) | (self._q0_nominal > self.joint_range_rad[:, 1])
-        if np.any(bad):
-            raise NmGymError(f"initial_qpos_deg {q_deg.tolist()} is outside the joint limits of {[ACTIVE_JOINT_NAMES[i] for i in np.flatnonzero(bad)]}")
-        # Reject a path the arm cannot follow (out of reach, through a singularity other than
-        # P itself, or past a joint limit) and a singular start: the start pose, then one lap
-        # of IK continuation from it on its branch.
-        try:
-            path = self._make_path(self._q0_nominal)
-        except NmGymError as exc:  # the wrist centre on the S1 axis
-            raise NmGymError(f"initial_qpos_deg {q_deg.tolist()} gives no path: {exc}") from exc
-        q_start = self._start_pose(self._q0_nominal, path)
-        self.kin.set_qpos(q_start)
-        self._det_sign0 = math.copysign(1.0, float(np.linalg.det(self.kin.jacobian())))
-        try:
-            check_lap(
-                self.kin, path, q_start, self.start_phase_rad, self.joint_range_rad, _NOMINAL_CHECK_STEP_RAD, coarse_step_rad=_COARSE_CHECK_STEP_RAD
-            )
-        except UnreachablePathError as exc:
-            raise UnreachablePathError(f"the arm cannot follow the path ({self._path_arguments()}): {exc}") from exc
-        self._q_start_nominal = q_start
-
-        # Plain-float copies for the per-step checks.
-        self._speed_limits = None if self.speed_limits is None else (float(self.speed_limits.min()), self.speed_limits.tolist())
-        self._torque_limits = None if self.torque_limits is None else (float(self.torque_limits.min()), self.torque_limits.tolist())
-        self._joint_range = [tuple(r) for r in self.joint_range_rad.tolist()]
-        self._joint_lows, self._joint_highs = (list(c) for c in zip(*self._joint_range))
-
+        # Plain-float copies of the joint range for the per-step position check.
+        self._joint_lows, self._joint_highs = (list(c) for c in zip(*self.joint_range_rad.tolist()))
+        self._renderer: mujoco.Renderer | None = None
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.configure(params)
+
+    def configure(self, params: EnvParams) -> None:
+        """Give the env new settings on its existing physics (dm_control's ``initialize_episode``).
+
+        The path, the start, the timing, the limits, the reward and the spaces follow
+        ``params``; the MuJoCo model stays (so ``params`` must keep the model's
+        ``gravity``, ``viscous_friction`` and ``armature``). The task family resets to a
+        new task this way, without building another env (memory stays flat). The
+        episode ends: call :meth:`reset` next.
+
+        Raises:
+            NmGymError: ``params`` is not an ``EnvParams``, changes the model's flags, or
+                describes a path or start the arm cannot follow (the constructor's checks).
+        """
+        if not isinstance(params, EnvParams):
+            raise NmGymError(f"params must be an EnvParams, got {params!r}")
+        if hasattr(self, "params"):
+            flags = ("gravity", "viscous_friction", "armature")
+            changed = [f for f in flags if getattr(params, f) != getattr(self.params, f)]
+            if changed:
+                raise NmGymError(f"configure() keeps the model; {changed} differ from this env's (build a new env instead)")
+        self._done = True
+        self.params = p = params
+        self.render_mode = p.render_mode  # Gymnasium's attribute (the wrappers read it)
+        self._limits_terminate = p.limit_mode == "terminate"
+        # Action +1 is max_path_rate (rad/s), or max_nm_gain ((rad/s)/m^3) in the adjugate mode.
+        self._command_scale, self._max_steps = p.command_scale, p.max_steps
+        self._rate_map = rate_map(self._command_scale, p.signed_rate)
+        self._q0_nominal = np.deg2rad(np.array(p.initial_qpos_deg)[[JOINT_NAMES.index(n) for n in ACTIVE_JOINT_NAMES]])
+        geometry = _geometry_cache.get(_geometry_key(p))
+        if geometry is None:
+            geometry = self._checked_geometry()
+            _geometry_cache[_geometry_key(p)] = geometry
+            if len(_geometry_cache) > _MAX_CACHED_GEOMETRIES:
+                _geometry_cache.popitem(last=False)
+        else:
+            _geometry_cache.move_to_end(_geometry_key(p))
+        self.path, self._q_start_nominal, self._det_sign0 = geometry
+
+        # (smallest, per joint) plain-float copies of the limits for the per-step checks.
+        speed, torque = p.joint_speed_limits_rad_s, p.joint_torque_limits_nm
+        self._speed_limits = None if speed is None else (float(speed.min()), speed.tolist())
+        self._torque_limits = None if torque is None else (float(torque.min()), torque.tolist())
+
         high = np.array([b for _, _, b in OBSERVATION_FIELDS], dtype=np.float64)
         # Bounds that hold by construction: rates never pass the singular bound and no step
         # moves the joints farther than singular_joint_speed * control_dt (a step that would
         # is cut at its last good sample), nor laps what max_path_rate allows.
-        step_rad = self.singular_joint_speed * self.control_dt
+        step_rad = p.singular_joint_speed * p.control_dt
         high[: OBS_INDEX["q_W2"] + 1] = max(3.0 * math.pi, float(np.abs(self.joint_range_rad).max()) + step_rad)
-        high[OBS_INDEX["qdot_S1"] : OBS_INDEX["qdot_W2"] + 1] = max(100.0, self.singular_joint_speed)
-        high[OBS_INDEX["peak_joint_speed"]] = max(1e3, self.singular_joint_speed)
-        high[OBS_INDEX["laps"]] = max(1e3, self.params.path_rate_bound_rad_s * self.duration / (2.0 * math.pi) + 1.0)
+        high[OBS_INDEX["qdot_S1"] : OBS_INDEX["qdot_W2"] + 1] = max(100.0, p.singular_joint_speed)
+        high[OBS_INDEX["peak_joint_speed"]] = max(1e3, p.singular_joint_speed)
+        high[OBS_INDEX["laps"]] = max(1e3, p.path_rate_bound_rad_s * p.duration / (2.0 * math.pi) + 1.0)
         self._obs_high = high.astype(np.float32)
         self._unbounded_obs = [OBS_INDEX[k] for k in ("peak_joint_torque", "tracking_error", "work")]
         # Their bounds as plain floats (exact copies of the float32 bounds), for _get_obs.
         self._unbounded_high = tuple(float(self._obs_high[i]) for i in self._unbounded_obs)
         self.observation_space = spaces.Box(-self._obs_high, self._obs_high, dtype=np.float32)
 
-        self.path = path
-        self.tracker = self._make_tracker(path)
-        self._renderer: mujoco.Renderer | None = None
+        self.tracker = self._make_tracker(self.path)
         self._step = 0
         self._command = 0.0
-        self._done = True
+
+    def _checked_geometry(self) -> tuple[EllipsePath, NDArray[np.float64], float]:
+        """The nominal path, start pose and det J's sign there, after the constructor's checks.
+
+        Rejects a path the arm cannot follow (out of reach, through a singularity other than
+        P itself, or past a joint limit) and a singular start: the start pose, then one lap
+        of IK continuation from it on its branch.
+        """
+        q_deg = list(self.params.initial_qpos_deg)
+        bad = (self._q0_nominal < self.joint_range_rad[:, 0]) | (self._q0_nominal > self.joint_range_rad[:, 1])
+        if np.any(bad):
+            raise NmGymError(f"initial_qpos_deg {q_deg} is outside the joint limits of {[ACTIVE_JOINT_NAMES[i] for i in np.flatnonzero(bad)]}")
+        try:
+            path = self._make_path(self._q0_nominal)
+        except NmGymError as exc:  # the wrist centre on the S1 axis
+            raise NmGymError(f"initial_qpos_deg {q_deg} gives no path: {exc}") from exc
+        q_start = self._start_pose(self._q0_nominal, path)
+        self.kin.set_qpos(q_start)
+        det_sign = math.copysign(1.0, float(np.linalg.det(self.kin.jacobian())))
+        try:
+            check_lap(
+                self.kin, path, q_start, self.params.start_phase_rad, self.joint_range_rad, _NOMINAL_CHECK_STEP_RAD, coarse_step_rad=_COARSE_CHECK_STEP_RAD
+            )
+        except UnreachablePathError as exc:
+            raise UnreachablePathError(f"the arm cannot follow the path ({self._path_arguments()}): {exc}") from exc
+        q_start.setflags(write=False)  # shared through the geometry cache
+        return path, q_start, det_sign
 
     @property
     def start_qpos_rad(self) -> NDArray[np.float64]:
@@ -475,8 +512,8 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         return make_tracker(
             self.kin,
             path,
-            self.kp,
-            self.singular_joint_speed,
+            p.kp,
+            p.singular_joint_speed,
             inverse_kinematics=p.inverse_kinematics,
             dls_damping=p.dls_damping,
             dls_threshold_m3=p.dls_threshold_m3,
@@ -491,7 +528,7 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     def _make_path(self, q_ref: NDArray[np.float64]) -> EllipsePath:
         """The path of a reference pose (active joints, Radians): its frame, P, and the shift to ``singular_distance_m``."""
         p = self.params
-        return make_path(self.kin, q_ref, p.path_shape, self.radius, p.ellipse_ratio, p.singular_distance_m)
+        return make_path(self.kin, q_ref, p.path_shape, p.radius, p.ellipse_ratio, p.singular_distance_m)
 
     def _start_pose(self, q_ref: NDArray[np.float64], path: EllipsePath) -> NDArray[np.float64]:
         """The start pose (active joints, Radians): ``q_ref`` itself for the study's path and
@@ -503,8 +540,9 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             NmGymError: the start is out of reach, singular or outside the joint limits.
         """
         q = q_ref
-        if self.singular_distance_m is not None or self.start_phase_rad != 0.0:
-            target = path.position(self.start_phase_rad)
+        p = self.params
+        if p.singular_distance_m is not None or p.start_phase_rad != 0.0:
+            target = path.position(p.start_phase_rad)
             try:
                 q = move_tip(
                     self.kin, q_ref, target, path.rot_base_tip, path.singular_point_m, max_step_m=_START_MOVE_STEP_M, predict=True
@@ -536,7 +574,7 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         Raises:
             NmGymError: no draw passed.
         """
-        noise = math.radians(self.initial_qpos_noise_deg)
+        noise = math.radians(self.params.initial_qpos_noise_deg)
         lo, hi = self.joint_range_rad[:, 0], self.joint_range_rad[:, 1]
         reasons: list[str] = []
         for _ in range(MAX_START_DRAWS):
@@ -555,32 +593,33 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
                 reasons.append("det J of the other sign")
                 continue
             try:
-                check_lap(self.kin, path, q0, self.start_phase_rad, self.joint_range_rad, _START_CHECK_STEP_RAD)
+                check_lap(self.kin, path, q0, self.params.start_phase_rad, self.joint_range_rad, _START_CHECK_STEP_RAD)
             except NmGymError as exc:  # UnreachablePathError
                 reasons.append(str(exc).split(":")[0])
                 continue
             return q0, path
         raise NmGymError(
-            f"initial_qpos_noise_deg={self.initial_qpos_noise_deg!r}: no valid start in {MAX_START_DRAWS} draws "
+            f"initial_qpos_noise_deg={self.params.initial_qpos_noise_deg!r}: no valid start in {MAX_START_DRAWS} draws "
             f"({'; '.join(sorted(set(reasons)))}); use less noise"
         )
 
     def _ramp(self, t: float) -> tuple[float, float]:
-        return quintic_ramp(t, self.duration, self.ramp_time) if self.ramp else (1.0, 0.0)
+        p = self.params
+        return quintic_ramp(t, p.duration, p.ramp_time) if p.ramp else (1.0, 0.0)
 
     def _get_obs(self) -> NDArray[np.float32]:
-        tr = self.tracker
+        tr, p = self.tracker, self.params
         m = tr.metrics
         t, s = tr.time_s, tr.q_star_rad
         peak_torque, error_mm, work = m.peak_joint_torque_nm, tr.tracking_error_m * _MM_PER_M, m.work_j
         tail = [
             math.cos(s),
             math.sin(s),
-            (s - self.start_phase_rad) / (2.0 * math.pi),
+            (s - p.start_phase_rad) / (2.0 * math.pi),
             tr.det_j / DET_J_SCALE_M3,
-            max(self.duration - t, 0.0) / self.duration,
+            max(p.duration - t, 0.0) / p.duration,
             self._ramp(t)[0],
-            self._command / self.command_scale,
+            self._command / self._command_scale,
             m.peak_joint_speed_rad_s,
             peak_torque,
             error_mm,
@@ -612,7 +651,7 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             "tip_position_m": np.array(tr.tip_position_m),
             "joint_speed_rad_s": tr.qdot_rad_s,
             "joint_torque_nm": tr.tau_nm,
-            "distance_m": self.path.distance_between_m(self.start_phase_rad, tr.q_star_rad),
+            "distance_m": self.path.distance_between_m(self.params.start_phase_rad, tr.q_star_rad),
             "peak_joint_speed_rad_s": m.peak_joint_speed_rad_s,
             "peak_joint_speed_joint": ACTIVE_JOINT_NAMES[m.peak_joint_speed_joint],
             "peak_joint_torque_nm": m.peak_joint_torque_nm,
@@ -641,16 +680,16 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
     def rate_to_action(self, rate_rad_s: float) -> NDArray[np.float32]:
         """Inverse of :meth:`action_to_rate` (clipped), for scripted policies."""
-        return rates_to_actions([rate_rad_s], self.command_scale, self.signed_rate).astype(np.float32)
+        return rates_to_actions([rate_rad_s], self.params.command_scale, self.params.signed_rate).astype(np.float32)
 
     # -- Gymnasium API ------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[NDArray[np.float32], dict[str, Any]]:
         super().reset(seed=seed)
         q0 = self._q_start_nominal
-        if self.initial_qpos_noise_deg > 0.0:
+        if self.params.initial_qpos_noise_deg > 0.0:
             q0, self.path = self._draw_start()
             self.tracker = self._make_tracker(self.path)
-        self.tracker.reset(q0, self.start_phase_rad)
+        self.tracker.reset(q0, self.params.start_phase_rad)
         self._step = 0
         self._command = 0.0
         self._done = False
@@ -666,9 +705,10 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         tr = self.tracker
         m = tr.metrics
         before = (tr.q_star_rad, m.peak_joint_torque_nm, m.work_j, m.peak_joint_speed_rad_s)
-        t0, c0, dt = tr.time_s, self._command, self.control_dt
+        p = self.params
+        t0, c0, dt = tr.time_s, self._command, p.control_dt
         dc = (command - c0) / dt
-        duration, ramp_time, ramp = self.duration, self.ramp_time, self.ramp
+        duration, ramp_time, ramp = p.duration, p.ramp_time, p.ramp
 
         def rate(t: float) -> tuple[float, float]:
             c = c0 + dc * (t - t0)
@@ -680,7 +720,7 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         singular = False
         tr.start_interval()
         try:
-            tr.advance(rate, dt, self.n_substeps)
+            tr.advance(rate, dt, p.n_substeps)
         except SingularityError:
             singular = True
         self._command = command
@@ -688,12 +728,12 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
         speed_limit = self._exceeds(m.peak_joint_speed_rad_s, m.joint_peak_speeds_rad_s, self._speed_limits)
         torque_limit = self._exceeds(m.peak_joint_torque_nm, m.joint_peak_torques_nm, self._torque_limits)
-        position_limit = self.position_limits and self._outside_range(tr.q_rad.tolist())
-        error_limit = self.max_tracking_error_m is not None and m.max_tracking_error_m > self.max_tracking_error_m
+        position_limit = p.position_limits and self._outside_range(tr.q_rad.tolist())
+        error_limit = p.max_tracking_error_m is not None and m.max_tracking_error_m > p.max_tracking_error_m
         violated = singular or position_limit or error_limit
         if self._limits_terminate:
             violated = violated or speed_limit or torque_limit
-        terminated = violated or self._step >= self.max_steps
+        terminated = violated or self._step >= self._max_steps
         self._done = terminated
 
         reward, info = self._get_rew(before, violated)
@@ -708,6 +748,9 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         info["cost"] = cost_torque + cost_speed
         info["cost_torque"] = cost_torque
         info["cost_speed"] = cost_speed
+        if terminated and p.score_ceiling_m is not None:
+            kept = not (singular or speed_limit or torque_limit or position_limit or error_limit)
+            info["score"] = normalized_score(info["distance_m"], p.score_ceiling_m, kept)
         return self._get_obs(), reward, terminated, False, info
 
     @staticmethod
@@ -735,14 +778,14 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
     def _get_rew(self, before: tuple[float, float, float, float], violated: bool) -> tuple[float, dict[str, float]]:
         """Reward and its terms for one step, from increments of the episode quantities."""
-        tr = self.tracker
+        tr, p = self.tracker, self.params
         m = tr.metrics
         s0, peak_tau0, work0, peak_v0 = before
-        distance_reward = self.w_distance * self.path.distance_between_m(s0, tr.q_star_rad)
-        torque_cost = self.w_torque * (m.peak_joint_torque_nm - peak_tau0)
-        work_cost = self.w_work * (m.work_j - work0)
-        speed_cost = self.w_speed * (m.peak_joint_speed_rad_s - peak_v0)
-        violation_cost = self.violation_penalty if violated else 0.0
+        distance_reward = p.w_distance * self.path.distance_between_m(s0, tr.q_star_rad)
+        torque_cost = p.w_torque * (m.peak_joint_torque_nm - peak_tau0)
+        work_cost = p.w_work * (m.work_j - work0)
+        speed_cost = p.w_speed * (m.peak_joint_speed_rad_s - peak_v0)
+        violation_cost = p.violation_penalty if violated else 0.0
         reward = distance_reward - torque_cost - work_cost - speed_cost - violation_cost
         return reward, {
             "reward_distance": distance_reward,
@@ -757,7 +800,7 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             gym.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array' to make()")
             return None
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, height=self.height, width=self.width)
+            self._renderer = mujoco.Renderer(self.model, height=self.params.height, width=self.params.width)
             # Close the GL context when the env is collected or, at the latest, at interpreter
             # exit while ctypes still works (Renderer.__del__ at teardown raises there).
             self._renderer_finalizer = weakref.finalize(self, self._renderer.close)
@@ -785,3 +828,25 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         state["_renderer"] = None  # holds a GL context; rebuilt on the next render()
         state.pop("_renderer_finalizer", None)
         return state
+
+
+# One env per process that runs the constructor's path and start checks for check_geometry.
+_checker: list[PA10CircleTrackingEnv] = []
+
+
+def check_geometry(params: EnvParams) -> None:
+    """Run the constructor's path and start checks of ``params`` without building an env.
+
+    The checks (start pose, joint limits, a singular start, one lap of IK continuation)
+    depend on the path and pose settings only; they run on one shared env of this process
+    and their result is cached, so an env built later with the same settings skips them.
+
+    Raises:
+        NmGymError: the arm cannot follow the path or start as ``params`` set them.
+    """
+    if _geometry_key(params) in _geometry_cache:
+        return
+    if not _checker:
+        _checker.append(PA10CircleTrackingEnv())
+    env = _checker[0]
+    env.configure(params.replace(gravity=env.params.gravity, viscous_friction=env.params.viscous_friction, armature=env.params.armature))

@@ -1,4 +1,4 @@
-"""``nm_gym/PA10PathTracking-v0``: a new task (path, distance to P, start, timing, torque cap) every episode."""
+"""``nm_gym/PA10PathFamily-v1``: a new task (path, distance to P, start, timing, torque cap) every episode."""
 
 from __future__ import annotations
 
@@ -15,11 +15,13 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
 
+from nm_gym import references
+from nm_gym.benchmarks import RENDER_ARGUMENTS
 from nm_gym.envs.circle_tracking import OBSERVATION_FIELDS as BASE_OBSERVATION_FIELDS
 from nm_gym.envs.circle_tracking import PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError
 from nm_gym.params import EnvParams
-from nm_gym.tasks import Task, TaskDistribution, take_validated_env
+from nm_gym.tasks import TASK_SETS, Task, TaskDistribution, load_task_set
 
 # (name, unit, bound) of the fields appended to the base env's 23.
 TASK_OBSERVATION_FIELDS: tuple[tuple[str, str, float], ...] = (
@@ -47,8 +49,8 @@ TASK_ENV_ARGUMENTS: tuple[str, ...] = (
     "singular_distance_m",
     "start_phase_rad",
 )
-# Base envs kept per task (an episode on a recent task resets without a rebuild).
-MAX_CACHED_TASKS = 32
+# Tasks whose observation fields are kept (the geometry of each is cached by the base env's module).
+MAX_CACHED_TASKS = 4096
 # What a reset to a new task may take (Milliseconds); python -m nm_gym.envs.path_tracking says whether it holds.
 NEW_TASK_RESET_BUDGET_MS = 50.0
 # Samples of one lap for the measured closest approach to P of a task of the study's geometry.
@@ -69,13 +71,18 @@ def closest_approach_m(path: Any, n: int = _CLOSEST_APPROACH_SAMPLES) -> float:
 class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     """The PA-10's tip tracks a path near its shoulder singularity; every episode is a new task.
 
+    Registered as the benchmark ``nm_gym/PA10PathFamily-v1`` (its defaults are the benchmark).
+
     ## Description
     The base env, :class:`~nm_gym.envs.circle_tracking.PA10CircleTrackingEnv`
-    (``nm_gym/PA10CircleTracking-v0``), with its path, start, timing and torque cap drawn
-    per episode: a :class:`~nm_gym.tasks.Task` (shape circle or ellipse and its size, the
+    (``nm_gym/PA10CircleTracking-v1``), with its path, start, timing and torque cap set per
+    episode: a :class:`~nm_gym.tasks.Task` (shape circle or ellipse and its size, the
     closest approach ``d`` to the singular point P, the start phase, duration and ramp,
-    the torque cap) from a :class:`~nm_gym.tasks.TaskDistribution`, with ``self.np_random``.
-    The agent still sets the path rate; it sees the task in the observation.
+    the torque cap) drawn from a :class:`~nm_gym.tasks.TaskDistribution` with
+    ``self.np_random``, or taken in order from a held-out set (``task_set``). A new task
+    is set on the same physics (:meth:`PA10CircleTrackingEnv.configure`), so memory stays
+    flat however many tasks an env meets. The agent still sets the path rate; it sees the
+    task in the observation.
 
     ## Action space
     The base env's: ``Box(-1, 1, (1,), float32)``, the commanded path rate (rad/s) before
@@ -106,19 +113,28 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     ``limit_mode="cost"`` crossing the cap does not end the episode and is charged
     through the base env's ``info["cost"]`` instead (Safety-Gymnasium's convention).
 
+    ## Score
+    A task with shipped references (every held-out task, and the study's task at the
+    matched cap; :mod:`nm_gym.references`) reports the normalised score in the ``info`` of
+    the episode's last step (``info["score"]``, :mod:`nm_gym.score`), unless a base env
+    argument other than rendering changes the task.
+
     ## Info
     The base env's info (every key, with the reward terms on ``step``), plus ``task``: the
-    episode's task as a dict (:meth:`nm_gym.tasks.Task.to_dict`).
+    episode's task as a dict (:meth:`nm_gym.tasks.Task.to_dict`), and with a ``task_set``
+    ``task_index``, the task's index in the set.
 
     ## Starting state
     ``reset(options={"task": task})`` (a :class:`~nm_gym.tasks.Task` or its dict) pins the
-    episode's task; else the env's ``task`` argument if given; else a draw from the
-    distribution with ``self.np_random`` (seeded through ``reset(seed=...)``). Then the
-    base env's starting state for that task. A task is validated when it is built
+    episode's task, ``reset(options={"task_index": i})`` the set's task ``i``; else the
+    env's ``task`` argument if given; else, with a ``task_set``, its tasks in order
+    (``reset(seed=s)`` restarts the order at task ``s mod n``, so sub-env ``i`` of a vector
+    env seeded ``s`` starts with task ``s + i``); else a draw from the distribution with
+    ``self.np_random`` (seeded through ``reset(seed=...)``). Then the base env's starting
+    state for that task. A task is validated when it is built
     (:class:`~nm_gym.tasks.Task`), so a bad pinned task raises ``NmGymError`` in ``reset``
-    before any step. Base envs are kept for the last :data:`MAX_CACHED_TASKS` tasks; a new
-    task builds one: ``python -m nm_gym.envs.path_tracking`` times both kinds of reset
-    (``nm_gym/tasks/README.md`` gives the figures).
+    before any step. A reset to a new task costs about 17 ms (the IK to its start and the
+    lap check; ``python -m nm_gym.envs.path_tracking`` times it), a task met before 0.2 ms.
 
     ## Episode end
     The base env's (duration, or a limit flagged in ``info``); ``truncated`` is never set.
@@ -127,11 +143,15 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     | argument | default | meaning |
     |---|---|---|
     | distribution | ``TaskDistribution()`` | the ranges tasks are drawn from (a ``TaskDistribution`` or its dict) |
-    | task | None | a task (or its dict) used by every reset without ``options["task"]`` |
+    | task | None | a task (or its dict) used by every reset without options |
+    | task_set | None | ``"validation"`` or ``"test"``: the held-out tasks (:mod:`nm_gym.tasks`), in order |
     | ``**base_kwargs`` | | keyword arguments of the base env except the task's own (``radius``, ``duration``, ``ramp_time``, ``joint_torque_limits``, ``path_shape``, ``ellipse_ratio``, ``singular_distance_m``, ``start_phase_rad``: rejected) |
 
     ## Version history
-    v0: initial release.
+    * v1: ``nm_gym/PA10PathFamily-v1``: ``task_set``, ``reset(options={"task_index": i})``,
+      ``info["task_index"]`` and ``info["score"]``; a new task is set on the same physics
+      (v0 built a base env per task). Episodes are v0's for the same task.
+    * v0: ``nm_gym/PA10PathTracking-v0``, initial release.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
@@ -141,8 +161,13 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         *,
         distribution: TaskDistribution | Mapping[str, Any] | None = None,
         task: Task | Mapping[str, Any] | None = None,
+        task_set: str | None = None,
         **base_kwargs: Any,
     ) -> None:
+        if task_set is not None and (distribution is not None or task is not None):
+            raise NmGymError(f"task_set {task_set!r} runs the held-out tasks; give it without a distribution or a task")
+        if task_set is not None and task_set not in TASK_SETS:
+            raise NmGymError(f"task_set must be None or one of {list(TASK_SETS)}, got {task_set!r}")
         if distribution is None:
             distribution = TaskDistribution()
         elif isinstance(distribution, Mapping):
@@ -156,78 +181,81 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         unknown = sorted(set(base_kwargs) - set(EnvParams.field_names()))
         if unknown:
             raise NmGymError(f"unknown env arguments {unknown}; known: {sorted(set(EnvParams.field_names()) - set(TASK_ENV_ARGUMENTS))}")
+        if "score_ceiling_m" in base_kwargs:
+            raise NmGymError("score_ceiling_m is each task's reference ceiling (nm_gym.references); it is not an argument here")
         self.base_kwargs = dict(base_kwargs)
+        # The score applies to a task as the references ran it: no base argument but rendering changed.
+        self._scored = not (set(base_kwargs) - RENDER_ARGUMENTS)
         self.pinned_task = None if task is None else _as_task(task)
+        self.task_set = task_set
+        self.set_tasks: tuple[Task, ...] = tuple(load_task_set(task_set)) if task_set is not None else ()
+        self._next_index = 0
+        self.task_index: int | None = None
         self.render_mode = base_kwargs.get("render_mode")
 
-        # task key -> (its base env, its observation fields 23-29), most recent last.
-        self._bases: OrderedDict[str, tuple[PA10CircleTrackingEnv, NDArray[np.float64]]] = OrderedDict()
-        # The first base env gives the spaces (they do not depend on the task but for laps).
-        first = self.pinned_task or Task(torque_cap_nm=1.0)
+        # task key -> the task's observation fields 23-29 (small arrays; most recent last).
+        self._task_fields: OrderedDict[str, NDArray[np.float32]] = OrderedDict()
+        first = self.pinned_task or (self.set_tasks[0] if self.set_tasks else Task(torque_cap_nm=1.0))
+        self.base_env = PA10CircleTrackingEnv.from_params(self._params_of(first))
         self._set_task(first)
         base_high = cast(spaces.Box, self.base_env.observation_space).high.astype(np.float64)
         params = self.base_env.params
-        longest = max(distribution.duration_s[1], first.duration_s)
+        durations = [t.duration_s for t in self.set_tasks] or [distribution.duration_s[1], first.duration_s]
         i = OBS_INDEX["laps"]
-        base_high[i] = max(base_high[i], params.max_path_rate * longest / (2.0 * math.pi) + 1.0)
+        base_high[i] = max(base_high[i], params.max_path_rate * max(durations) / (2.0 * math.pi) + 1.0)
         high = np.concatenate((base_high, [b for _, _, b in TASK_OBSERVATION_FIELDS])).astype(np.float32)
         self._obs_high = high
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
         self._n_obs, self._n_base = len(OBSERVATION_FIELDS), len(BASE_OBSERVATION_FIELDS)
         self.action_space = self.base_env.action_space
 
-    # -- tasks and base envs --------------------------------------------------------------------
+    # -- tasks ------------------------------------------------------------------------------------
     def base_env_kwargs(self, task: Task) -> dict[str, Any]:
         """The base env's keyword arguments for ``task``: the task's, then this env's ``base_kwargs``."""
         return {**task.env_kwargs(), **self.base_kwargs}
 
-    def _base_for(self, task: Task) -> tuple[PA10CircleTrackingEnv, NDArray[np.float64]]:
-        """The base env of ``task`` and the task's observation fields (cached per task)."""
-        key = task.key()
-        cached = self._bases.get(key)
-        if cached is not None:
-            self._bases.move_to_end(key)
-            return cached
+    def _params_of(self, task: Task) -> EnvParams:
         kwargs = self.base_env_kwargs(task)
-        env = take_validated_env(kwargs)
-        if env is None:
-            try:
-                env = PA10CircleTrackingEnv.from_params(EnvParams.from_kwargs(kwargs))
-            except NmGymError as exc:
-                raise type(exc)(f"task {task.to_dict()} with {self.base_kwargs}: {exc}") from exc
+        if self._scored:
+            entry = references.entry_for_key(task.key())
+            kwargs["score_ceiling_m"] = None if entry is None else references.ceiling_m(entry)
+        try:
+            return EnvParams.from_kwargs(kwargs)
+        except NmGymError as exc:
+            raise type(exc)(f"task {task.to_dict()} with {self.base_kwargs}: {exc}") from exc
+
+    def _fields_of(self, task: Task) -> NDArray[np.float32]:
+        """The task's observation fields 23-29 (cached per task)."""
+        key = task.key()
+        cached = self._task_fields.get(key)
+        if cached is not None:
+            self._task_fields.move_to_end(key)
+            return cached
         d = task.singular_distance_m
         if d is None:  # the study's geometry: measured on the path (the path's own figure where it has one)
-            exact = getattr(env.path, "closest_approach_m", None)
-            d = float(exact()) if callable(exact) else closest_approach_m(env.path)
+            exact = getattr(self.base_env.path, "closest_approach_m", None)
+            d = float(exact()) if callable(exact) else closest_approach_m(self.base_env.path)
         ax, ay = task.semi_axes_m
-        fields = np.array([task.torque_cap_nm, 0.0, d, ax, ay, task.duration_s, task.ramp_time_s])
-        self._bases[key] = (env, fields)
-        if len(self._bases) > MAX_CACHED_TASKS:
-            _, (old, _) = self._bases.popitem(last=False)
-            old.close()
-        return env, fields
+        fields = np.array([task.torque_cap_nm, 0.0, d, ax, ay, task.duration_s, task.ramp_time_s], dtype=np.float32)
+        self._task_fields[key] = fields
+        if len(self._task_fields) > MAX_CACHED_TASKS:
+            self._task_fields.popitem(last=False)
+        return fields
 
     def _set_task(self, task: Task) -> None:
-        self.base_env, fields = self._base_for(task)
+        try:
+            self.base_env.configure(self._params_of(task))
+        except NmGymError as exc:
+            raise type(exc)(f"task {task.to_dict()} with {self.base_kwargs}: {exc}") from exc
         self.task = task
         self._task_dict = task.to_dict()
-        self._task_obs = fields.astype(np.float32)
+        self._task_obs = self._fields_of(task)
         self._inv_cap = 1.0 / task.torque_cap_nm
 
     @property
     def params(self) -> EnvParams:
         """The current task's base env settings."""
         return self.base_env.params
-
-    @property
-    def max_path_rate(self) -> float:
-        """The base env's largest commanded path rate (rad/s; the same for every task)."""
-        return self.base_env.max_path_rate
-
-    @property
-    def signed_rate(self) -> bool:
-        """Whether the base env's action commands a signed path rate (the same for every task)."""
-        return self.base_env.signed_rate
 
     # -- observation ------------------------------------------------------------------------------
     def _obs(self, base_obs: NDArray[np.float32], info: Mapping[str, Any]) -> NDArray[np.float32]:
@@ -239,30 +267,51 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         obs[_RATIO_INDEX] = min(info["peak_joint_torque_nm"] * self._inv_cap, _RATIO_BOUND)
         return obs
 
+    def _annotate(self, info: dict[str, Any]) -> dict[str, Any]:
+        info["task"] = dict(self._task_dict)
+        if self.task_index is not None:
+            info["task_index"] = self.task_index
+        return info
+
     # -- Gymnasium API ----------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[NDArray[np.float32], dict[str, Any]]:
         super().reset(seed=seed)
         options = dict(options or {})
-        unknown = sorted(set(options) - {"task"})
+        unknown = sorted(set(options) - {"task", "task_index"})
         if unknown:
-            raise NmGymError(f"unknown reset options {unknown}; known: ['task']")
+            raise NmGymError(f"unknown reset options {unknown}; known: ['task', 'task_index']")
+        if options.get("task") is not None and options.get("task_index") is not None:
+            raise NmGymError("reset options: give 'task' or 'task_index', not both")
+        self.task_index = None
         if options.get("task") is not None:
             task = _as_task(options["task"])
+        elif options.get("task_index") is not None:
+            index = options["task_index"]
+            if not self.set_tasks:
+                raise NmGymError("reset option 'task_index' needs an env made with task_set='validation' or 'test'")
+            if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not 0 <= index < len(self.set_tasks):
+                raise NmGymError(f"task_index must be an integer in [0, {len(self.set_tasks) - 1}], got {index!r}")
+            self.task_index = int(index)
+            task = self.set_tasks[self.task_index]
         elif self.pinned_task is not None:
             task = self.pinned_task
+        elif self.set_tasks:
+            if seed is not None:
+                self._next_index = seed % len(self.set_tasks)
+            self.task_index = self._next_index
+            self._next_index = (self._next_index + 1) % len(self.set_tasks)
+            task = self.set_tasks[self.task_index]
         else:
             task = self.distribution.sample(self.np_random)
         self._set_task(task)
         # The base env's own generator drives its start noise: seed it from ours.
         base_seed = int(self.np_random.integers(2**31 - 1))
         obs, info = self.base_env.reset(seed=base_seed)
-        info["task"] = dict(self._task_dict)
-        return self._obs(obs, info), info
+        return self._obs(obs, info), self._annotate(info)
 
     def step(self, action: ArrayLike) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.base_env.step(action)
-        info["task"] = dict(self._task_dict)
-        return self._obs(obs, info), reward, terminated, truncated, info
+        return self._obs(obs, info), reward, terminated, truncated, self._annotate(info)
 
     def action_to_rate(self, action: ArrayLike) -> float:
         """The base env's :meth:`~PA10CircleTrackingEnv.action_to_rate` (rad/s)."""
@@ -276,8 +325,7 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         return self.base_env.render()
 
     def close(self) -> None:
-        for env, _ in self._bases.values():
-            env.close()
+        self.base_env.close()
 
 
 def _as_task(task: Task | Mapping[str, Any]) -> Task:

@@ -1,8 +1,10 @@
 """Scripted speed profiles of the study, as drop-in replacements for a trained SB3 agent.
 
-Both policies are deterministic functions of the observation alone (they never read
-the simulator) and expose Stable-Baselines3's ``predict`` signature, so the rollout and
-evaluation code treats them exactly like a learned agent:
+Every policy is a deterministic function of the observation alone (it never reads the
+simulator) and exposes Stable-Baselines3's ``predict`` signature, so the rollout and
+evaluation code treats it exactly like a learned agent. It reads the base env's 23
+observation fields, which the task family's 30-field observation starts with, so one
+policy runs on every registered id:
 
 * :class:`ConstantSpeed` (CS): ``qdot* = c`` constant.
 * :class:`NaturalMotion` (NM, Nenchev 2007): ``qdot* = b det J`` (study eq. 8), with
@@ -69,7 +71,7 @@ class _ScriptedPolicy:
         episode_start: NDArray[np.bool_] | None = None,
         deterministic: bool = True,
     ) -> tuple[NDArray[np.float32], tuple[NDArray[Any], ...] | None]:
-        """SB3-style action for one observation (23,) or a batch (n, 23).
+        """SB3-style action for one observation (d,) or a batch (n, d), d >= 23 (the base fields first).
 
         Args:
             observation: the env's observation(s).
@@ -82,14 +84,14 @@ class _ScriptedPolicy:
             float32 in [-1, 1].
 
         Raises:
-            NmGymError: the observation does not have 23 entries per row.
+            NmGymError: the observation has fewer than 23 entries per row.
         """
         obs = np.asarray(observation, dtype=np.float64)
         single = obs.ndim == 1
         batch = obs.reshape(1, -1) if single else obs
-        if batch.ndim != 2 or batch.shape[1] != _OBS_DIM:
-            raise NmGymError(f"observation must have shape ({_OBS_DIM},) or (n, {_OBS_DIM}), got {obs.shape}")
-        rates = self.commanded_rate(batch)
+        if batch.ndim != 2 or batch.shape[1] < _OBS_DIM:
+            raise NmGymError(f"observation must have shape (d,) or (n, d) with d >= {_OBS_DIM} (the base env's fields first), got {obs.shape}")
+        rates = self.commanded_rate(batch[:, :_OBS_DIM])
         actions = rates_to_actions(rates, self.max_path_rate, self.signed_rate).astype(np.float32).reshape(-1, 1)
         return (actions[0] if single else actions), state
 

@@ -16,7 +16,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
-import nm_gym
+from nm_gym.benchmarks import CONFIGURABLE_ENV_ID
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 from nm_gym.errors import NmGymError
 from nm_gym.params import EnvParams
@@ -53,7 +53,7 @@ def make_env(env_kwargs: Mapping[str, Any] | EnvParams | None = None) -> gym.Env
         EnvParams.from_kwargs(kwargs)  # names the unknown or invalid argument before gym.make
     else:
         raise NmGymError(f"env_kwargs must be a mapping of keyword arguments or an EnvParams, got {env_kwargs!r}")
-    return gym.make(nm_gym.ENV_ID, **kwargs)
+    return gym.make(CONFIGURABLE_ENV_ID, **kwargs)
 
 
 def parse_env_kwargs(text: str | None) -> dict[str, Any]:
@@ -98,6 +98,8 @@ class EpisodeMetrics:
         joint_position_limit: ended on a joint position limit.
         tracking_error_limit: ended because the tip position error passed the env's
             ``max_tracking_error_m``.
+        score: the normalised score (:mod:`nm_gym.score`) of a benchmark task's episode,
+            from the last ``info``; ``None`` where the env reports none.
     """
 
     distance_m: float
@@ -117,6 +119,7 @@ class EpisodeMetrics:
     joint_torque_limit: bool
     joint_position_limit: bool
     tracking_error_limit: bool = False
+    score: float | None = None
 
     @property
     def hit_limit(self) -> bool:
@@ -149,6 +152,7 @@ class EpisodeMetrics:
             terminated=bool(terminated),
             truncated=bool(truncated),
             **{flag: bool(info.get(flag, False)) for flag in LIMIT_FLAGS},
+            score=None if info.get("score") is None else float(info["score"]),
         )
 
 
@@ -223,8 +227,13 @@ def rollout(
     record_series: bool = False,
     record_tip: bool = False,
     seed: int | None = None,
+    options: dict[str, Any] | None = None,
 ) -> Episode:
-    """Run one episode of ``policy`` (deterministic actions) from ``env.reset(seed=seed)``.
+    """Run one episode of ``policy`` (deterministic actions) from ``env.reset(seed=seed, options=options)``.
+
+    The policy is called as SB3 calls a model, ``predict(obs, state, episode_start,
+    deterministic=True)``: ``episode_start`` is ``[True]`` on the first step and ``[False]``
+    after (a stateful policy resets there), ``state`` is passed back as returned.
 
     Args:
         env: the benchmark env (wrapped or not), single, not vectorised.
@@ -234,18 +243,20 @@ def rollout(
         record_tip: also record the actual tip position (``env.unwrapped.kin``), for the
             path figure; implies ``record_series``.
         seed: passed to ``env.reset``.
+        options: passed to ``env.reset`` (e.g. ``{"task_index": i}`` of the task family).
 
     Returns:
         The episode's metrics and, if asked, its time series.
     """
     record_series = record_series or record_tip
     recorder = _Recorder(record_tip) if record_series else None
-    obs, info = env.reset(seed=seed)
+    obs, info = env.reset(seed=seed, options=options)
     if recorder is not None:
         recorder.add(info)
     n_steps, terminated, truncated = 0, False, False
+    state: Any = None
     while not (terminated or truncated):
-        action, _ = policy.predict(obs, deterministic=True)
+        action, state = policy.predict(obs, state, np.array([n_steps == 0]), deterministic=True)
         obs, _, terminated, truncated, info = env.step(action)
         n_steps += 1
         if recorder is not None:

@@ -1,0 +1,139 @@
+"""The benchmark suite: registered ids whose defaults are the benchmark tasks (Gymnasium's convention).
+
+| id | what | observation |
+|---|---|---|
+| ``nm_gym/PA10CircleTracking-v1`` | the configurable env (:class:`~nm_gym.envs.circle_tracking.PA10CircleTrackingEnv`); its defaults are the study's circle with a reward on distance, torque and work | (23,) |
+| ``nm_gym/PA10MatchedTorque-v1`` | **benchmark**: the study's circle under CS-1's peak joint torque (the NM-3 comparison); reward = distance, crossing the cap ends the episode and costs 5 m | (23,) |
+| ``nm_gym/PA10PathFamily-v1`` | **benchmark**: a new task (path, distance to P, start, timing, cap) every episode, :mod:`nm_gym.tasks`; ``task_set="validation"`` or ``"test"`` runs the held-out tasks in order | (30,) |
+
+Both benchmarks report the normalised score (:mod:`nm_gym.score`) in the ``info`` of an
+episode's last step, when their task has a shipped reference ceiling
+(:mod:`nm_gym.references`; the study's task and every held-out task do) and no keyword
+argument other than rendering changes the task. :func:`episode_score` computes the same
+number from the Python API.
+
+The matched-torque cap is CS-1's peak joint torque (the study's constant path rate,
+:data:`STUDY_CS_RATE_RAD_S`, in the default physics with the limits off), measured by
+:func:`cs1_peak_torque_nm` and rounded *up* at :data:`CAP_SIGNIFICANT_DIGITS` significant
+digits: CS-1's peak differs across CPUs and MuJoCo builds by about 3e-13 relative, and
+rounding up keeps CS-1 itself under the cap on every machine. The rounded cap is data
+(``nm_gym/references/matched_torque.json``, written by ``nm-gym references``), so the
+benchmark is the same number everywhere.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Any
+
+from nm_gym import references
+from nm_gym.envs.circle_tracking import LIMIT_FLAGS, PA10CircleTrackingEnv
+from nm_gym.errors import NmGymError
+from nm_gym.params import EnvParams
+from nm_gym.score import normalized_score
+from nm_gym.tasks import TASK_REWARD_KWARGS
+
+CONFIGURABLE_ENV_ID = "nm_gym/PA10CircleTracking-v1"
+MATCHED_TORQUE_ID = "nm_gym/PA10MatchedTorque-v1"
+PATH_FAMILY_ID = "nm_gym/PA10PathFamily-v1"
+BENCHMARK_IDS: tuple[str, ...] = (MATCHED_TORQUE_ID, PATH_FAMILY_ID)
+# The references document of each benchmark's reported tasks.
+BENCHMARK_REFERENCES: dict[str, tuple[str, ...]] = {MATCHED_TORQUE_ID: ("matched_torque",), PATH_FAMILY_ID: ("validation", "test")}
+
+# CS-1's constant path rate (rad/s), the study's Table 1.
+STUDY_CS_RATE_RAD_S = 0.279
+# The matched-torque cap: CS-1's peak torque rounded up at this significant digit (module docstring).
+CAP_SIGNIFICANT_DIGITS = 9
+# Keyword arguments that only change rendering: a benchmark env made with others is no longer its task, so it reports no score.
+RENDER_ARGUMENTS = frozenset(EnvParams.fields_of_kind("render"))
+
+
+def round_up(value: float, significant_digits: int) -> float:
+    """``value`` (> 0) rounded up at its ``significant_digits``-th significant digit (never below ``value``)."""
+    if not (math.isfinite(value) and value > 0.0):
+        raise NmGymError(f"round_up needs a positive finite value, got {value!r}")
+    scale = 10.0 ** (significant_digits - 1 - math.floor(math.log10(value)))
+    out = math.ceil(value * scale) / scale
+    return out if out >= value else math.nextafter(out, math.inf)
+
+
+def cs1_peak_torque_nm(env_kwargs: dict[str, Any] | None = None) -> float:
+    """CS-1's peak joint torque (N m): the study's constant path rate in the physics of ``env_kwargs``, limits off.
+
+    The matched-torque cap before rounding (:func:`matched_torque_cap_nm`).
+    """
+    kwargs = {**(env_kwargs or {}), "joint_speed_limits": None, "joint_torque_limits": None}
+    env = PA10CircleTrackingEnv.from_params(EnvParams.from_kwargs(kwargs))
+    action = env.rate_to_action(STUDY_CS_RATE_RAD_S)
+    _, info = env.reset(seed=0)
+    terminated = False
+    while not terminated:
+        _, _, terminated, _, info = env.step(action)
+    env.close()
+    return float(info["peak_joint_torque_nm"])
+
+
+def matched_torque_cap_nm(peak_torque_nm: float) -> float:
+    """The matched-torque cap of a CS-1 peak torque: rounded up at :data:`CAP_SIGNIFICANT_DIGITS` digits (N m)."""
+    return round_up(peak_torque_nm, CAP_SIGNIFICANT_DIGITS)
+
+
+def matched_torque_entry() -> dict[str, Any]:
+    """The shipped references entry of the matched-torque task (its ``task`` holds the cap)."""
+    (entry,) = references.entries("matched_torque")
+    return entry
+
+
+def matched_torque_kwargs() -> dict[str, Any]:
+    """The keyword arguments of ``nm_gym/PA10MatchedTorque-v1`` (the base env's): the study's task at the shipped cap.
+
+    The distance-only reward with the 5 m penalty (:data:`nm_gym.tasks.TASK_REWARD_KWARGS`),
+    ``joint_torque_limits`` = the cap on every joint (the PA-10's speed limits stay), and
+    ``score_ceiling_m`` = the task's reference ceiling.
+    """
+    entry = matched_torque_entry()
+    task = entry["task"]
+    kwargs: dict[str, Any] = {**TASK_REWARD_KWARGS, "joint_torque_limits": float(task["torque_cap_nm"])}
+    ceiling = references.ceiling_m(entry)
+    if ceiling is not None:
+        kwargs["score_ceiling_m"] = ceiling
+    return kwargs
+
+
+def make_matched_torque(**kwargs: Any) -> PA10CircleTrackingEnv:
+    """The entry point of ``nm_gym/PA10MatchedTorque-v1``: the configurable env with the benchmark's kwargs.
+
+    ``gym.make`` passes the registered kwargs (:func:`matched_torque_kwargs`) with the
+    caller's on top. Any change other than rendering makes it another task: the env is
+    built as asked, without a score (a warning says so).
+    """
+    benchmark = matched_torque_kwargs()
+    changed = sorted(k for k, v in kwargs.items() if k not in RENDER_ARGUMENTS and benchmark.get(k, _DEFAULTS.get(k)) != v)
+    if changed and "score_ceiling_m" not in changed:
+        warnings.warn(
+            f"{MATCHED_TORQUE_ID} with {changed} changed is not the benchmark task: no score is reported", stacklevel=2
+        )
+        kwargs = {**kwargs, "score_ceiling_m": None}
+    return PA10CircleTrackingEnv.from_params(EnvParams.from_kwargs(kwargs))
+
+
+_DEFAULTS = EnvParams().to_kwargs()
+
+
+def episode_score(info: dict[str, Any], ceiling_m: float) -> float:
+    """The normalised score of an episode from its last ``info`` and its task's ceiling (Metres).
+
+    The episode kept its limits when no limit flag is set (:data:`LIMIT_FLAGS`).
+    """
+    kept = not any(bool(info.get(flag, False)) for flag in LIMIT_FLAGS)
+    return normalized_score(float(info["distance_m"]), ceiling_m, kept)
+
+
+def registrations() -> list[dict[str, Any]]:
+    """The ``gymnasium.register`` arguments of the suite (what ``import nm_gym`` registers)."""
+    return [
+        {"id": CONFIGURABLE_ENV_ID, "entry_point": "nm_gym.envs.circle_tracking:PA10CircleTrackingEnv"},
+        {"id": MATCHED_TORQUE_ID, "entry_point": "nm_gym.benchmarks:make_matched_torque", "kwargs": matched_torque_kwargs()},
+        {"id": PATH_FAMILY_ID, "entry_point": "nm_gym.envs.path_tracking:PA10PathTrackingEnv"},
+    ]

@@ -1,0 +1,299 @@
+"""Score any policy on a benchmark id: ``nm-gym score`` and :func:`score_policy`.
+
+Examples::
+
+    nm-gym score --policy nm3                                   # NM-3 on nm_gym/PA10MatchedTorque-v1
+    nm-gym score --env nm_gym/PA10PathFamily-v1 --policy power-law   # each test task's tuned power law
+    nm-gym score --agent matched_torque                         # a shipped agent (needs the train extra)
+    nm-gym score --agent runs/my_run --json my_score.json
+
+From Python, any callable from observation to action (or any object with SB3's
+``predict``) scores in a few lines::
+
+    from nm_gym.evaluation import score_policy
+    report = score_policy(lambda obs: my_agent(obs), "nm_gym/PA10PathFamily-v1", task_set="test")
+    print(report.score, report.under_cap, report.format_table())
+
+A policy runs one deterministic episode per task (the envs are deterministic): the one
+task of ``nm_gym/PA10MatchedTorque-v1``, or every task of a held-out set of
+``nm_gym/PA10PathFamily-v1`` (``task_set``, default ``"test"``). Each episode's score is
+the env's ``info["score"]`` (:mod:`nm_gym.score`); the report's ``score`` is their mean (D4RL's
+average normalised score). The scripted rules take their numbers from the task's shipped
+references (:mod:`nm_gym.references`): ``cs`` (the study's constant rate), ``nm3`` (natural
+motion calibrated to the task's cap), ``nm-p*`` (the power law with the study task's ``p``,
+``k`` held under the task's cap and limits), ``power-law`` (``p`` and ``k`` tuned per task)
+and ``search`` (the black-box search's schedule, the matched-torque task only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import math
+import statistics
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from nm_gym import MissingExtraError, references
+from nm_gym.benchmarks import BENCHMARK_IDS, MATCHED_TORQUE_ID, PATH_FAMILY_ID, STUDY_CS_RATE_RAD_S
+from nm_gym.envs.circle_tracking import LIMIT_FLAGS
+from nm_gym.errors import NmGymError
+from nm_gym.outputs import check_output_file, refuse_existing, write_results
+from nm_gym.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower, PhaseModulatedNMPower
+from nm_gym.rollout import EpisodeMetrics, Policy, rollout
+from nm_gym.tasks import TASK_SETS
+
+SCRIPTED_POLICIES: tuple[str, ...] = ("cs", "nm3", "nm-p*", "power-law", "search")
+# Significant digits of a score file's floats: far above the episode-to-episode noise of
+# scripted runs across machines (~1e-12 relative) and below every figure printed.
+SCORE_FILE_DIGITS = 10
+
+
+@dataclass(frozen=True)
+class TaskResult:
+    """One task's deterministic episode.
+
+    Attributes:
+        index: the task's index in its set (0 for the matched-torque task).
+        task: the task (:meth:`nm_gym.tasks.Task.to_dict`).
+        distance_m: arc length travelled along the path (Metres).
+        peak_joint_torque_nm: the episode's peak joint torque (N m).
+        cap_nm: the task's torque cap (N m).
+        end: ``"completed"`` or the limit flag that ended it (``LIMIT_FLAGS``).
+        score: the normalised score (:mod:`nm_gym.score`).
+    """
+
+    index: int
+    task: dict[str, Any]
+    distance_m: float
+    peak_joint_torque_nm: float
+    cap_nm: float
+    end: str
+    score: float
+
+    @property
+    def kept_limits(self) -> bool:
+        """The episode kept the cap and every limit for its whole duration."""
+        return self.end == "completed"
+
+
+@dataclass(frozen=True)
+class ScoreReport:
+    """A policy's episodes on a benchmark's tasks and its score (the mean of the tasks' scores)."""
+
+    env_id: str
+    task_set: str | None
+    policy: str
+    tasks: tuple[TaskResult, ...]
+
+    @property
+    def score(self) -> float:
+        """The mean normalised score over the tasks (D4RL's average normalised score)."""
+        return statistics.fmean(t.score for t in self.tasks)
+
+    @property
+    def under_cap(self) -> int:
+        """Tasks whose episode kept the cap and every limit."""
+        return sum(t.kept_limits for t in self.tasks)
+
+    @property
+    def mean_distance_m(self) -> float:
+        """The mean distance over the tasks (Metres)."""
+        return statistics.fmean(t.distance_m for t in self.tasks)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: the settings, every task's row and the aggregates."""
+        return {
+            "env_id": self.env_id,
+            "task_set": self.task_set,
+            "policy": self.policy,
+            "score": self.score,
+            "under_cap": self.under_cap,
+            "n_tasks": len(self.tasks),
+            "mean_distance_m": self.mean_distance_m,
+            "tasks": [asdict(t) for t in self.tasks],
+        }
+
+    def format_table(self) -> str:
+        """The per-task table (Markdown) and the summary line."""
+        lines = ["| task | distance [m] | peak torque [N m] | cap [N m] | end | score |", "|---|---|---|---|---|---|"]
+        for t in self.tasks:
+            lines.append(f"| {t.index} | {t.distance_m:.3f} | {t.peak_joint_torque_nm:.4f} | {t.cap_nm:.4f} | {t.end} | {t.score:.3f} |")
+        where = self.env_id + (f" ({self.task_set} tasks)" if self.task_set else "")
+        lines += ["", f"{self.policy} on {where}: score {self.score:.3f} (mean over {len(self.tasks)} task(s)), {self.under_cap}/{len(self.tasks)} under the cap, mean distance {self.mean_distance_m:.3f} m"]
+        return "\n".join(lines)
+
+
+class CallablePolicy:
+    """SB3's ``predict`` around a plain function from one observation to one action."""
+
+    def __init__(self, function: Callable[[Any], Any]) -> None:
+        self.function = function
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True) -> tuple[Any, Any]:
+        return np.asarray(self.function(observation), dtype=np.float32).reshape(1), state
+
+
+def as_policy(policy: Policy | Callable[[Any], Any]) -> Policy:
+    """``policy`` if it has SB3's ``predict``, a callable observation -> action wrapped, else :class:`NmGymError`."""
+    if callable(getattr(policy, "predict", None)):
+        return policy  # type: ignore[return-value]
+    if callable(policy):
+        return CallablePolicy(policy)
+    raise NmGymError(f"a policy must be callable (observation -> action) or have SB3's predict, got {policy!r}")
+
+
+def reference_policy(name: str, entry: dict[str, Any], env: gym.Env) -> Policy:
+    """The scripted rule ``name`` (:data:`SCRIPTED_POLICIES`) of a task, with the numbers of its references ``entry``.
+
+    Raises:
+        NmGymError: an unknown name, or a rule the entry has no numbers for (e.g. ``search`` on a family task).
+    """
+    if name not in SCRIPTED_POLICIES:
+        raise NmGymError(f"policy must be one of {list(SCRIPTED_POLICIES)}, got {name!r}")
+    if name == "cs":
+        return ConstantSpeed.from_env(env, STUDY_CS_RATE_RAD_S)
+    key = {"nm3": "nm3", "nm-p*": "nm_p_star", "power-law": "power_law", "search": "search"}[name]
+    run = entry.get(key)
+    if not run:
+        raise NmGymError(f"the references of task {entry['task']} have no {name!r} rule")
+    if name == "nm3":
+        return NaturalMotion.from_env(env, run["b"])
+    if name == "search":
+        return PhaseModulatedNMPower.from_env(env, run["k"], run["p"], run["a"], run["b"])
+    return NaturalMotionPower.from_env(env, run["k"], run["p"])
+
+
+def _end(metrics: EpisodeMetrics) -> str:
+    for flag in LIMIT_FLAGS:
+        if getattr(metrics, flag):
+            return flag
+    return "completed"
+
+
+def _benchmark_tasks(env_id: str, task_set: str | None) -> tuple[list[dict[str, Any]], str | None]:
+    """The references entries of the tasks a score runs, and the task set (None for the matched-torque task)."""
+    if env_id not in BENCHMARK_IDS:
+        raise NmGymError(f"env_id must be a benchmark id {list(BENCHMARK_IDS)}, got {env_id!r}")
+    if env_id == MATCHED_TORQUE_ID:
+        if task_set is not None:
+            raise NmGymError(f"{MATCHED_TORQUE_ID} is one task; task_set is the family's, got {task_set!r}")
+        return references.entries("matched_torque"), None
+    chosen = "test" if task_set is None else task_set
+    if chosen not in TASK_SETS:
+        raise NmGymError(f"task_set must be one of {list(TASK_SETS)}, got {task_set!r}")
+    return references.entries(chosen), chosen
+
+
+def score_each_task(
+    policy_of_task: Callable[[dict[str, Any], gym.Env], Policy],
+    env_id: str = MATCHED_TORQUE_ID,
+    task_set: str | None = None,
+    name: str = "policy",
+) -> ScoreReport:
+    """Score a policy chosen per task (``policy_of_task(entry, env)``) on a benchmark id's tasks.
+
+    Raises:
+        NmGymError: not a benchmark id, an unknown task set, or an episode without a score.
+    """
+    entries, chosen = _benchmark_tasks(env_id, task_set)
+    kwargs = {} if chosen is None else {"task_set": chosen}
+    env = gym.make(env_id, **kwargs)
+    rows = []
+    try:
+        for index, entry in enumerate(entries):
+            policy = policy_of_task(entry, env)
+            options = None if chosen is None else {"task_index": index}
+            metrics = rollout(env, policy, seed=0, options=options).metrics
+            if metrics.score is None:
+                raise NmGymError(f"{env_id} reported no score for task {index} ({entry['task']}); its references have no ceiling")
+            rows.append(
+                TaskResult(
+                    index=index,
+                    task=dict(entry["task"]),
+                    distance_m=metrics.distance_m,
+                    peak_joint_torque_nm=metrics.peak_joint_torque_nm,
+                    cap_nm=float(entry["task"]["torque_cap_nm"]),
+                    end=_end(metrics),
+                    score=metrics.score,
+                )
+            )
+    finally:
+        env.close()
+    return ScoreReport(env_id, chosen, name, tuple(rows))
+
+
+def score_policy(policy: Policy | Callable[[Any], Any], env_id: str = MATCHED_TORQUE_ID, task_set: str | None = None, name: str = "policy") -> ScoreReport:
+    """Score one policy (SB3's ``predict``, or any callable observation -> action) on a benchmark id.
+
+    Args:
+        policy: acts on the benchmark env's raw observation ((23,) matched torque, (30,) the
+            family); a ``predict`` is called with ``episode_start`` as SB3 does.
+        env_id: ``nm_gym/PA10MatchedTorque-v1`` or ``nm_gym/PA10PathFamily-v1``.
+        task_set: the family's held-out set (``"validation"`` or ``"test"``; ``None``: test).
+        name: the policy's name in the report.
+    """
+    chosen = as_policy(policy)
+    return score_each_task(lambda entry, env: chosen, env_id, task_set, name)
+
+
+def score_reference(rule: str, env_id: str = MATCHED_TORQUE_ID, task_set: str | None = None) -> ScoreReport:
+    """Score a scripted rule of :data:`SCRIPTED_POLICIES`, each task with its own references' numbers."""
+    return score_each_task(lambda entry, env: reference_policy(rule, entry, env), env_id, task_set, rule)
+
+
+def load_agent_policy(name_or_path: str) -> tuple[Policy, str]:
+    """A trained agent's policy and its benchmark id, through the ``train`` extra (the one optional import).
+
+    Raises:
+        nm_gym.MissingExtraError: the ``train`` extra is not installed.
+    """
+    agent_module = importlib.import_module("nm_gym.train.agent")
+    agent = agent_module.load_agent(name_or_path)
+    return agent.policy(), agent.env_id
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="nm-gym score", description="Score a policy on a benchmark id (one deterministic episode per task).")
+    parser.add_argument("--env", default=None, choices=BENCHMARK_IDS, help=f"the benchmark (default {MATCHED_TORQUE_ID}, or the agent's own)")
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--policy", choices=SCRIPTED_POLICIES, help="a scripted rule with each task's reference numbers")
+    which.add_argument("--agent", help="a shipped agent's name or an agent directory (needs the train extra)")
+    parser.add_argument("--task-set", default=None, choices=TASK_SETS, help=f"{PATH_FAMILY_ID}: the held-out set (default test)")
+    parser.add_argument("--json", default="", help="also write the report to this JSON file")
+    parser.add_argument("--force", action="store_true", help="replace an existing --json file")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``nm-gym score``: print a policy's per-task table and score; exit 2 on a bad argument."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.json:
+            check_output_file("--json", args.json)
+            refuse_existing("--json", args.json, args.force)
+        if args.agent is not None:
+            policy, agent_env = load_agent_policy(args.agent)
+            env_id = args.env or agent_env
+            report = score_policy(policy, env_id, args.task_set, name=f"agent {args.agent}")
+        else:
+            report = score_reference(args.policy, args.env or MATCHED_TORQUE_ID, args.task_set)
+    except MissingExtraError as exc:
+        print(f"nm-gym score: {exc}", file=sys.stderr)
+        return 1
+    except NmGymError as exc:
+        parser.error(str(exc))
+    print(report.format_table())
+    if args.json:
+        write_results(args.json, report.to_dict(), SCORE_FILE_DIGITS)
+        print(f"wrote {args.json}")
+    if not math.isfinite(report.score):
+        return 1
+    return 0
+
