@@ -31,7 +31,7 @@ for _registration in registrations():
 # [project.optional-dependencies] in pyproject.toml; a test holds the two together).
 EXTRAS: dict[str, tuple[str, ...]] = {
     "baselines": ("toppra", "matplotlib"),
-    "train": ("stable_baselines3", "sb3_contrib", "torch", "tensorboard", "yaml", "tqdm", "rich", "toppra", "matplotlib"),
+    "train": ("stable_baselines3", "sb3_contrib", "torch", "tensorboard", "yaml", "tqdm", "rich", "rliable", "pandas", "toppra", "matplotlib"),
     "bench": ("imageio",),
     "sweeps": ("ray",),
 }

@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  ratio {nm_gym.ENV_ID} / Pusher-v5 = {median[nm_gym.ENV_ID] / median['Pusher-v5']:.2f}")
     print(f"  ratio {nm_gym.ENV_ID} / Reacher-v5 = {median[nm_gym.ENV_ID] / median['Reacher-v5']:.2f}")
     print(
-        f"  (ours: control_dt {ours.control_dt} s, {ours.n_substeps} inner step(s) of order-4 two-derivative RK per env step; "
+        f"  (ours: control_dt {ours.params.control_dt} s, {ours.params.n_substeps} inner step(s) of order-4 two-derivative RK per env step; "
         "Pusher-v5: 5 MuJoCo steps of 0.01 s; Reacher-v5: 2 of 0.01 s)"
     )
     for env in envs.values():

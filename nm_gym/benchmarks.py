@@ -45,6 +45,13 @@ BENCHMARK_REFERENCES: dict[str, tuple[str, ...]] = {MATCHED_TORQUE_ID: ("matched
 STUDY_CS_RATE_RAD_S = 0.279
 # The matched-torque cap: CS-1's peak torque rounded up at this significant digit (module docstring).
 CAP_SIGNIFICANT_DIGITS = 9
+# How far a deterministic episode's figures (distance, peaks, work) may move between machines:
+# CS-1's peak torque measured 0.7251245405335762 (the pre-v1 results' build),
+# 0.7251245405337641 (mujoco 4.0.1 and 4.1.0, AMD EPYC without AVX-512) and 0.7251245405335551
+# (mujoco 3.17.0): a spread of 2.9e-13 relative. 1e-10 leaves a 300x margin and is still far
+# below what any change of the physics moves them (> 1e-6). Learned agents are more sensitive
+# (their observation feeds back the running peak): nm-gym sensitivity measures theirs.
+DETERMINISTIC_RTOL = 1e-10
 # Keyword arguments that only change rendering: a benchmark env made with others is no longer its task, so it reports no score.
 RENDER_ARGUMENTS = frozenset(EnvParams.fields_of_kind("render"))
 

@@ -49,9 +49,9 @@ TASK_SET_FORMAT = 1
 # How often TaskDistribution.sample redraws a task the env rejects before it gives up.
 MAX_TASK_DRAWS = 20
 
-# The reward of a task's env, as train's matched-torque set-up: the distance alone (1/m),
-# and crossing the cap ends the episode and costs 5 m (about twice CS-1's distance; the
-# value of nm_gym.train.setups.MATCHED_VIOLATION_PENALTY_M, which a test holds equal).
+# The reward of a task's env (and of nm_gym/PA10MatchedTorque-v1, the study's task): the distance
+# alone (1/m), and crossing the cap ends the episode and costs 5 m (about twice CS-1's distance:
+# a penalty that provably never pays, the episode's largest distance, taught PPO only to slow down).
 TASK_REWARD_KWARGS: dict[str, float] = {
     "w_distance": 1.0,
     "w_torque": 0.0,

@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 
 import nm_gym
+from nm_gym import references
+from nm_gym.benchmarks import DETERMINISTIC_RTOL, matched_torque_cap_nm
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS, OBS_INDEX, OBSERVATION_FIELDS, PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError, UnreachablePathError
 from nm_gym.path import joint_path
@@ -50,8 +52,8 @@ def cs1() -> tuple[list[np.ndarray], list[float], dict]:
 
 # -- registration and API -------------------------------------------------------------------------
 def test_make_by_both_ids_and_make_vec() -> None:
-    assert isinstance(gym.make("nm_gym/PA10CircleTracking-v0").unwrapped, PA10CircleTrackingEnv)
-    assert isinstance(gym.make("nm_gym:nm_gym/PA10CircleTracking-v0").unwrapped, PA10CircleTrackingEnv)
+    assert isinstance(gym.make("nm_gym/PA10CircleTracking-v1").unwrapped, PA10CircleTrackingEnv)
+    assert isinstance(gym.make("nm_gym:nm_gym/PA10CircleTracking-v1").unwrapped, PA10CircleTrackingEnv)
     envs = gym.make_vec(nm_gym.ENV_ID, num_envs=2)
     obs, _ = envs.reset(seed=0)
     assert obs.shape == (2, len(OBSERVATION_FIELDS))
@@ -104,7 +106,7 @@ def test_documented_spaces_and_defaults_match_the_code() -> None:
             assert table[name] == str(default), name
         else:
             assert float(table[name]) == default, name
-    assert np.allclose(env.initial_qpos_deg, [15, -37, 0, 80, 15, -45, -15])
+    assert np.allclose(env.params.initial_qpos_deg, [15, -37, 0, 80, 15, -45, -15])
 
 
 def test_documented_kinds_and_bounds_match_the_code() -> None:
@@ -217,10 +219,10 @@ def test_nan_action_raises_and_out_of_range_is_clipped() -> None:
     env.reset(seed=0)
     with pytest.raises(NmGymError, match="NaN"):
         env.step(np.array([np.nan], dtype=np.float32))
-    assert env.action_to_rate(np.array([5.0])) == env.action_to_rate(np.array([1.0])) == env.max_path_rate
+    assert env.action_to_rate(np.array([5.0])) == env.action_to_rate(np.array([1.0])) == env.params.max_path_rate
     assert env.action_to_rate(np.array([-7.0])) == 0.0
     signed = PA10CircleTrackingEnv(signed_rate=True)
-    assert signed.action_to_rate(np.array([-1.0])) == -signed.max_path_rate
+    assert signed.action_to_rate(np.array([-1.0])) == -signed.params.max_path_rate
     with pytest.raises(NmGymError, match="one number"):
         env.step(np.zeros(2, dtype=np.float32))
 
@@ -246,7 +248,7 @@ def test_speed_and_torque_limits_terminate_with_a_flag() -> None:
     while not terminated:
         _, _, terminated, _, info = env.step(env.rate_to_action(4.0))
         steps += 1
-    assert info["joint_speed_limit"] and steps < env.max_steps
+    assert info["joint_speed_limit"] and steps < env.params.max_steps
     env = PA10CircleTrackingEnv(joint_torque_limits=0.05, joint_speed_limits=None)
     _, _, info = run_constant(env, CS1_RATE_RAD_S)
     assert info["joint_torque_limit"] and not info["joint_speed_limit"]
@@ -305,7 +307,11 @@ def test_natural_motion_on_the_same_start_stays_bounded() -> None:
     [
         ({"radius": -0.2}, NmGymError, "-0.2"),
         ({"radius": float("nan")}, NmGymError, "nan"),
-        ({"radius": 2.0}, UnreachablePathError, "2.0"),
+        ({"radius": 2.0}, NmGymError, "radius must lie in"),  # past the physical bound: refused before any IK
+        ({"radius": 1e20}, NmGymError, "radius must lie in"),
+        ({"radius": 1.0}, UnreachablePathError, "1.0"),
+        ({"joint_torque_limits": 2e6}, NmGymError, "joint_torque_limits"),
+        ({"joint_torque_limits": 5e-324}, NmGymError, "joint_torque_limits"),
         ({"initial_qpos_deg": [15, -37, 0, 80, 15, -45]}, NmGymError, "7 angles"),
         ({"initial_qpos_deg": [15, -37, 0, 80, float("nan"), -45, -15]}, NmGymError, "nan"),
         ({"initial_qpos_deg": [15, -37, 10, 80, 15, -45, -15]}, NmGymError, "S3"),
@@ -324,7 +330,8 @@ def test_natural_motion_on_the_same_start_stays_bounded() -> None:
         ({"path_shape": "square"}, NmGymError, "square"),
         ({"path_shape": "ellipse", "ellipse_ratio": 0.05}, NmGymError, "0.05"),
         ({"ellipse_ratio": 1.2}, NmGymError, "ellipse_ratio"),
-        ({"path_shape": "ellipse", "ellipse_ratio": 8.0}, UnreachablePathError, "ellipse"),
+        ({"path_shape": "ellipse", "ellipse_ratio": 8.0}, NmGymError, "semi-axis"),
+        ({"path_shape": "ellipse", "ellipse_ratio": 6.0}, UnreachablePathError, "ellipse"),
         ({"singular_distance_m": -0.01}, NmGymError, "-0.01"),
         ({"singular_distance_m": 0.6}, UnreachablePathError, "singular_distance_m=0.6"),
         ({"singular_distance_m": 0.0}, NmGymError, "singular"),  # the start would be P itself
@@ -363,7 +370,7 @@ def test_losing_the_path_ends_the_episode_with_its_own_flag() -> None:
 
 
 def test_default_tracking_error_bound_is_documented_and_far_from_cs1(cs1) -> None:
-    assert PA10CircleTrackingEnv().max_tracking_error_m == 0.01
+    assert PA10CircleTrackingEnv().params.max_tracking_error_m == 0.01
     assert cs1[2]["max_tracking_error_m"] < 1e-3 * 0.01
 
 
@@ -447,11 +454,11 @@ def test_a_joint_jump_between_samples_ends_as_singular_not_silently() -> None:
         position_limits=False, max_tracking_error_m=None, duration=10.0,
     )
     obs, _ = env.reset(seed=0)
-    for _ in range(env.max_steps):
+    for _ in range(env.params.max_steps):
         prev = obs
         obs, _, terminated, _, info = env.step(np.array([0.0], dtype=np.float32))
         assert env.observation_space.contains(obs)
-        assert np.abs(obs[:6] - prev[:6]).max() <= env.control_dt * env.singular_joint_speed * (1 + 1e-6)
+        assert np.abs(obs[:6] - prev[:6]).max() <= env.params.control_dt * env.params.singular_joint_speed * (1 + 1e-6)
         if terminated:
             break
     assert info["singular"]
@@ -482,7 +489,7 @@ def test_every_observation_field_matches_its_independent_source() -> None:
     obs, info = env.reset(seed=0)
     rng = np.random.default_rng(3)
     peak_speed, peak_torque_seen, work_before = 0.0, 0.0, 0.0
-    for k in range(1, env.max_steps + 1):
+    for k in range(1, env.params.max_steps + 1):
         action = rng.uniform(-1.0, 1.0, size=1).astype(np.float32)
         obs, _, terminated, _, info = env.step(action)
         o = {name: float(obs[i]) for name, i in OBS_INDEX.items()}
@@ -495,7 +502,7 @@ def test_every_observation_field_matches_its_independent_source() -> None:
         np.testing.assert_allclose(obs[6:12], info["joint_speed_rad_s"], rtol=1e-6, atol=1e-6)
         assert o["cos_q_star"] == pytest.approx(math.cos(info["q_star_rad"]), abs=1e-6)
         assert o["sin_q_star"] == pytest.approx(math.sin(info["q_star_rad"]), abs=1e-6)
-        assert o["laps"] == pytest.approx(info["distance_m"] / env.radius / (2.0 * math.pi), abs=1e-6)
+        assert o["laps"] == pytest.approx(info["distance_m"] / env.params.radius / (2.0 * math.pi), abs=1e-6)
         det_model = float(np.linalg.det(env.kin.jacobian()))
         assert o["det_j_scaled"] == pytest.approx(det_model / 0.01, rel=1e-4)
         assert o["det_j_scaled"] == pytest.approx(info["det_j"] / 0.01, rel=1e-6)
@@ -520,11 +527,15 @@ def test_every_observation_field_matches_its_independent_source() -> None:
         work_before = info["work_j"]
         if terminated:
             break
-    assert k == env.max_steps and not any(info[f] for f in LIMIT_FLAGS)
+    assert k == env.params.max_steps and not any(info[f] for f in LIMIT_FLAGS)
 
 
 # -- the caps as a constraint cost (limit_mode) ----------------------------------------------------
-CS1_PEAK_TORQUE_NM, CS1_PEAK_SPEED_RAD_S = 0.7251245405335762, 0.794720149427663  # results/table1.json
+@pytest.fixture(scope="module")
+def cs1_peaks(cs1) -> tuple[float, float]:
+    """CS-1's peak joint torque (N m) and speed (rad/s) in this process (the caps below are set from them)."""
+    _, _, info = cs1
+    return info["peak_joint_torque_nm"], info["peak_joint_speed_rad_s"]
 
 
 def _excess(values: np.ndarray, cap: float) -> float:
@@ -545,17 +556,26 @@ def run_with_costs(env: gym.Env, rate_rad_s: float) -> tuple[list[dict], float]:
             return infos, total
 
 
-def test_cs1_costs_nothing_under_its_own_peaks_plus_a_margin(cs1) -> None:
+def test_the_default_task_is_the_shipped_references(cs1) -> None:
+    """CS-1 in the default env is the run the references were computed from (another machine: within DETERMINISTIC_RTOL)."""
     _, _, info = cs1
-    assert info["peak_joint_torque_nm"] == CS1_PEAK_TORQUE_NM  # the default task is unchanged
+    entry = references.entries("matched_torque")[0]
+    shipped = references.load_document("matched_torque")["settings"]["cs1_peak_torque_nm"]
+    assert info["peak_joint_torque_nm"] == pytest.approx(shipped, rel=DETERMINISTIC_RTOL)
+    assert info["distance_m"] == pytest.approx(entry["cs"]["distance_m"], rel=DETERMINISTIC_RTOL)
+    assert matched_torque_cap_nm(info["peak_joint_torque_nm"]) == entry["task"]["torque_cap_nm"]
+
+
+def test_cs1_costs_nothing_under_its_own_peaks_plus_a_margin(cs1_peaks) -> None:
+    CS1_PEAK_TORQUE_NM, CS1_PEAK_SPEED_RAD_S = cs1_peaks
     env = PA10CircleTrackingEnv(joint_torque_limits=1.001 * CS1_PEAK_TORQUE_NM, joint_speed_limits=1.001 * CS1_PEAK_SPEED_RAD_S)
     infos, _ = run_with_costs(env, CS1_RATE_RAD_S)
-    assert len(infos) == env.max_steps and not any(i[f] for i in infos for f in LIMIT_FLAGS)
+    assert len(infos) == env.params.max_steps and not any(i[f] for i in infos for f in LIMIT_FLAGS)
     assert all(i["cost"] == 0.0 for i in infos)
 
 
-def test_a_lower_cap_costs_its_relative_excess_and_terminates_in_terminate_mode() -> None:
-    cap = 0.9 * CS1_PEAK_TORQUE_NM
+def test_a_lower_cap_costs_its_relative_excess_and_terminates_in_terminate_mode(cs1_peaks) -> None:
+    cap = 0.9 * cs1_peaks[0]
     infos, _ = run_with_costs(PA10CircleTrackingEnv(joint_torque_limits=cap, joint_speed_limits=None), CS1_RATE_RAD_S)
     last = infos[-1]
     assert last["joint_torque_limit"] and last["time_s"] < 60.0
@@ -565,14 +585,15 @@ def test_a_lower_cap_costs_its_relative_excess_and_terminates_in_terminate_mode(
     assert last["cost_speed"] == 0.0 and last["cost"] == last["cost_torque"]
 
 
-def test_cost_mode_runs_the_full_episode_and_costs_every_step_over_the_cap() -> None:
+def test_cost_mode_runs_the_full_episode_and_costs_every_step_over_the_cap(cs1_peaks) -> None:
+    CS1_PEAK_TORQUE_NM, CS1_PEAK_SPEED_RAD_S = cs1_peaks
     torque_cap, speed_cap = 0.9 * CS1_PEAK_TORQUE_NM, 0.95 * CS1_PEAK_SPEED_RAD_S
     kwargs = {"joint_torque_limits": torque_cap, "joint_speed_limits": [speed_cap] * 7}
     env = PA10CircleTrackingEnv(limit_mode="cost", violation_penalty=5.0, **kwargs)
     infos, total = run_with_costs(env, CS1_RATE_RAD_S)
     last = infos[-1]
     # Same motion as with no limits at all: the caps end nothing and charge no penalty.
-    assert len(infos) == env.max_steps and last["time_s"] == pytest.approx(60.0)
+    assert len(infos) == env.params.max_steps and last["time_s"] == pytest.approx(60.0)
     assert last["peak_joint_torque_nm"] == CS1_PEAK_TORQUE_NM and last["distance_m"] == pytest.approx(2.511, abs=1e-3)
     assert all(i["reward_violation"] == 0.0 for i in infos)
     formula = last["distance_m"] - last["peak_joint_torque_nm"] - 0.1 * last["work_j"]
@@ -594,7 +615,7 @@ def test_cost_mode_runs_the_full_episode_and_costs_every_step_over_the_cap() -> 
         assert info["joint_speed_limit"] == (speed_sum > 0.0)
         prev_tau, prev_speed = tau, speed
     assert max(i["cost_torque"] for i in infos) == pytest.approx(CS1_PEAK_TORQUE_NM / torque_cap - 1.0, rel=1e-12)
-    assert 1 < sum(i["cost_torque"] > 0.0 for i in infos) < env.max_steps  # several steps over the cap, not all
+    assert 1 < sum(i["cost_torque"] > 0.0 for i in infos) < env.params.max_steps  # several steps over the cap, not all
 
 
 def test_cost_mode_still_ends_at_a_singularity_and_limits_off_cost_nothing() -> None:
@@ -615,7 +636,7 @@ def test_an_ellipse_episode_measures_distance_along_the_ellipse() -> None:
     obs, _ = env.reset(seed=0)
     action = env.rate_to_action(0.5)
     total = 0.0
-    for _ in range(env.max_steps):
+    for _ in range(env.params.max_steps):
         obs, reward, terminated, _, info = env.step(action)
         assert env.observation_space.contains(obs)
         total += reward
@@ -626,7 +647,7 @@ def test_an_ellipse_episode_measures_distance_along_the_ellipse() -> None:
     q_star = info["q_star_rad"]
     assert q_star == pytest.approx(0.5 * 8.0, rel=1e-6)  # the ramps cover half their time
     assert info["distance_m"] == pytest.approx(env.path.distance_m(q_star), rel=1e-12)
-    assert info["distance_m"] > 1.1 * env.radius * q_star  # longer than the circle's arc: not radius * q*
+    assert info["distance_m"] > 1.1 * env.params.radius * q_star  # longer than the circle's arc: not radius * q*
     assert total == pytest.approx(info["distance_m"], rel=1e-9)
     env.kin.set_qpos(obs[:6].astype(np.float64))
     np.testing.assert_allclose(env.kin.tip_position, env.path.position(q_star), atol=1e-5)

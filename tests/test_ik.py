@@ -385,7 +385,7 @@ def test_dls_env_with_the_default_threshold_is_the_exact_env_on_the_study_circle
 
 def test_adjugate_env_action_sets_the_gain_and_the_path_rate_is_b_det_j() -> None:
     env = PA10CircleTrackingEnv(inverse_kinematics="adjugate", max_nm_gain=40.0, ramp=False, duration=2.0)
-    assert env.command_scale == 40.0
+    assert env.params.command_scale == 40.0
     np.testing.assert_allclose(env.rate_to_action(10.0), [-0.5])  # (a + 1) / 2 * 40 = 10
     obs, _ = env.reset()
     for _ in range(10):

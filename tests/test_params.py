@@ -124,9 +124,9 @@ def test_rate_action_mapping_round_trips_and_matches_the_env(signed: bool) -> No
 def test_env_reads_its_settings_from_params() -> None:
     env = PA10CircleTrackingEnv(radius=0.15, kp=12.0, gravity=True)
     assert env.params == EnvParams(radius=0.15, kp=12.0, gravity=True)
-    assert (env.radius, env.kp, env.gravity) == (0.15, 12.0, True)
+    assert (env.params.radius, env.params.kp, env.params.gravity) == (0.15, 12.0, True)
     again = PA10CircleTrackingEnv.from_params(env.params)
-    assert again.params == env.params and again.radius == 0.15
+    assert again.params == env.params and again.params.radius == 0.15
     assert not again.model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_GRAVITY
     assert PA10CircleTrackingEnv().model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_GRAVITY
     with pytest.raises(NmGymError, match="params"):

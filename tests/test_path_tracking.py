@@ -1,4 +1,4 @@
-"""nm_gym/PA10PathTracking-v0: tasks per episode, the appended observation fields against their sources."""
+"""nm_gym/PA10PathFamily-v1: tasks per episode, the appended observation fields against their sources."""
 
 from __future__ import annotations
 
@@ -56,12 +56,12 @@ def short_task() -> Task:
 
 @pytest.fixture(scope="module")
 def episode(short_task: Task) -> tuple[list, list, list]:
-    env = gym.make(nm_gym.PATH_TRACKING_ENV_ID, task=short_task)
+    env = gym.make(nm_gym.PATH_FAMILY_ID, task=short_task)
     return run(env, CS_RATE_RAD_S, seed=0)
 
 
 def test_make_by_id_and_check_env(short_task: Task) -> None:
-    env = gym.make(nm_gym.PATH_TRACKING_ENV_ID, task=short_task.to_dict())
+    env = gym.make(nm_gym.PATH_FAMILY_ID, task=short_task.to_dict())
     assert isinstance(env.unwrapped, PA10PathTrackingEnv)
     check_env(env.unwrapped, skip_render_check=True)
     assert env.observation_space.shape == (len(BASE_FIELDS) + len(TASK_OBSERVATION_FIELDS),) == (30,)
@@ -110,7 +110,7 @@ def test_reward_is_the_distance_under_the_cap(episode) -> None:
 
 def test_crossing_the_cap_ends_the_episode_and_costs_the_penalty() -> None:
     task = Task(torque_cap_nm=0.05, **SHORT)
-    env = gym.make(nm_gym.PATH_TRACKING_ENV_ID, task=task)
+    env = gym.make(nm_gym.PATH_FAMILY_ID, task=task)
     _, rewards, infos = run(env, 1.0, seed=0)
     assert infos[-1]["joint_torque_limit"] and infos[-1]["time_s"] < 20.0
     assert infos[-1]["reward_violation"] == -TASK_REWARD_KWARGS["violation_penalty"]
@@ -194,7 +194,7 @@ def test_limit_mode_cost_passes_through() -> None:
 
 
 def test_make_vec_steps(short_task: Task) -> None:
-    envs = gym.make_vec(nm_gym.PATH_TRACKING_ENV_ID, num_envs=2, task=short_task.to_dict())
+    envs = gym.make_vec(nm_gym.PATH_FAMILY_ID, num_envs=2, task=short_task.to_dict())
     obs, _ = envs.reset(seed=0)
     assert obs.shape == (2, len(OBSERVATION_FIELDS))
     obs, reward, _, _, infos = envs.step(np.zeros((2, 1), dtype=np.float32))

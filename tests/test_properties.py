@@ -71,7 +71,7 @@ def _check_episode(env: PA10CircleTrackingEnv, actions: list[float]) -> None:
         assert math.isfinite(reward) and not truncated
         assert all(math.isfinite(v) for v in info.values() if isinstance(v, float))
         if terminated:
-            assert info["time_s"] <= env.duration + 1e-9
+            assert info["time_s"] <= env.params.duration + 1e-9
             break
     assert all(isinstance(info[f], bool) for f in LIMIT_FLAGS)
 

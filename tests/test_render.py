@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import _GL_PROBE
 
 from nm_gym.envs.circle_tracking import PA10CircleTrackingEnv
 
@@ -105,12 +106,15 @@ def test_render_test_fails_when_rendering_is_required_and_no_backend_renders(run
     assert outcome == "error" and "NM_GYM_REQUIRE_GL=1 but no OpenGL backend can render" in message
 
 
-def test_hiding_a_library_makes_its_backend_fail(run_hidden) -> None:
-    """The library hider works: with libOSMesa hidden, MUJOCO_GL=osmesa cannot even import mujoco."""
-    proc = run_hidden(["-c", "import mujoco"], libraries=["osmesa"], env={"MUJOCO_GL": "osmesa"})
-    assert proc.returncode != 0
-    shown = run_hidden(["-c", "import mujoco"], libraries=["osmesa"], env={"MUJOCO_GL": "disable"})
-    assert shown.returncode == 0, shown.stderr
+def test_hiding_a_library_makes_its_backend_fail(run_hidden, gl_backend: str) -> None:
+    """The library hider works: with libOSMesa hidden, MUJOCO_GL=osmesa cannot render (mujoco 4 still
+    imports, loading OpenGL only for a renderer; mujoco 3 failed at the import already)."""
+    if gl_backend != "osmesa":
+        pytest.skip(f"this session renders with {gl_backend}, not osmesa: nothing to hide")
+    hidden = run_hidden(["-c", _GL_PROBE], libraries=["osmesa"], env={"MUJOCO_GL": "osmesa"})
+    assert hidden.returncode != 0 and "OSMesa" in hidden.stderr, hidden.stderr[-2000:]
+    shown = run_hidden(["-c", _GL_PROBE], env={"MUJOCO_GL": "osmesa"})
+    assert shown.returncode == 0, shown.stderr[-2000:]
 
 
 @pytest.mark.slow

@@ -22,7 +22,6 @@ from nm_gym.tasks import (
     TaskDistribution,
     draw_task_set,
     load_task_set,
-    take_validated_env,
 )
 
 # The path engineer's env arguments; tasks off the study's geometry need them.
@@ -87,11 +86,6 @@ def test_a_singular_start_is_rejected_and_a_path_through_p_accepted() -> None:
     Task(torque_cap_nm=1.0, singular_distance_m=0.0, start_phase_rad=math.pi, **SHORT)  # meets P later
 
 
-def test_the_task_penalty_is_the_matched_set_ups() -> None:
-    setups = pytest.importorskip("nm_gym.train.setups")
-    assert TASK_REWARD_KWARGS["violation_penalty"] == setups.MATCHED_VIOLATION_PENALTY_M
-
-
 def test_json_round_trip_and_bad_dicts() -> None:
     task = Task(torque_cap_nm=0.8, radius_m=0.15, **SHORT)
     again = Task.from_dict(json.loads(json.dumps(task.to_dict())))
@@ -104,28 +98,32 @@ def test_json_round_trip_and_bad_dicts() -> None:
         Task.from_dict([1, 2])
 
 
-def test_the_validating_env_is_handed_over_once() -> None:
-    task = Task(torque_cap_nm=0.61, radius_m=0.17, **SHORT)
-    env = take_validated_env(task.env_kwargs())
-    assert isinstance(env, PA10CircleTrackingEnv) and env.params == EnvParams.from_kwargs(task.env_kwargs())
-    assert take_validated_env(task.env_kwargs()) is None
-
-
-def test_a_validated_task_is_not_checked_twice(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_task_geometry_is_checked_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Validating a task caches its path and start (what the env's constructor checks); a new cap on the
+    same path reuses them, a new path is checked."""
     Task(torque_cap_nm=0.62, **SHORT)
     calls = []
-    monkeypatch.setattr(tasks_module.PA10CircleTrackingEnv, "from_params", lambda p: calls.append(p))
+    real = circle_tracking.PA10CircleTrackingEnv._checked_geometry
+
+    def counted(self):  # type: ignore[no-untyped-def]
+        calls.append(self.params)
+        return real(self)
+
+    monkeypatch.setattr(circle_tracking.PA10CircleTrackingEnv, "_checked_geometry", counted)
     Task(torque_cap_nm=0.62, **SHORT)
+    Task(torque_cap_nm=0.63, **SHORT)  # another cap, the same path and start
     assert calls == []
-    Task(torque_cap_nm=0.63, **SHORT)  # a new task is checked
+    Task(torque_cap_nm=0.63, radius_m=0.171, **SHORT)  # a new path is checked
     assert len(calls) == 1
+    env = PA10CircleTrackingEnv.from_params(EnvParams.from_kwargs(Task(torque_cap_nm=0.64, radius_m=0.171, **SHORT).env_kwargs()))
+    assert len(calls) == 1 and env.params.joint_torque_limits == 0.64  # the env reuses the cached geometry
 
 
 # -- the fast construction checks (check_lap's coarse pass, the predicted start move) ------------
 def _coarse_rows(env: PA10CircleTrackingEnv) -> tuple[np.ndarray, np.ndarray]:
     """q* (rad) of the coarse pass's samples over one lap from the start, and its joint rows there."""
     n = math.ceil(2.0 * math.pi / circle_tracking._COARSE_CHECK_STEP_RAD) + 1
-    grid = np.linspace(env.start_phase_rad, env.start_phase_rad + 2.0 * math.pi, n)
+    grid = np.linspace(env.params.start_phase_rad, env.params.start_phase_rad + 2.0 * math.pi, n)
     rows = path_module.joint_path(
         env.kin,
         env.path,
@@ -163,7 +161,7 @@ def _lap_check(env: PA10CircleTrackingEnv, joint_range_rad: np.ndarray) -> None:
         env.kin,
         env.path,
         env.start_qpos_rad,
-        env.start_phase_rad,
+        env.params.start_phase_rad,
         joint_range_rad,
         circle_tracking._NOMINAL_CHECK_STEP_RAD,
         coarse_step_rad=circle_tracking._COARSE_CHECK_STEP_RAD,
