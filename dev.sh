@@ -6,7 +6,13 @@
 #   bash dev.sh test        # the test suite: python -m pytest (all of it, slow tests included)
 #   bash dev.sh test -m "not slow"   # the quick run
 #   bash dev.sh bench       # speed figure: python -m nm_gym.benchmark
+#   bash dev.sh typecheck   # mypy over nm_gym, nm_gym.baselines and nm_gym.train (.ci/typecheck)
 #   bash dev.sh python ...  # anything else inside the venv
+#
+# Every package is installed at the version constraints.txt pins (pip freeze of the environment
+# that wrote the committed results), so the commands reproduce those files; pyproject.toml
+# keeps the ranges the project supports. Set NM_GYM_UNPINNED=1 to install the newest releases
+# the ranges allow instead.
 set -euo pipefail
 cd "$(dirname "$0")"
 
@@ -19,10 +25,14 @@ if [ ! -x .venv/bin/python ]; then
   "$PYTHON" -m venv .venv
 fi
 stamp=.venv/.nm-gym-installed
-if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ dev.sh -nt "$stamp" ]; then
+pins=()
+if [ -z "${NM_GYM_UNPINNED:-}" ] && [ -f constraints.txt ]; then
+  pins=(-c constraints.txt)
+fi
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ dev.sh -nt "$stamp" ] || [ constraints.txt -nt "$stamp" ]; then
   .venv/bin/python -m pip install --quiet --upgrade pip
   .venv/bin/python -m pip install --quiet "$TORCH_SPEC"
-  .venv/bin/python -m pip install --quiet -e ".[dev]"
+  .venv/bin/python -m pip install --quiet ${pins[@]+"${pins[@]}"} -e ".[dev]"
   touch "$stamp"
 fi
 
@@ -34,6 +44,7 @@ case "$job" in
   test) exec .venv/bin/python -m pytest "$@" ;;
   bench) exec .venv/bin/python -m nm_gym.benchmark "$@" ;;
   soak) exec .venv/bin/python -m nm_gym.soak "$@" ;;
+  typecheck) exec bash .ci/typecheck "$@" ;;
   python) exec .venv/bin/python "$@" ;;
-  *) echo "usage: bash dev.sh main|test|bench|python ARGS" >&2; exit 2 ;;
+  *) echo "usage: bash dev.sh main|test|bench|soak|typecheck|python ARGS" >&2; exit 2 ;;
 esac

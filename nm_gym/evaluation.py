@@ -202,7 +202,7 @@ def score_each_task(
         NmGymError: not a benchmark id, an unknown task set, or an episode without a score.
     """
     entries, chosen = _benchmark_tasks(env_id, task_set)
-    kwargs = {} if chosen is None else {"task_set": chosen}
+    kwargs: dict[str, Any] = {} if chosen is None else {"task_set": chosen}
     env = gym.make(env_id, **kwargs)
     rows = []
     try:

@@ -78,6 +78,12 @@ def _check_ancestor(name: str, text: str, ancestor: Path) -> None:
         raise NmGymError(f"{name} {text!r} cannot be created: {str(ancestor)!r} is not a directory")
     if not os.access(ancestor, os.W_OK | os.X_OK):
         raise NmGymError(f"{name} {text!r} cannot be written: {str(ancestor)!r} is not writable")
+    # os.access says yes to root everywhere (and a read-only mount may still refuse): try it.
+    try:
+        with tempfile.TemporaryFile(dir=ancestor):
+            pass
+    except OSError as exc:
+        raise NmGymError(f"{name} {text!r} cannot be written: {str(ancestor)!r} refuses a new file ({exc.strerror})") from exc
 
 
 # -- writing results: nothing lost, nothing churned ------------------------------------------------

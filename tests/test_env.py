@@ -72,11 +72,11 @@ def test_gymnasium_check_env_without_warnings() -> None:
 
 
 def test_sb3_check_env_without_warnings() -> None:
-    from stable_baselines3.common.env_checker import check_env
+    env_checker = pytest.importorskip("stable_baselines3.common.env_checker")  # the train extra
 
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        check_env(PA10CircleTrackingEnv(), warn=True)
+        env_checker.check_env(PA10CircleTrackingEnv(), warn=True)
 
 
 def test_documented_spaces_and_defaults_match_the_code() -> None:

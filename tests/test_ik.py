@@ -7,7 +7,6 @@ import json
 import numpy as np
 import pytest
 
-from nm_gym.baselines import evaluate
 from nm_gym.envs.circle_tracking import OBS_INDEX, PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError
 from nm_gym.ik import (
@@ -404,6 +403,7 @@ def test_adjugate_env_action_sets_the_gain_and_the_path_rate_is_b_det_j() -> Non
 
 
 def test_evaluate_runs_cs_with_dls(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    evaluate = pytest.importorskip("nm_gym.baselines.evaluate", exc_type=ImportError)  # the baselines extra
     out = tmp_path / "dls.json"
     kwargs = '{"inverse_kinematics": "dls", "dls_damping": 0.03, "duration": 6, "ramp_time": 2}'
     assert evaluate.main(["--policy", "cs", "--rate", "0.279", "--env-kwargs", kwargs, "--json", str(out)]) == 0

@@ -423,13 +423,15 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         """
         if not isinstance(params, EnvParams):
             raise NmGymError(f"params must be an EnvParams, got {params!r}")
-        if hasattr(self, "params"):
+        current: EnvParams | None = getattr(self, "params", None)
+        if current is not None:
             flags = ("gravity", "viscous_friction", "armature")
-            changed = [f for f in flags if getattr(params, f) != getattr(self.params, f)]
+            changed = [f for f in flags if getattr(params, f) != getattr(current, f)]
             if changed:
                 raise NmGymError(f"configure() keeps the model; {changed} differ from this env's (build a new env instead)")
         self._done = True
-        self.params = p = params
+        self.params: EnvParams = params
+        p = params
         self.render_mode = p.render_mode  # Gymnasium's attribute (the wrappers read it)
         self._limits_terminate = p.limit_mode == "terminate"
         # Action +1 is max_path_rate (rad/s), or max_nm_gain ((rad/s)/m^3) in the adjugate mode.

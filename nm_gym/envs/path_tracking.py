@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 import math
+import resource
 import statistics
 import time
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any, cast
 
 import gymnasium as gym
@@ -243,6 +245,8 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         return fields
 
     def _set_task(self, task: Task) -> None:
+        if getattr(self, "task", None) == task:
+            return  # the base env already holds this task (its episode ends at the next reset)
         try:
             self.base_env.configure(self._params_of(task))
         except NmGymError as exc:
@@ -355,19 +359,40 @@ def reset_times_s(env: PA10PathTrackingEnv, n: int, seed: int = 0) -> tuple[list
     return new, new_cpu, cached
 
 
+def resident_mb() -> float:
+    """This process's resident memory (MiB), from ``/proc/self/status`` (Linux; the peak RSS elsewhere)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+# Largest --n / --memory: a bound on the command's run time (a new-task reset takes ~17 ms).
+MAX_RESETS = 100_000
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m nm_gym.envs.path_tracking [--n N] [--seed S]``: print the median and max reset times,
-    and whether the slowest new-task reset kept to :data:`NEW_TASK_RESET_BUDGET_MS`."""
-    parser = argparse.ArgumentParser(prog="python -m nm_gym.envs.path_tracking", description="Time resets of nm_gym/PA10PathTracking-v0.")
-    parser.add_argument("--n", type=int, default=20, help="resets of each kind (default 20)")
-    parser.add_argument("--seed", type=int, default=0)
+    """``python -m nm_gym.envs.path_tracking [--n N] [--seed S] [--memory M]``: print the median and max
+    reset times and whether the slowest new-task reset kept to :data:`NEW_TASK_RESET_BUDGET_MS`;
+    with ``--memory M``, the resident memory over ``M`` resets to new tasks."""
+    parser = argparse.ArgumentParser(prog="python -m nm_gym.envs.path_tracking", description="Time resets of nm_gym/PA10PathFamily-v1.")
+    parser.add_argument("--n", type=int, default=20, help=f"resets of each kind (default 20, at most {MAX_RESETS})")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the first drawn task (default 0)")
+    parser.add_argument("--memory", type=int, default=0, help=f"also measure the resident memory over this many new-task resets (at most {MAX_RESETS})")
     args = parser.parse_args(argv)
-    if args.n < 1:
-        parser.error(f"--n must be at least 1, got {args.n}")
+    if not 1 <= args.n <= MAX_RESETS:
+        parser.error(f"--n must lie in [1, {MAX_RESETS}], got {args.n}")
+    if not 0 <= args.memory <= MAX_RESETS:
+        parser.error(f"--memory must lie in [0, {MAX_RESETS}], got {args.memory}")
+    if not 0 <= args.seed < 2**32:
+        parser.error(f"--seed must lie in [0, 2**32), got {args.seed}")
     env = PA10PathTrackingEnv()
     new, new_cpu, cached = reset_times_s(env, args.n, args.seed)
     kinds = (
-        ("new task (drawn, validated, base env built)", new),
+        ("new task (drawn, validated, set on the physics)", new),
         ("new task, CPU time of this process", new_cpu),
         ("same task again (cached)", cached),
     )
@@ -376,6 +401,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     slowest_ms = 1e3 * max(new)
     verdict = "met" if slowest_ms <= NEW_TASK_RESET_BUDGET_MS else "NOT met"
     print(f"budget {NEW_TASK_RESET_BUDGET_MS:g} ms per new-task reset: {verdict} (slowest {slowest_ms:.1f} ms)")
+    if args.memory:
+        marks = sorted({min(args.memory, m) for m in (1, args.memory // 4, args.memory // 2, 3 * args.memory // 4, args.memory)} - {0})
+        start_mb, done = resident_mb(), 0
+        for mark in marks:
+            for k in range(done, mark):
+                env.reset(seed=args.seed + args.n + k)
+            done = mark
+            print(f"resident memory after {mark} new-task resets: {resident_mb():.1f} MiB (started at {start_mb:.1f} MiB)")
     env.close()
     return 0
 
