@@ -56,6 +56,10 @@ def make_env(env_kwargs: Mapping[str, Any] | EnvParams | None = None) -> gym.Env
     return gym.make(CONFIGURABLE_ENV_ID, **kwargs)
 
 
+# The longest JSON argument a command line takes (a config is a few hundred characters).
+MAX_JSON_ARGUMENT_CHARS = 100_000
+
+
 def parse_env_kwargs(text: str | None) -> dict[str, Any]:
     """Env keyword arguments from a JSON object (``None`` or empty: ``{}``).
 
@@ -66,10 +70,12 @@ def parse_env_kwargs(text: str | None) -> dict[str, Any]:
     """
     if text is None or not text.strip():
         return {}
+    if len(text) > MAX_JSON_ARGUMENT_CHARS:
+        raise NmGymError(f"env kwargs are {len(text)} characters of JSON; at most {MAX_JSON_ARGUMENT_CHARS}")
     try:
         value = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise NmGymError(f"env kwargs are not valid JSON ({exc}): {text!r}") from exc
+    except (json.JSONDecodeError, RecursionError) as exc:  # RecursionError: JSON nested too deeply
+        raise NmGymError(f"env kwargs are not valid JSON ({type(exc).__name__}: {exc}): {text[:200]!r}") from exc
     if not isinstance(value, dict):
         raise NmGymError(f"env kwargs must be a JSON object of keyword arguments, got {text!r}")
     return value

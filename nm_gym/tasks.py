@@ -40,6 +40,7 @@ import numpy as np
 
 from nm_gym.envs.circle_tracking import check_geometry
 from nm_gym.errors import NmGymError, check_finite, check_positive
+from nm_gym.outputs import atomic_write_text, check_output_file, refuse_existing
 from nm_gym.params import DEFAULT_CONTROL_DT_S, DEFAULT_DURATION_S, DEFAULT_RADIUS_M, DEFAULT_RAMP_TIME_S, EnvParams
 
 PATH_SHAPES: tuple[str, ...] = ("circle", "ellipse")
@@ -324,6 +325,8 @@ class TaskDistribution:
 # The seeds the committed sets were drawn with (python -m nm_gym.tasks --set NAME).
 TASK_SET_SEEDS: dict[str, int] = {"validation": 20_261_213, "test": 31_121_962}
 TASK_SET_SIZE = 24
+# The largest set the command draws (a new task takes ~17 ms to validate).
+MAX_TASK_SET_SIZE = 10_000
 
 
 def draw_task_set(n: int, seed: int, distribution: TaskDistribution | None = None) -> list[Task]:
@@ -384,12 +387,18 @@ def task_set_stats(tasks: Sequence[Task]) -> dict[str, Any]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m nm_gym.tasks --set validation|test [--out FILE | --stats]``: draw a held-out set with its fixed seed."""
+    """``python -m nm_gym.tasks --set validation|test (--out FILE [--force] | --stats)``: draw a held-out set with its fixed seed.
+
+    The committed sets are package data: this command never writes into the package unless
+    ``--out`` names the file there (``--out nm_gym/tasks/test.json --force`` in a checkout).
+    """
     parser = argparse.ArgumentParser(prog="python -m nm_gym.tasks", description="Draw a held-out task set with its fixed seed.")
     parser.add_argument("--set", required=True, choices=TASK_SETS, dest="name")
-    parser.add_argument("--n", type=int, default=TASK_SET_SIZE, help=f"number of tasks (default {TASK_SET_SIZE})")
-    parser.add_argument("--out", default=None, help="output JSON (default: nm_gym/tasks/<set>.json in this checkout)")
-    parser.add_argument("--stats", action="store_true", help="print the committed set's statistics instead of drawing")
+    parser.add_argument("--n", type=int, default=TASK_SET_SIZE, help=f"number of tasks (default {TASK_SET_SIZE}, at most {MAX_TASK_SET_SIZE})")
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--out", default=None, help="the JSON file to write the drawn set to")
+    which.add_argument("--stats", action="store_true", help="print the committed set's statistics instead of drawing")
+    parser.add_argument("--force", action="store_true", help="replace an existing --out file")
     args = parser.parse_args(argv)
     if args.stats:
         try:
@@ -400,15 +409,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             shown = value if not isinstance(value, tuple) else f"{value[0]:.6g} .. {value[1]:.6g}"
             print(f"{key:<20} {shown}")
         return 0
-    dist = TaskDistribution()
-    seed = TASK_SET_SEEDS[args.name]
+    if not 1 <= args.n <= MAX_TASK_SET_SIZE:
+        parser.error(f"--n must lie in [1, {MAX_TASK_SET_SIZE}], got {args.n}")
     try:
+        out = check_output_file("--out", args.out)
+        refuse_existing("--out", out, args.force)
+        dist = TaskDistribution()
+        seed = TASK_SET_SEEDS[args.name]
         tasks = draw_task_set(args.n, seed, dist)
     except NmGymError as exc:
         parser.error(str(exc))
-    out = Path(args.out) if args.out else Path(__file__).resolve().parent / "tasks" / f"{args.name}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(task_set_document(args.name, tasks, seed, dist), indent=1) + "\n")
+    atomic_write_text(out, json.dumps(task_set_document(args.name, tasks, seed, dist), indent=1) + "\n")
     print(f"wrote {len(tasks)} tasks to {out}")
     return 0
 

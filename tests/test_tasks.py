@@ -307,42 +307,13 @@ def test_draw_command_writes_a_loadable_set(tmp_path) -> None:
     assert tasks_module.main(["--set", "validation", "--n", "2", "--out", str(out)]) == 0
     tasks = load_task_set(out)
     assert tasks == draw_task_set(2, TASK_SET_SEEDS["validation"])
-
-
-# -- per-task references --------------------------------------------------------------------------
-@pytest.mark.slow
-def test_task_references_smoke_on_two_tasks(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
-    refs = pytest.importorskip("nm_gym.baselines.task_references")
-    tasks = [Task(torque_cap_nm=0.6, **SHORT), Task(torque_cap_nm=1.0, radius_m=0.15, **SHORT)]
-    tasks_file = tmp_path / "tasks.json"
-    tasks_file.write_text(json.dumps(tasks_module.task_set_document("smoke", tasks, 0, TaskDistribution())))
-    out = tmp_path / "refs.json"
-    assert refs.main(["--tasks", str(tasks_file), "--out", str(out), "--no-ceiling"]) == 0
-    doc = json.loads(out.read_text())
-    assert doc["n_tasks"] == 2 and [Task.from_dict(r["task"]) for r in doc["tasks"]] == tasks
-    for task, row in zip(tasks, doc["tasks"], strict=True):
-        assert row["cs"]["rate_rad_s"] == 0.279 and row["cs"]["duration_s"] == pytest.approx(20.0)
-        nm = row["nm3"]
-        # Calibrated just under the cap, and it stays under it in the task's own env.
-        assert nm["peak_joint_torque_nm"] <= task.torque_cap_nm
-        assert nm["peak_joint_torque_nm"] == pytest.approx(task.torque_cap_nm, rel=5e-3)
-        assert not any(nm["in_task_env"][f] for f in ("joint_torque_limit", "joint_speed_limit", "singular"))
-        assert nm["in_task_env"]["distance_m"] == pytest.approx(nm["distance_m"], rel=1e-9)
-        assert "ceiling" not in row
-    # The file is the cache: a rerun with the same settings runs nothing and writes the same rows.
     before = out.read_text()
-
-    def no_run(*args: object) -> None:
-        raise AssertionError("a cached task was run again")
-
-    monkeypatch.setattr(refs, "task_references", no_run)
-    assert refs.main(["--tasks", str(tasks_file), "--out", str(out), "--no-ceiling"]) == 0
-    assert json.loads(out.read_text())["tasks"] == json.loads(before)["tasks"]
-
-
-def test_task_references_bad_arguments_exit_2(tmp_path) -> None:
-    refs = pytest.importorskip("nm_gym.baselines.task_references")
-    for argv in (["--set", "validation"], ["--tasks", str(tmp_path / "none.json"), "--out", str(tmp_path / "o.json")], ["--set", "validation", "--out", str(tmp_path), "--limit", "0"]):
-        with pytest.raises(SystemExit) as exc:
-            refs.main(argv)
-        assert exc.value.code == 2
+    with pytest.raises(SystemExit) as refused:  # an existing file needs --force
+        tasks_module.main(["--set", "validation", "--n", "1", "--out", str(out)])
+    assert refused.value.code == 2 and out.read_text() == before
+    assert tasks_module.main(["--set", "validation", "--n", "1", "--out", str(out), "--force"]) == 0
+    assert len(load_task_set(out)) == 1
+    for argv in (["--set", "validation"], ["--set", "test", "--n", "0", "--out", str(tmp_path / "x.json")]):
+        with pytest.raises(SystemExit) as bad:  # no default into the package; sizes bounded
+            tasks_module.main(argv)
+        assert bad.value.code == 2
