@@ -19,13 +19,18 @@ import math
 import sys
 from collections import Counter
 from collections.abc import Iterable, Iterator
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+try:  # the train extra's progress bar; the core install counts on stderr instead
+    from tqdm import tqdm
+except ImportError:
+    tqdm = None  # type: ignore[assignment]
+
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS, PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError
+from nm_gym.outputs import atomic_write_text, check_output_file, refuse_existing
 from nm_gym.params import EnvParams
 
 # Share of arguments drawn from the invalid values below.
@@ -43,6 +48,8 @@ _INVALID: dict[str, tuple[Any, ...]] = {
     "width": (0, 10**5),
 }
 _POLICIES = ("random", "bang_bang", "constant", "natural_motion")
+# The most episodes one soak runs (about 20 ms each).
+MAX_EPISODES = 1_000_000
 
 
 def draw_kwargs(rng: np.random.Generator) -> dict[str, Any]:
@@ -144,9 +151,7 @@ def run_episode(rng: np.random.Generator, counts: dict[str, Counter[str]]) -> No
 
 
 def _progress(n: int) -> Iterator[int]:
-    try:
-        from tqdm import tqdm
-    except ImportError:
+    if tqdm is None:
         step = max(1, n // 20)
         for i in range(n):
             if i % step == 0:
@@ -163,8 +168,10 @@ def soak(episodes: int, seed: int = 0, progress: bool = True) -> dict[str, dict[
     Raises:
         NmGymError: ``episodes`` is not a positive integer.
     """
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise NmGymError(f"episodes must be a positive integer, got {episodes!r}")
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or not 1 <= episodes <= MAX_EPISODES:
+        raise NmGymError(f"episodes must be an integer in [1, {MAX_EPISODES}], got {episodes!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
+        raise NmGymError(f"seed must be an integer in [0, 2**32), got {seed!r}")
     rng = np.random.default_rng(seed)
     groups = ("totals", "ends", "construction_errors", "reset_errors", "unexpected_errors", "policies")
     counts: dict[str, Counter[str]] = {g: Counter() for g in groups}
@@ -180,17 +187,21 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m nm_gym.soak", description=__doc__.split("\n\n")[0])
     parser.add_argument("--episodes", type=int, default=100, help="number of episodes (default 100)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the settings and policies (default 0)")
-    parser.add_argument("--out", type=Path, default=None, help="write the counts to this JSON file")
+    parser.add_argument("--out", default=None, help="write the counts to this JSON file")
+    parser.add_argument("--force", action="store_true", help="replace an existing --out file")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar or counter")
     args = parser.parse_args(argv)
     try:
+        if args.out is not None:
+            check_output_file("--out", args.out)
+            refuse_existing("--out", args.out, args.force)
         counts = soak(args.episodes, args.seed, progress=not args.no_progress)
     except NmGymError as exc:
         parser.error(str(exc))
     text = json.dumps(counts, indent=2)
     print(text)
     if args.out is not None:
-        args.out.write_text(text + "\n")
+        atomic_write_text(args.out, text + "\n")
     t = counts["totals"]
     return 1 if t["nans"] or t["out_of_space"] or counts["unexpected_errors"] else 0
 
