@@ -33,6 +33,7 @@ EXTRAS: dict[str, tuple[str, ...]] = {
     "baselines": ("toppra", "matplotlib"),
     "train": ("stable_baselines3", "sb3_contrib", "torch", "tensorboard", "yaml", "tqdm", "rich", "rliable", "pandas", "toppra", "matplotlib"),
     "bench": ("imageio",),
+    "fast": ("numba",),
     "sweeps": ("ray",),
 }
 

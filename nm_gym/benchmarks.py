@@ -140,7 +140,11 @@ def episode_score(info: dict[str, Any], ceiling_m: float) -> float:
 def registrations() -> list[dict[str, Any]]:
     """The ``gymnasium.register`` arguments of the suite (what ``import nm_gym`` registers)."""
     return [
-        {"id": CONFIGURABLE_ENV_ID, "entry_point": "nm_gym.envs.circle_tracking:PA10CircleTrackingEnv"},
+        {
+            "id": CONFIGURABLE_ENV_ID,
+            "entry_point": "nm_gym.envs.circle_tracking:PA10CircleTrackingEnv",
+            "vector_entry_point": "nm_gym.vector:make_vector_env",
+        },
         {"id": MATCHED_TORQUE_ID, "entry_point": "nm_gym.benchmarks:make_matched_torque", "kwargs": matched_torque_kwargs()},
         {"id": PATH_FAMILY_ID, "entry_point": "nm_gym.envs.path_tracking:PA10PathTrackingEnv"},
     ]
