@@ -31,10 +31,9 @@ for _registration in registrations():
 # [project.optional-dependencies] in pyproject.toml; a test holds the two together).
 EXTRAS: dict[str, tuple[str, ...]] = {
     "baselines": ("toppra", "matplotlib"),
-    "train": ("stable_baselines3", "sb3_contrib", "torch", "tensorboard", "yaml", "tqdm", "rich", "rliable", "pandas", "toppra", "matplotlib"),
+    "train": ("stable_baselines3", "sb3_contrib", "torch", "tensorboard", "tqdm", "rich", "rliable", "pandas", "toppra", "matplotlib"),
     "bench": ("imageio",),
     "fast": ("numba",),
-    "sweeps": ("ray",),
 }
 
 

@@ -48,7 +48,7 @@ def _pyproject() -> dict:
 
 
 def test_an_episode_runs_without_any_optional_dependency(run_hidden) -> None:
-    assert {"torch", "stable_baselines3", "toppra", "matplotlib", "tensorboard", "yaml", "tqdm", "rich"} <= set(
+    assert {"torch", "stable_baselines3", "toppra", "matplotlib", "tensorboard", "rliable", "tqdm", "rich"} <= set(
         OPTIONAL_MODULES
     )
     proc = run_hidden(["-c", EPISODE.format(hidden=OPTIONAL_MODULES)], modules=OPTIONAL_MODULES)
@@ -76,8 +76,8 @@ IMPORT_EXTRA = textwrap.dedent(
         ("nm_gym.baselines", "matplotlib", "baselines"),
         ("nm_gym.baselines.reproduce", "toppra", "baselines"),
         ("nm_gym.train", "stable_baselines3", "train"),
-        ("nm_gym.train", "yaml", "train"),
-        ("nm_gym.train.run", "torch", "train"),
+        ("nm_gym.train", "rliable", "train"),
+        ("nm_gym.train.core", "torch", "train"),
         ("nm_gym.train", "toppra", "train"),
         ("nm_gym.benchmark", "imageio", "bench"),
     ],
@@ -219,6 +219,17 @@ def test_fresh_core_install_runs_an_episode_without_torch(tmp_path: Path) -> Non
     )
     installed = {line.split("==")[0].lower() for line in listed.stdout.splitlines()}
     assert not installed & {"torch", "stable-baselines3", "toppra", "matplotlib", "tensorboard"}, installed
+    # The benchmark is the core's: its ids make and NM-3 scores with no extra installed.
+    score = subprocess.run(
+        [str(venv / "bin" / "nm-gym"), "score", "--policy", "nm3"], cwd=tmp_path, capture_output=True, text=True, timeout=300
+    )
+    assert score.returncode == 0, score.stderr[-3000:]
+    assert "nm3 on nm_gym/PA10MatchedTorque-v1: score 0." in score.stdout and "1/1 under the cap" in score.stdout
+    family = subprocess.run(
+        [str(python), "-c", "import gymnasium as gym, nm_gym; print(gym.make(nm_gym.PATH_FAMILY_ID, task_set='test').reset(seed=0)[0].shape)"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=300,
+    )
+    assert family.returncode == 0 and family.stdout.strip() == "(30,)", family.stderr[-3000:]
     reproduce = subprocess.run(
         [str(venv / "bin" / "nm-gym"), "reproduce"], cwd=tmp_path, capture_output=True, text=True, timeout=300
     )

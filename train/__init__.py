@@ -1,11 +1,16 @@
-"""RL training on ``nm_gym/PA10CircleTracking-v0`` (Stable-Baselines3 PPO and SAC, sb3-contrib ARS).
+"""Learned speed profiles on the benchmark ids (``pip install 'nm-gym[train]'``).
 
-Entry points: ``python -m nm_gym.train.ppo``, ``python -m nm_gym.train.sac``, ``python -m nm_gym.train.ars``, ``python -m nm_gym.train.run
---algo ppo|sac|ars`` (training; the defaults are the seed protocols' recipes, the shipped
-ARS agents' with ``--feasible-steps 3 --total-timesteps 1600000``),
-``python -m nm_gym.train.evaluate`` (an agent against the scripted references and the
-time-optimal ceiling), ``python -m nm_gym.train.ship``, ``python -m nm_gym.train.plots``
-and ``python -m nm_gym.train.zoo``. See ``train/README.md``.
+* ``nm-gym train --algo ppo|sac|ars [--option value ...]`` (:mod:`nm_gym.train.core`):
+  the one way to start training; the options are the fields of
+  :mod:`nm_gym.train.config`, the defaults the shipped recipes.
+* ``nm-gym experiment`` (:mod:`nm_gym.train.experiment`): N seeds of one config by the
+  benchmark's protocol, rliable's statistics, ``--ship NAME``.
+* ``nm-gym leaderboard`` (:mod:`nm_gym.train.leaderboard`) and ``nm-gym sensitivity``
+  (:mod:`nm_gym.train.sensitivity`).
+* :func:`nm_gym.train.agent.load_agent`: a shipped or trained agent as a policy on the
+  benchmark's raw observation (what ``nm-gym score --agent`` runs).
+
+See ``train/README.md``.
 """
 
 import nm_gym

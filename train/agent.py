@@ -1,185 +1,366 @@
-"""Load a trained agent (model + VecNormalize stats + config) and act with SB3's ``predict``.
+"""Trained agents: saved and loaded without pickle, acting on the raw benchmark env.
 
-A saved agent is a directory (a run directory, or a shipped one under ``train/agents/``)
-holding ``model.zip``, ``vecnormalize.pkl`` and ``config.json``; the env it acts in is
-the config's env (resolved kwargs) behind the config's action wrapper. The observation
-normalisation is applied inside :meth:`LoadedAgent.predict`, so a :class:`LoadedAgent`
-plugs into :func:`nm_gym.rollout.rollout` like a scripted policy.
+An agent is a directory of three files::
+
+    config.json      the run's resolved config (nm_gym.train.config, strict JSON)
+    policy.pt        the policy network's weights: torch.save(state_dict), read with torch.load(weights_only=True)
+    obs_stats.npz    the observation normalisation (mean, var, count, clip_obs, epsilon), read with allow_pickle=False
+
+The network is rebuilt from the config (its algorithm's policy class, its sizes) and its
+weights loaded into it; nothing in the directory is executed or unpickled, and the
+config's ``env_id`` must be one of the project's benchmark ids (never a module path). A
+run directory (its final model), a checkpoint (``RUN/checkpoints/STEPS/``) and a shipped
+agent (``train/agents/SET/SEED/``) are all agents. A set of shipped agents is a directory
+of seed directories with ``default.json`` (``{"seed": s, "rule": ...}``) naming the
+default, and ``results.json`` (what ``nm-gym experiment`` wrote).
+
+:func:`load_agent` takes a directory or a shipped name (``matched_torque``,
+``family/3``); :meth:`Agent.policy` is an SB3-``predict`` policy on the benchmark's raw
+observation (the residual law and the features inside, state per row reset at
+``episode_start``), which is what ``nm-gym score --agent`` runs.
 """
 
 from __future__ import annotations
 
+import functools
 import json
-import pickle
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
+import torch
+from numpy.typing import NDArray
+from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.running_mean_std import RunningMeanStd
-from stable_baselines3.common.vec_env import VecNormalize
+from torch import nn
 
-from nm_gym.rollout import EpisodeMetrics, rollout
 from nm_gym.errors import NmGymError
-from nm_gym.train.config import TrainConfig, load_config
-from nm_gym.train.core import ALGOS, checkpoint_algo, checkpoint_data, make_agent_env
+from nm_gym.train.ars import FeasibleStepARS
+from nm_gym.train.config import (
+    RUN_NAME_PATTERN,
+    SEED_BOUND,
+    ARSConfig,
+    SB3Config,
+    TrainConfig,
+    config_from_dict,
+    read_json_file,
+)
+from nm_gym.train.envs import CLIP_OBS, NORM_EPSILON, make_benchmark_env
+from nm_gym.train.residual import ObservationFeatures, ResidualLaw
 
 AGENTS_DIR = Path(__file__).resolve().parent / "agents"
-# The agent shipped for the matched-torque comparison: a seed protocol's directory, which
-# resolves to its default seed (default.json; nm_gym.train.protocol). The feasibility-checked
-# ARS protocol at 1.6M steps: every seed under the cap, learned/NM-p* IQM 1.107 (README.md,
-# "Learned speed profiles"); the other protocols' agents stay beside it (protocol,
-# protocol_ars, protocol_ars_feasible).
-SHIPPED_AGENT = "protocol_ars_1600k"
+# The shipped agent sets (train/agents/NAME/), written by nm-gym experiment --ship NAME.
+SHIPPED_SETS: tuple[str, ...] = ("matched_torque", "family")
+CONFIG_FILE, POLICY_FILE, STATS_FILE = "config.json", "policy.pt", "obs_stats.npz"
+AGENT_FILES: tuple[str, ...] = (CONFIG_FILE, POLICY_FILE, STATS_FILE)
+DEFAULT_FILE, RESULTS_FILE = "default.json", "results.json"
+# A policy.pt larger than this is refused before it is read (the family's MLP is ~60 kB).
+MAX_POLICY_BYTES = 100_000_000
+
+ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC, "ars": FeasibleStepARS}
+ACTIVATION_FNS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
+
+
+def policy_spec(config: TrainConfig) -> tuple[str, dict[str, Any]]:
+    """The SB3 policy name and ``policy_kwargs`` a config trains (and an agent is rebuilt) with."""
+    if isinstance(config, ARSConfig):
+        return "LinearPolicy", {"with_bias": True}
+    if not isinstance(config, SB3Config):
+        raise NmGymError(f"no policy for a {type(config).__name__}")
+    kwargs: dict[str, Any] = {"activation_fn": ACTIVATION_FNS[config.activation]}
+    if config.algo == "ppo":
+        kwargs["net_arch"] = {"pi": list(config.net_arch), "vf": list(config.net_arch)}
+        kwargs["log_std_init"] = float(config.log_std_init)
+    else:
+        kwargs["net_arch"] = list(config.net_arch)
+    return "MlpPolicy", kwargs
+
+
+def build_policy(config: TrainConfig, observation_space: Any, action_space: Any) -> BasePolicy:
+    """A fresh policy network of the config's algorithm, as the algorithm builds it (eval mode, CPU)."""
+    name, kwargs = policy_spec(config)
+    cls = ALGORITHMS[config.algo].policy_aliases[name]
+    if config.algo == "ars":
+        policy = cls(observation_space, action_space, **kwargs)
+    else:
+        policy = cls(observation_space, action_space, lambda _: 0.0, use_sde=False, **kwargs)
+    policy.set_training_mode(False)
+    return policy
+
+
+@functools.cache
+def _raw_spaces(env_id: str) -> tuple[Any, Any]:
+    env = make_benchmark_env(env_id)
+    try:
+        return env.observation_space, env.action_space
+    finally:
+        env.close()
+
+
+def agent_spaces(config: TrainConfig) -> tuple[Any, Any, ObservationFeatures]:
+    """The network's observation and action spaces and the features of a config's agent."""
+    raw, action = _raw_spaces(config.env_id)
+    features = ObservationFeatures(int(raw.shape[0]), config.drop_obs_fields, config.obs_phase_harmonics)
+    return features.space(raw), action, features
+
+
+# -- observation statistics --------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ObsStats:
+    """The observation normalisation of an agent: ``clip((x - mean) / sqrt(var + epsilon), -clip_obs, clip_obs)`` as float32 (SB3's VecNormalize)."""
+
+    mean: NDArray[np.float64]
+    var: NDArray[np.float64]
+    count: float
+    clip_obs: float = CLIP_OBS
+    epsilon: float = NORM_EPSILON
+
+    @classmethod
+    def of(cls, rms: RunningMeanStd, clip_obs: float = CLIP_OBS, epsilon: float = NORM_EPSILON) -> ObsStats:
+        """The statistics of a VecNormalize's ``obs_rms``."""
+        return cls(
+            np.array(rms.mean, dtype=np.float64),
+            np.array(rms.var, dtype=np.float64),
+            float(rms.count),
+            clip_obs,
+            epsilon,
+        )
+
+    def normalize(self, features: NDArray[np.float32]) -> NDArray[np.float32]:
+        """Normalised features, as ``VecNormalize.normalize_obs`` computes them."""
+        return np.clip((features - self.mean) / np.sqrt(self.var + self.epsilon), -self.clip_obs, self.clip_obs).astype(
+            np.float32
+        )
+
+    def save(self, path: Path) -> None:
+        """Write the ``.npz`` (plain float arrays, no objects)."""
+        with path.open("wb") as f:
+            np.savez(
+                f,
+                mean=self.mean,
+                var=self.var,
+                count=np.float64(self.count),
+                clip_obs=np.float64(self.clip_obs),
+                epsilon=np.float64(self.epsilon),
+            )
+
+    @classmethod
+    def load(cls, path: Path, n_features: int) -> ObsStats:
+        """Read an ``.npz`` written by :meth:`save` with ``allow_pickle=False``, checking every array.
+
+        Raises:
+            NmGymError: unreadable, object arrays, missing or malformed entries, naming the file.
+        """
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                arrays = {key: np.asarray(data[key]) for key in ("mean", "var", "count", "clip_obs", "epsilon")}
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+            raise NmGymError(
+                f"{str(path)!r} is not observation statistics (mean, var, count, clip_obs, epsilon; no pickled objects): {type(exc).__name__}: {str(exc)[:200]}"
+            ) from None
+        for key, shape in (
+            ("mean", (n_features,)),
+            ("var", (n_features,)),
+            ("count", ()),
+            ("clip_obs", ()),
+            ("epsilon", ()),
+        ):
+            a = arrays[key]
+            if a.dtype.kind != "f" or a.shape != shape or not np.all(np.isfinite(a)):
+                raise NmGymError(
+                    f"{str(path)!r}: {key} must be finite floats of shape {shape}, got {a.dtype} {a.shape}"
+                )
+        if np.any(arrays["var"] < 0.0) or not arrays["clip_obs"] > 0.0 or not arrays["epsilon"] >= 0.0:
+            raise NmGymError(f"{str(path)!r}: var must be >= 0, clip_obs > 0 and epsilon >= 0")
+        return cls(
+            arrays["mean"].astype(np.float64),
+            arrays["var"].astype(np.float64),
+            float(arrays["count"]),
+            float(arrays["clip_obs"]),
+            float(arrays["epsilon"]),
+        )
+
+
+# -- saving ---------------------------------------------------------------------------------------------
+def save_agent(directory: Path, config: TrainConfig, policy: BasePolicy, stats: ObsStats) -> None:
+    """Write an agent's three files into ``directory`` (which must exist): config, weights, statistics."""
+    (directory / CONFIG_FILE).write_text(_config_text(config))
+    torch.save({k: v.detach().cpu().clone() for k, v in policy.state_dict().items()}, directory / POLICY_FILE)
+    stats.save(directory / STATS_FILE)
+
+
+def _config_text(config: TrainConfig) -> str:
+    return json.dumps(config.to_dict(), indent=1) + "\n"
+
+
+def read_weights(path: Path) -> dict[str, torch.Tensor]:
+    """A ``policy.pt`` (or a checkpoint's ``learner.pt``) read with ``torch.load(weights_only=True)``: tensors and plain containers only.
+
+    Raises:
+        NmGymError: missing, too large, or holding anything ``weights_only`` refuses (pickled code), naming the file.
+    """
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        raise NmGymError(f"{str(path)!r} cannot be read: {exc}") from None
+    if size > MAX_POLICY_BYTES:
+        raise NmGymError(f"{str(path)!r} is larger than {MAX_POLICY_BYTES} bytes")
+    try:
+        value = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises UnpicklingError, RuntimeError, EOFError, zipfile errors ... for a bad file
+        raise NmGymError(
+            f"{str(path)!r} is not plain tensors (torch.load with weights_only=True refused it): {type(exc).__name__}: {str(exc)[:200]}"
+        ) from None
+    if not isinstance(value, dict):
+        raise NmGymError(f"{str(path)!r} must hold a dict, got {type(value).__name__}")
+    return value
+
+
+# -- loading ----------------------------------------------------------------------------------------------
+def resolve_agent_dir(name_or_path: str | Path) -> Path:
+    """An agent directory from a path or a shipped name (``SET`` or ``SET/SEED`` under :data:`AGENTS_DIR`).
+
+    An existing directory wins over a shipped name. A set (``default.json`` and seed
+    directories) resolves to its default seed.
+
+    Raises:
+        NmGymError: no such directory, or a malformed ``default.json`` (named).
+    """
+    text = str(name_or_path)
+    path = Path(text)
+    if not path.is_dir():
+        parts = text.split("/")
+        if not (1 <= len(parts) <= 2 and RUN_NAME_PATTERN.match(parts[0]) and (len(parts) == 1 or parts[1].isdigit())):
+            raise NmGymError(
+                f"no agent directory {text!r}, and not a shipped agent's name ({', '.join(SHIPPED_SETS)}, or NAME/SEED)"
+            )
+        path = AGENTS_DIR.joinpath(*parts)
+        if not path.is_dir():
+            raise NmGymError(
+                f"the shipped agent {text!r} is not in this install ({str(path)!r}); nm-gym experiment --ship {parts[0]} creates it"
+            )
+    if (path / CONFIG_FILE).is_file():
+        return path
+    default = path / DEFAULT_FILE
+    if not default.is_file():
+        raise NmGymError(f"{str(path)!r} is neither an agent ({CONFIG_FILE}) nor a set of agents ({DEFAULT_FILE})")
+    data = read_json_file(default, "default seed file")
+    seed = data.get("seed") if isinstance(data, dict) else None
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < SEED_BOUND:
+        raise NmGymError(f"{str(default)!r}: 'seed' must be an integer in [0, 2**32), got {seed!r}")
+    seed_dir = path / str(seed)
+    if not (seed_dir / CONFIG_FILE).is_file():
+        raise NmGymError(f"{str(default)!r} names seed {seed}, but {str(seed_dir)!r} holds no agent")
+    return seed_dir
 
 
 @dataclass
-class LoadedAgent:
-    """A trained model with its observation normalisation and config.
+class Agent:
+    """A loaded agent: its config, network, features and observation statistics.
 
     Attributes:
-        model: the SB3 model.
-        vec_normalize: the VecNormalize stats it was trained with (``None``: none).
-        config: the run's config (resolved env kwargs, action wrapper).
+        config: the resolved config it trained with.
+        network: the policy network (eval mode, CPU).
+        features: what the network sees of a raw observation.
+        stats: the observation normalisation.
         path: the directory it was loaded from.
     """
 
-    model: BaseAlgorithm
-    vec_normalize: VecNormalize | None
     config: TrainConfig
+    network: BasePolicy
+    features: ObservationFeatures
+    stats: ObsStats
     path: Path
 
-    def normalize_obs(self, observation: Any) -> np.ndarray:
-        """The observation as the policy sees it (normalised and clipped as in training)."""
-        obs = np.asarray(observation, dtype=np.float32)
-        if self.vec_normalize is None:
-            return obs
-        normalized = self.vec_normalize.normalize_obs(obs)
-        if not isinstance(normalized, np.ndarray):
-            raise NmGymError(f"agent {str(self.path)!r} has dict observation statistics; this env's observation is an array")
-        return normalized
+    @property
+    def env_id(self) -> str:
+        """The benchmark id the agent was trained on."""
+        return self.config.env_id
 
-    def predict(
-        self,
-        observation: Any,
-        state: Any = None,
-        episode_start: Any = None,
-        deterministic: bool = True,
-    ) -> tuple[np.ndarray, Any]:
-        """SB3 ``predict`` on the raw env observation (one (23,) or a batch (n, 23))."""
-        return self.model.predict(self.normalize_obs(observation), state, episode_start, deterministic)
+    def policy(self) -> AgentPolicy:
+        """A new policy on the benchmark env's raw observation (SB3's ``predict``; its own per-row state)."""
+        return AgentPolicy(self)
 
-    def make_env(self, safety_margin: float | None = None, **env_kwargs: Any) -> gym.Env:
-        """The env the agent acts in: its config's env kwargs (``env_kwargs`` on top) and wrapper.
-
-        ``safety_margin``: with the one-step safety layer under the wrapper
-        (:class:`nm_gym.train.safety.LimitShield`); ``None``: without.
-        """
-        config = self.config
-        if env_kwargs:
-            config = type(config)(**{**config.to_dict(), "env_kwargs": {**config.env_kwargs, **env_kwargs}})
-        return make_agent_env(config, safety_margin=safety_margin)
-
-    def evaluate(self, seed: int = 0, **env_kwargs: Any) -> EpisodeMetrics:
-        """Metrics of one deterministic episode in :meth:`make_env`."""
-        env = self.make_env(**env_kwargs)
-        try:
-            return rollout(env, self, seed=seed).metrics
-        finally:
-            env.close()
+    def actions(self, raw_observations: NDArray[np.float32]) -> NDArray[np.float32]:
+        """The network's deterministic actions (n, 1) in [-1, 1] at raw observations (n, d): features, normalisation, network."""
+        x = self.stats.normalize(self.features(raw_observations))
+        actions, _ = self.network.predict(x, deterministic=True)
+        return np.asarray(actions, dtype=np.float32).reshape(-1, 1)
 
 
-def load_vec_normalize(path: str | Path) -> VecNormalize:
-    """VecNormalize stats saved by ``VecNormalize.save``, frozen for inference (no env attached)."""
-    with open(path, "rb") as f:
-        vec_normalize = pickle.load(f)
-    if not isinstance(vec_normalize, VecNormalize):
-        raise NmGymError(f"{str(path)!r} does not hold VecNormalize stats (got {type(vec_normalize).__name__})")
-    vec_normalize.training = False
-    vec_normalize.norm_reward = False
-    return vec_normalize
-
-
-def resolve_agent_dir(name_or_path: str | Path) -> Path:
-    """A directory from a path, or the name of a shipped agent under :data:`AGENTS_DIR`.
-
-    A seed protocol's directory (``default.json`` and one sub-directory per seed, written
-    by :mod:`nm_gym.train.protocol`) resolves to its default seed's sub-directory.
-    """
-    path = Path(name_or_path)
-    if not path.is_dir():
-        path = AGENTS_DIR / str(name_or_path)
-        if not path.is_dir():
-            raise NmGymError(f"no agent directory {str(name_or_path)!r} (nor {str(path)!r})")
-    default = path / "default.json"
-    if default.is_file() and not (path / "config.json").is_file():
-        seed_dir = path / str(json.loads(default.read_text())["seed"])
-        if not seed_dir.is_dir():
-            raise NmGymError(f"{str(default)!r} names seed directory {str(seed_dir)!r}, which does not exist")
-        return seed_dir
-    return path
-
-
-def load_agent(name_or_path: str | Path = SHIPPED_AGENT, model_file: str = "model.zip", stats_file: str | None = None) -> LoadedAgent:
-    """Load ``model_file``, its VecNormalize stats and ``config.json``.
-
-    The stats of ``model.zip`` are ``vecnormalize.pkl``; of ``<x>_model.zip``,
-    ``<x>_vecnormalize.pkl`` (``best_model.zip`` -> ``best_vecnormalize.pkl``).
-
-    Args:
-        name_or_path: an agent or run directory, or a shipped agent's name.
-        model_file: the model zip inside it.
-        stats_file: its VecNormalize stats inside it, if not named by the rule above
-            (e.g. :func:`checkpoint_files`' of a checkpoint).
+def load_agent(name_or_path: str | Path) -> Agent:
+    """Load an agent directory (or a shipped name, :func:`resolve_agent_dir`) without running anything from it.
 
     Raises:
-        NmGymError: a file is missing.
+        NmGymError: a missing or malformed file (named): the config (strict), the weights
+            (plain tensors that fit the config's network), the statistics (plain arrays of
+            the features' size).
     """
     folder = resolve_agent_dir(name_or_path)
-    zip_path = folder / model_file
-    config_path = folder / "config.json"
-    for p in (zip_path, config_path):
-        if not p.is_file():
-            raise NmGymError(f"agent file {str(p)!r} is missing")
-    config = load_config(config_path)
-    model_algo = checkpoint_algo(checkpoint_data(zip_path))
-    if model_algo is not None and model_algo != config.algo:
-        raise NmGymError(f"{str(zip_path)!r} holds a {model_algo} model but {str(config_path)!r} says algo {config.algo!r}")
-    if stats_file is not None:
-        stats_path = folder / stats_file
-    else:
-        stats_path = folder / (model_file.replace("model.zip", "vecnormalize.pkl") if model_file.endswith("_model.zip") else "vecnormalize.pkl")
-    vec_normalize = load_vec_normalize(stats_path) if stats_path.is_file() else None
-    if vec_normalize is None and config.norm_obs:
-        raise NmGymError(f"agent {str(folder)!r} was trained with norm_obs but {stats_path.name} is missing")
-    model = ALGOS[config.algo].load(str(zip_path), device="cpu")
-    agent = LoadedAgent(model, vec_normalize, config, folder)
-    check_spaces(agent)
-    return agent
-
-
-def check_spaces(agent: LoadedAgent) -> None:
-    """Refuse a model whose observation or action space is not that of the env its config builds.
-
-    Raises:
-        NmGymError: the shapes differ (the model was trained with another action
-            interface or observation), naming both.
-    """
-    env = agent.make_env()
+    config = config_from_dict(read_json_file(folder / CONFIG_FILE, "config"), str(folder / CONFIG_FILE))
+    if config.nm_power_p is None:
+        raise NmGymError(
+            f"{str(folder / CONFIG_FILE)!r}: a trained agent's config holds its base's p (nm_power_p is none)"
+        )
+    obs_space, action_space, features = agent_spaces(config)
+    if not (folder / POLICY_FILE).is_file():
+        extra = (
+            " (model.zip is an SB3 archive, which this project does not load: it can hold pickled code)"
+            if (folder / "model.zip").exists()
+            else ""
+        )
+        raise NmGymError(f"agent file {str(folder / POLICY_FILE)!r} is missing{extra}")
+    state = read_weights(folder / POLICY_FILE)
+    network = build_policy(config, obs_space, action_space)
     try:
-        want = {"observation": env.observation_space.shape, "action": env.action_space.shape}
-    finally:
-        env.close()
-    have = {"observation": agent.model.observation_space.shape, "action": agent.model.action_space.shape}
-    stats = None if agent.vec_normalize is None or not agent.vec_normalize.norm_obs else agent.vec_normalize.obs_rms
-    if stats is not None:
-        have["VecNormalize observation"] = stats.mean.shape if isinstance(stats, RunningMeanStd) else None
-        want["VecNormalize observation"] = want["observation"]
-    for name, shape in have.items():
-        if shape != want[name]:
+        network.load_state_dict(state, strict=True)
+    except (RuntimeError, TypeError, ValueError) as exc:
+        raise NmGymError(
+            f"{str(folder / POLICY_FILE)!r} does not fit the network of its config.json: {str(exc)[:300]}"
+        ) from None
+    if not (folder / STATS_FILE).is_file():
+        raise NmGymError(f"agent file {str(folder / STATS_FILE)!r} is missing")
+    stats = ObsStats.load(folder / STATS_FILE, features.n_features)
+    return Agent(config, network, features, stats, folder)
+
+
+class AgentPolicy:
+    """An agent as an SB3-``predict`` policy on the benchmark env's raw observation.
+
+    One observation (d,) or a batch (n, d); each row has its own residual state, reset
+    where ``episode_start`` is True (``None``: a new batch size starts every row, the same
+    size continues). Actions are the env's: (1,) or (n, 1) float32 in [-1, 1].
+    """
+
+    def __init__(self, agent: Agent) -> None:
+        self.agent = agent
+        self.law = ResidualLaw.from_config(agent.config)
+
+    def predict(
+        self, observation: Any, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[NDArray[np.float32], Any]:
+        """SB3's ``predict``: ``(actions, state)``; ``state`` is returned as given (the policy keeps its own).
+
+        Raises:
+            NmGymError: an observation of another shape than the benchmark's.
+        """
+        obs = np.asarray(observation, dtype=np.float32)
+        single = obs.ndim == 1
+        batch = obs.reshape(1, -1) if single else obs
+        n_raw = self.agent.features.n_raw
+        if batch.ndim != 2 or batch.shape[1] != n_raw:
             raise NmGymError(
-                f"the model of {str(agent.path)!r} does not fit its config.json: {name} space {shape}, "
-                f"the config's env gives {want[name]}"
+                f"{self.agent.env_id} observations have {n_raw} fields: shape ({n_raw},) or (n, {n_raw}), got {obs.shape}"
             )
+        if episode_start is not None:
+            starts = np.asarray(episode_start, dtype=bool).reshape(-1)
+            if starts.any() or batch.shape[0] != self.law.n_rows:
+                self.law.reset(batch, starts)
+        elif batch.shape[0] != self.law.n_rows:
+            self.law.reset(batch)
+        env_actions = self.law.act(batch, self.agent.actions(batch))
+        return (env_actions[0] if single else env_actions), state

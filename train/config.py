@@ -1,64 +1,72 @@
-"""One dataclass per training run (CleanRL's ``Args``), saved as ``config.json`` with the run.
+"""Training settings: one dataclass per algorithm (CleanRL's ``Args``), one ``--option`` per field.
 
 :class:`PPOConfig`, :class:`SACConfig` and :class:`ARSConfig` share :class:`TrainConfig`'s
-fields (run, env, normalisation, callbacks) and add their algorithm's hyperparameters.
-The defaults are the recipes of the seed protocols' agents (``train/agents/protocol``:
-PPO's; ``protocol_ars*``: ARS's, the shipped ``protocol_ars_1600k`` with ``feasible_steps``
-3 and 1.6M steps on top; why each choice, see ``train/README.md``, "What we learnt"). :func:`parse_overrides` and :func:`make_config`
-turn ``--field-name value`` command-line arguments into a validated config: every
-dataclass field is an option, dicts and lists are given as JSON.
+fields (the benchmark, the agent's action and observation, the constraint, bookkeeping)
+and add their algorithm's hyperparameters. The docstring under each field is its
+``--help`` text (:func:`field_help` reads it from the source, as tyro does). The
+defaults are the shipped recipes: ``PPOConfig``'s trains the family agent
+(``train/agents/family``: PPO-Lagrangian on the task family), ``ARSConfig``'s the
+matched-torque agents (``train/agents/matched_torque``: a linear policy by augmented
+random search). ``docs/experiments.md`` says how each choice was made.
+
+A config is validated as a whole before anything is created (:meth:`TrainConfig.validate`):
+types are strict (a JSON ``"false"`` is not a bool, a seed ``"3"``, ``1.5`` or ``-1`` is
+not a seed), numbers finite and inside stated bounds (sizes and budgets too), the
+benchmark one of the project's ids (never a module path: ``gym.make("module:Env")``
+would import code), the run name one folder inside the runs folder. Every message names
+the field and the value.
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
+import functools
+import inspect
+import itertools
 import json
 import math
+import re
+import textwrap
+import types
 import typing
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
-import nm_gym
+from nm_gym.benchmarks import BENCHMARK_IDS, MATCHED_TORQUE_ID, PATH_FAMILY_ID
+from nm_gym.envs.circle_tracking import OBS_INDEX
 from nm_gym.errors import NmGymError
-from nm_gym.params import EnvParams
-from nm_gym.train.wrappers import COMMAND_MODES
 
-SETUP_NAMES = ("default", "matched-torque", "matched-speed", "tasks")
-# The set-ups with a torque cap: the constraint and the NM-p* base need one (``tasks``:
-# each task's own cap, on the task family env).
-TORQUE_CAP_SETUPS = ("matched-torque", "tasks")
-# The env id the ``tasks`` set-up trains on (and the only set-up it allows).
-TASKS_ENV_ID = nm_gym.PATH_TRACKING_ENV_ID
-# The speed profiles a natural-motion residual can correct (TrainConfig.nm_base).
-NM_BASES = ("nm-3", "nm-p*", "nm-p", "search")
-# How the set-up's cap is handled (TrainConfig.constraint; nm_gym.train.lagrangian).
+# The format of a config.json (bump when a field changes meaning).
+CONFIG_FORMAT = 1
+# A config.json larger than this is refused before it is parsed (a real one is ~2 kB).
+MAX_CONFIG_BYTES = 1_000_000
+SEED_BOUND = 2**32  # seeds are integers in [0, 2**32), numpy's and torch's range
+
 CONSTRAINTS = ("none", "lagrangian", "penalty")
-# The constraints whose training env charges the cap as a cost instead of ending the episode.
+# The constraints whose training env charges the cap as a cost (limit_mode="cost") instead of ending the episode.
 COST_CONSTRAINTS = ("lagrangian", "penalty")
-# ARS's policies (ARSConfig.policy): sb3-contrib's policy names.
-ARS_POLICIES = {"linear": "LinearPolicy", "mlp": "MlpPolicy"}
-# ARS's step-size schedules (ARSConfig.lr_schedule).
-LR_SCHEDULES = ("constant", "linear")
-# What the multiplier's update reads (TrainConfig.lagrangian_source).
-LAGRANGIAN_SOURCES = ("training", "deterministic")
+ACTIVATIONS = ("tanh", "relu")
+_DEVICE = re.compile(r"^(cpu|auto|mps|cuda(:\d{1,3})?)$")
+RUN_NAME_PATTERN = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9._-]{0,99}$")
 
 # Observation fields the agent does not see by default: the joint rates and the last
-# command respond to the agent's own command within the step (an algebraic feedback
-# loop that made policies dither), and the tracking error is an integrator by-product.
-DEFAULT_DROP_OBS_FIELDS = (
+# command respond to the agent's own command within the step (an algebraic loop that
+# made policies dither), and the tracking error is an integrator by-product (~1e-3 mm,
+# moved two orders of magnitude by another integrator).
+DEFAULT_DROP_OBS_FIELDS: tuple[str, ...] = (
     "tracking_error",
     *(f"qdot_{n}" for n in ("S1", "S2", "E1", "E2", "W1", "W2")),
     "last_command",
 )
-
-# What ARS's linear policy does not see on top of the default: the joint angles (functions of
+# What ARS's linear policy does not see on top of those: the joint angles (functions of
 # the path phase on a fixed path), the work and the peak joint speed. Random search's
-# gradient estimate degrades with the number of parameters (Mania et al. 2018); on pilot
-# seed 100 the reduced observation learnt faster (train/README.md, "ARS").
-ARS_DROP_OBS_FIELDS = (
+# gradient estimate degrades with the number of parameters (Mania et al. 2018); 13 inputs
+# learnt faster than 21 on pilot seeds.
+ARS_DROP_OBS_FIELDS: tuple[str, ...] = (
     *DEFAULT_DROP_OBS_FIELDS,
     *(f"q_{n}" for n in ("S1", "S2", "E1", "E2", "W1", "W2")),
     "work",
@@ -66,502 +74,293 @@ ARS_DROP_OBS_FIELDS = (
 )
 
 
+def _meta(
+    *, low: float | None = None, high: float | None = None, choices: Sequence[Any] | None = None, open_low: bool = False
+) -> dict[str, Any]:
+    """A field's bounds (closed unless ``open_low``) or choices, as dataclass metadata."""
+    return {"low": low, "high": high, "choices": tuple(choices) if choices is not None else None, "open_low": open_low}
+
+
+def _opt(
+    default: Any,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    choices: Sequence[Any] | None = None,
+    open_low: bool = False,
+) -> Any:
+    """A dataclass field of an immutable default with its bounds or choices."""
+    return field(default=default, metadata=_meta(low=low, high=high, choices=choices, open_low=open_low))
+
+
 @dataclass
 class TrainConfig:
-    """Settings shared by every algorithm.
+    """Settings every algorithm shares: the benchmark, the agent's action and observation, the constraint, bookkeeping."""
 
-    Attributes:
-        algo: ``"ppo"``, ``"sac"`` or ``"ars"`` (set by the subclass).
-        setup: training set-up (:data:`SETUP_NAMES`, :func:`nm_gym.train.setups.setup_env_kwargs`);
-            ``"tasks"`` goes with ``env_id`` :data:`TASKS_ENV_ID` (the task family) and only with it.
-        env_id: Gymnasium id of the env.
-        env_kwargs: env kwargs on top of the set-up's (``config.json`` stores the resolved ones).
-        command_step_rad_s: ``increment``/``target``: largest command change per control step (rad/s); 0: the env's action.
-        command_mode: the action interface, one of :data:`nm_gym.train.wrappers.COMMAND_MODES`.
-        initial_command_rad_s: ``increment``/``target``: the command after reset (rad/s).
-        nm_gain_rad_s_m3: ``nm-residual*``: NM's gain ``b`` ((rad/s)/m^3); 0: ``nm_gain_fraction`` x NM-3's.
-        nm_gain_fraction: ``nm-residual*``: fraction of the base's calibrated gain used when ``nm_gain_rad_s_m3`` is 0.
-        nm_base: ``nm-residual*``: the speed profile the residual corrects, ``"nm-3"`` (NM,
-            ``b det J``, ``b`` from NM-3) or ``"nm-p*"`` (NM-p*, ``k sgn(det J) |det J|^(1-p)``, the best
-            power law under the set-up's torque cap, :func:`nm_gym.train.references.nm_power_star`;
-            then ``nm_gain_rad_s_m3`` holds ``k`` in (rad/s)/m^(3(1-p))) or ``"nm-p"`` (NM-p at the
-            given ``nm_power_p``, ``k`` calibrated to the set-up's torque cap). Set-up ``tasks``:
-            ``k`` is recalibrated to each task's cap on reset
-            (:func:`nm_gym.train.references.task_nm_power_gain`) and ``nm_gain_rad_s_m3`` records
-            the gain on the study's task. ``"search"``: the black-box search's best schedule
-            (``nm_base_file``, a results JSON of :mod:`nm_gym.baselines.search`): its ``k``, ``p``
-            and phase terms, resolved into ``nm_gain_rad_s_m3`` (x ``nm_gain_fraction``),
-            ``nm_power_p``, ``nm_phase_cos`` and ``nm_phase_sin``; not with set-up ``tasks``.
-        nm_base_file: ``nm_base="search"``: the search's results JSON (read when the config is resolved).
-        nm_phase_cos: ``nm-residual*``: cosine coefficients of the base's phase modulation
-            (:class:`nm_gym.train.wrappers.NaturalMotionResidual`'s ``phase_cos``; empty: none).
-        nm_phase_sin: ``nm-residual*``: the sine coefficients, as many as ``nm_phase_cos``.
-        nm_power_p: ``nm-residual*``: the exponent ``p`` of the base (0: NM; ``nm-p*``: resolved; ``nm-p``: as given).
-        log_gain_step: ``nm-residual*``: largest change of the log gain ``l`` per control step.
-        log_gain_min: ``nm-residual*``: lower bound of ``l``.
-        log_gain_max: ``nm-residual*``: upper bound of ``l``.
-        log_gain_smoothing: ``nm-residual-target``: fraction of the distance to the target ``l`` moves per step.
-        observe_log_gain: ``nm-residual*``: append ``l`` and ``exp(l)`` to the observation.
-        drop_obs_fields: observation fields the agent does not see (:class:`nm_gym.train.wrappers.DropObservationFields`).
-        obs_phase_harmonics: ``J``: the observation carries the path phase's harmonics
-            ``cos(j q*)``, ``sin(j q*)`` for ``j = 1..J`` (the env's own ``cos q*``, ``sin q*``
-            are ``j = 1``; ``J > 1`` appends ``j = 2..J``, :class:`nm_gym.train.wrappers.PhaseHarmonics`),
-            the features of the search's schedule for a policy that is linear in its observation.
-        seed: seed of torch/numpy/random and of the envs (env ``i``: ``seed + i``; eval env: ``seed + 10_000``).
-        total_timesteps: env steps to train for, over all envs (a resumed run counts the checkpoint's).
-        n_envs: parallel training envs.
-        vec_env: ``"dummy"`` (same process) or ``"subproc"``.
-        norm_obs: VecNormalize observation normalisation.
-        norm_reward: VecNormalize reward normalisation (by the std of the discounted return).
-        clip_obs: VecNormalize clip of the normalised observation (> 0).
-        clip_reward: VecNormalize clip of the normalised reward (> 0).
-        eval_freq: env steps (over all envs) between deterministic evaluations; 0: none.
-        n_eval_episodes: episodes per evaluation.
-        checkpoint_freq: env steps (over all envs) between checkpoints; 0: none.
-        runs_dir: parent directory of the run directories.
-        run_name: run directory name; empty: ``<env>__<algo>__<seed>__<unix time>``.
-        progress_bar: show SB3's progress bar.
-        tensorboard: write TensorBoard logs to ``<run>/tb``.
-        device: torch device (``"cpu"``, ``"cuda"``, ``"cuda:<i>"``, ``"mps"`` or ``"auto"``).
-        torch_threads: torch intra-op threads.
-        verbose: SB3 verbosity.
-        learning_rate: optimiser step size (> 0).
-        gamma: discount factor (also VecNormalize's return discount).
-        batch_size: minibatch size.
-        net_arch: hidden layer sizes of actor and critic.
-        activation: ``"tanh"`` or ``"relu"``.
-        log_std_init: initial log standard deviation of the Gaussian policy.
-        use_sde: generalised state-dependent exploration.
-        sde_sample_freq: resample the gSDE noise every n steps (-1: once per rollout).
-        resume_from: checkpoint this run continued from (set by ``--resume``).
-        constraint: ``"none"`` (the set-up's cap ends the episode and charges its penalty),
-            ``"lagrangian"`` (PPO-Lagrangian, :mod:`nm_gym.train.lagrangian`: the training env
-            runs without the torque termination and PPO sees ``r - lambda c``, ``lambda``
-            updated per rollout) or ``"penalty"`` (the same cost-mode training env with a
-            fixed ``lambda = cost_penalty``: an exact penalty, for ARS's deterministic episodes).
-        cost_limit: ``lagrangian``: budget ``d`` of the mean training episode cost, the
-            fraction by which an episode's peak joint torque passes ``cost_cap_fraction x cap``
-            (dimensionless, >= 0).
-        cost_cap_fraction: ``lagrangian``/``penalty``: the cost is measured against this fraction of the cap (in (0, 1]).
-        cost_penalty: ``penalty``: the fixed multiplier (Metres of distance per unit of episode
-            cost, >= 0; a 1 % excess over ``cost_cap_fraction`` x cap costs ``0.01 cost_penalty`` m).
-        lagrangian_init: ``lagrangian``: initial multiplier ``lambda`` (Metres of distance per unit of episode cost, >= 0).
-        lagrangian_lr: ``lagrangian``: step of ``lambda`` per unit of mean episode cost above the budget, per rollout (> 0).
-        lagrangian_max: ``lagrangian``: upper clip of ``lambda`` (>= ``lagrangian_init``).
-        lagrangian_source: ``lagrangian``: what the multiplier's update reads, one of
-            :data:`LAGRANGIAN_SOURCES`: ``"training"`` (the rollout's finished training
-            episodes' mean cost) or ``"deterministic"`` (one episode of the deterministic
-            policy per rollout, :func:`nm_gym.train.lagrangian.deterministic_episode_cost`;
-            matched-torque only).
-    """
+    algo: ClassVar[str] = ""
 
-    algo: str = ""
-    setup: str = "matched-torque"
-    env_id: str = nm_gym.ENV_ID
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
-    command_step_rad_s: float = 0.01
-    command_mode: str = "nm-residual-target"
-    initial_command_rad_s: float = 0.15
-    nm_gain_rad_s_m3: float = 0.0
-    nm_gain_fraction: float = 0.9
-    nm_base: str = "nm-3"
-    nm_power_p: float = 0.0
-    nm_base_file: str = ""
-    nm_phase_cos: list[float] = field(default_factory=list)
-    nm_phase_sin: list[float] = field(default_factory=list)
-    log_gain_step: float = 0.02
-    log_gain_min: float = math.log(0.25)
-    log_gain_max: float = math.log(8.0)
-    log_gain_smoothing: float = 0.05
-    observe_log_gain: bool = False
-    drop_obs_fields: list[str] = field(default_factory=lambda: list(DEFAULT_DROP_OBS_FIELDS))
-    obs_phase_harmonics: int = 1
-    seed: int = 0
-    total_timesteps: int = 300_000
-    n_envs: int = 2
-    vec_env: str = "dummy"
-    norm_obs: bool = True
-    norm_reward: bool = True
-    clip_obs: float = 10.0
-    clip_reward: float = 10.0
-    eval_freq: int = 12_000
-    n_eval_episodes: int = 1
-    checkpoint_freq: int = 50_000
+    env_id: str = _opt(PATH_FAMILY_ID, choices=BENCHMARK_IDS)
+    """the benchmark to train on: nm_gym/PA10MatchedTorque-v1 (the study's circle under CS-1's peak torque) or nm_gym/PA10PathFamily-v1 (a new task every episode)"""
+    seed: int = _opt(0, low=0, high=SEED_BOUND - 1)
+    """seed of torch, numpy and the training envs (env i is seeded seed + i): an integer in [0, 2**32)"""
+    total_timesteps: int = _opt(300_000, low=1, high=10**9)
+    """env steps to train for, over all envs (a resumed run counts the checkpoint's steps)"""
+    checkpoint_freq: int = _opt(50_000, low=0, high=10**9)
+    """env steps between checkpoints (RUN/checkpoints/STEPS/: an agent plus the learner state that --resume needs), taken at the first rollout boundary past each multiple; 0: none"""
     runs_dir: str = "runs"
+    """the folder the run directory is created in"""
     run_name: str = ""
-    progress_bar: bool = True
-    tensorboard: bool = True
+    """the run directory's name inside runs_dir (letters, digits, '.', '_', '-'; one folder, no path); empty: BENCHMARK__ALGO__SEED__UNIXTIME"""
+
+    nm_power_p: float | None = _opt(0.2, low=0.0, high=0.99)
+    """exponent p of the residual's base command c = k sgn(det J) |det J|^(1-p) (natural motion to a power; 0 is NM, study eq. 8); none: the matched-torque task's NM-p* from nm_gym.references (p and k written into the run's config when training starts)"""
+    nm_power_k: float | None = _opt(None, low=0.0, high=1e4, open_low=True)
+    """gain k of the base in (rad/s)/m^(3(1-p)) before nm_gain_fraction; none: each task's k from probe runs at its cap and joint speed limits (or, with nm_power_p none, NM-p*'s k)"""
+    nm_gain_fraction: float = _opt(0.95, low=0.0, high=2.0, open_low=True)
+    """the base runs at this fraction of k, so that the zero action keeps a margin below the cap"""
+    log_gain_step: float = _opt(0.02, low=0.0, high=1.0, open_low=True)
+    """largest change per control step (0.05 s) of the log gain l; the command is the base times exp(l)"""
+    log_gain_min: float = _opt(math.log(0.25), low=-10.0, high=0.0)
+    """lower bound of l (what the action -1 targets)"""
+    log_gain_max: float = _opt(math.log(8.0), low=0.0, high=10.0)
+    """upper bound of l (what the action +1 targets)"""
+    log_gain_smoothing: float = _opt(0.05, low=0.0, high=1.0, open_low=True)
+    """fraction of its distance to the action's target that l moves per step, before the log_gain_step limit (a first-order low pass: exploration noise averages out in ~1/smoothing steps)"""
+    drop_obs_fields: list[str] = field(
+        default_factory=lambda: list(DEFAULT_DROP_OBS_FIELDS), metadata=_meta(choices=tuple(OBS_INDEX))
+    )
+    """base observation fields the agent does not see (names of nm_gym.envs.circle_tracking.OBSERVATION_FIELDS, as a JSON list)"""
+    obs_phase_harmonics: int = _opt(1, low=1, high=16)
+    """J: the agent sees the path phase's harmonics cos(j q*), sin(j q*) for j = 1..J (the env observes j = 1; J > 1 appends 2..J, the features of a phase-modulated schedule)"""
+
+    constraint: str = _opt("lagrangian", choices=CONSTRAINTS)
+    """how training handles the cap: none (the benchmark's own reward: crossing the cap ends the episode and costs 5 m), lagrangian (PPO-Lagrangian: limit_mode cost, the reward r - lambda c, lambda updated per rollout by dual ascent) or penalty (the same cost at a fixed lambda = cost_penalty)"""
+    cost_cap_fraction: float = _opt(0.94, low=0.0, high=1.0, open_low=True)
+    """lagrangian and penalty: the cost charges the running peak joint torque above this fraction of the task's cap and the joint speeds above this fraction of their limits (dimensionless excess)"""
+    cost_penalty: float = _opt(20.0, low=0.0, high=1e6)
+    """penalty: the fixed multiplier, metres of distance per unit of episode cost (a 1 % excess costs 0.01 x this)"""
+    cost_limit: float = _opt(0.02, low=0.0, high=10.0)
+    """lagrangian: the budget d of the mean episode cost (the fraction by which an episode's peak passes the cost's cap)"""
+    lagrangian_init: float = _opt(2.0, low=0.0, high=1e6)
+    """lagrangian: the initial multiplier lambda (metres of distance per unit of episode cost)"""
+    lagrangian_lr: float = _opt(10.0, low=0.0, high=1e6, open_low=True)
+    """lagrangian: the step of lambda per unit of mean episode cost above the budget, per rollout"""
+    lagrangian_max: float = _opt(50.0, low=0.0, high=1e6)
+    """lagrangian: the upper clip of lambda (at least lagrangian_init; 50 x a 10 % excess is the 5 m penalty of constraint none)"""
+
     device: str = "cpu"
-    torch_threads: int = 1
-    verbose: int = 0
-    learning_rate: float = 3e-4
-    gamma: float = 0.99
-    batch_size: int = 256
-    net_arch: list[int] = field(default_factory=lambda: [64, 64])
-    activation: str = "tanh"
-    log_std_init: float = 0.0
-    use_sde: bool = False
-    sde_sample_freq: int = -1
-    resume_from: str = ""
-    constraint: str = "none"
-    cost_limit: float = 0.02
-    cost_cap_fraction: float = 0.97
-    cost_penalty: float = 20.0
-    lagrangian_init: float = 2.0
-    lagrangian_lr: float = 10.0
-    lagrangian_max: float = 50.0
-    lagrangian_source: str = "training"
+    """torch device: cpu, cuda, cuda:N, mps or auto"""
+    torch_threads: int = _opt(1, low=1, high=256)
+    """torch intra-op threads (one per core is the experiment's choice: seeds run side by side)"""
+    tensorboard: bool = False
+    """write TensorBoard logs to RUN/tb"""
+    progress_bar: bool = False
+    """show SB3's progress bar"""
+    verbose: int = _opt(0, low=0, high=2)
+    """SB3's verbosity (0, 1 or 2)"""
 
+    # -- validation --------------------------------------------------------------------------------
     def validate(self) -> None:
-        """Raise :class:`NmGymError` on an inconsistent setting, naming it."""
-        if self.constraint not in CONSTRAINTS:
-            raise NmGymError(f"constraint must be one of {CONSTRAINTS}, got {self.constraint!r}")
-        if self.constraint in COST_CONSTRAINTS:
-            if self.setup not in TORQUE_CAP_SETUPS:
-                raise NmGymError(f'constraint {self.constraint!r} needs a setup with a torque cap {TORQUE_CAP_SETUPS}, got {self.setup!r}')
-            _check(self, "cost_cap_fraction", lambda v: 0.0 < v <= 1.0, "in (0, 1]")
-        if self.constraint == "penalty":
-            _check(self, "cost_penalty", lambda v: v >= 0.0, ">= 0")
-        if self.constraint == "lagrangian":
-            _check(self, "cost_limit", lambda v: v >= 0.0, ">= 0")
-            _check(self, "lagrangian_init", lambda v: v >= 0.0, ">= 0")
-            _check(self, "lagrangian_lr", lambda v: v > 0.0, "> 0")
-            _check(self, "lagrangian_max", lambda v: v >= self.lagrangian_init, f">= lagrangian_init ({self.lagrangian_init})")
-            if self.lagrangian_source not in LAGRANGIAN_SOURCES:
-                raise NmGymError(f"lagrangian_source must be one of {LAGRANGIAN_SOURCES}, got {self.lagrangian_source!r}")
-            if self.lagrangian_source == "deterministic" and self.setup == "tasks":
-                raise NmGymError('lagrangian_source "deterministic" runs one task\'s episode; setup "tasks" draws a task per episode')
-        if self.setup not in SETUP_NAMES:
-            raise NmGymError(f"setup must be one of {SETUP_NAMES}, got {self.setup!r}")
-        if self.command_mode not in COMMAND_MODES:
-            raise NmGymError(f"command_mode must be one of {COMMAND_MODES}, got {self.command_mode!r}")
-        if not isinstance(self.env_kwargs, dict):
-            raise NmGymError(f"env_kwargs must be a JSON object of env keyword arguments, got {self.env_kwargs!r}")
-        if (self.setup == "tasks") != (self.env_id == TASKS_ENV_ID):
-            raise NmGymError(f'setup "tasks" and env_id {TASKS_ENV_ID!r} go together, got setup {self.setup!r} with env_id {self.env_id!r}')
-        if self.setup == "tasks":
-            from nm_gym.train.setups import check_tasks_env_kwargs
+        """Check every field's type and bounds, then the settings that depend on each other.
 
-            check_tasks_env_kwargs(self.env_kwargs)
-        else:
-            EnvParams.from_kwargs(self.env_kwargs)
-        if self.command_mode.startswith("nm-residual"):
-            _check(self, "nm_gain_rad_s_m3", lambda v: v >= 0.0, ">= 0")
-            _check(self, "nm_gain_fraction", lambda v: v > 0.0, "> 0")
-            if self.nm_base not in NM_BASES:
-                raise NmGymError(f"nm_base must be one of {NM_BASES}, got {self.nm_base!r}")
-            if self.nm_base == "search" and self.setup == "tasks":
-                raise NmGymError('nm_base "search" is one task\'s schedule; setup "tasks" recalibrates the base per task ("nm-p")')
-            if self.nm_base == "search" and self.nm_gain_rad_s_m3 <= 0.0 and not self.nm_base_file:
-                raise NmGymError('nm_base "search" needs nm_base_file, a results JSON of nm_gym.baselines.search')
-            if self.nm_base != "search" and self.nm_base_file:
-                raise NmGymError(f'nm_base_file is read by nm_base "search" only, got nm_base {self.nm_base!r}')
-            phase = (self.nm_phase_cos, self.nm_phase_sin)
-            if not all(isinstance(v, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v) for v in phase) or len(phase[0]) != len(phase[1]):
-                raise NmGymError(f"nm_phase_cos and nm_phase_sin must be lists of finite numbers of one length, got {self.nm_phase_cos!r}, {self.nm_phase_sin!r}")
-            if self.nm_phase_cos and self.setup == "tasks":
-                raise NmGymError("nm_phase_cos / nm_phase_sin shape one task's schedule; not with setup \"tasks\"")
-            if self.nm_base in ("nm-p*", "nm-p", "search") and self.setup not in TORQUE_CAP_SETUPS:
-                raise NmGymError(f'nm_base {self.nm_base!r} needs a setup with a torque cap {TORQUE_CAP_SETUPS}, got {self.setup!r}')
-            if self.setup == "tasks" and self.nm_base == "nm-3":
-                raise NmGymError('setup "tasks" recalibrates the base per task, which nm_base "nm-p*" and "nm-p" do (NM itself: "nm-p" with nm_power_p 0); got nm_base \'nm-3\'')
-            _check(self, "nm_power_p", lambda v: 0.0 <= v < 1.0, "in [0, 1)")
-            _check(self, "log_gain_step", lambda v: v > 0.0, "> 0")
-            _check(self, "log_gain_smoothing", lambda v: 0.0 < v <= 1.0, "in (0, 1]")
-            _check(self, "log_gain_min", lambda v: v <= 0.0, "<= 0")
-            _check(self, "log_gain_max", lambda v: v >= 0.0, ">= 0")
-        if self.vec_env not in ("dummy", "subproc"):
-            raise NmGymError(f'vec_env must be "dummy" or "subproc", got {self.vec_env!r}')
-        if self.activation not in ("tanh", "relu"):
-            raise NmGymError(f'activation must be "tanh" or "relu", got {self.activation!r}')
-        for name in ("total_timesteps", "n_envs", "batch_size", "n_eval_episodes", "torch_threads", "obs_phase_harmonics"):
-            _check(self, name, lambda v: v >= 1, ">= 1")
-        for name in ("eval_freq", "checkpoint_freq"):
-            _check(self, name, lambda v: v >= 0, ">= 0")
-        for name in ("learning_rate", "clip_obs", "clip_reward"):
-            _check(self, name, lambda v: v > 0.0, "> 0")
-        _check(self, "command_step_rad_s", lambda v: v >= 0.0, ">= 0")
-        _check(self, "gamma", lambda v: 0.0 < v <= 1.0, "in (0, 1]")
-        if not all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in self.net_arch):
-            raise NmGymError(f"net_arch must be a list of positive layer sizes, got {self.net_arch!r}")
-        check_device(self.device)
+        Raises:
+            NmGymError: naming the first bad field and its value.
+        """
+        hints = _hints(type(self))
+        for f in dataclasses.fields(self):
+            setattr(self, f.name, _checked(f, hints[f.name], getattr(self, f.name)))
+        if not _DEVICE.match(self.device):
+            raise NmGymError(f"device must be cpu, cuda, cuda:N, mps or auto, got {self.device!r}")
+        if not self.runs_dir.strip():
+            raise NmGymError(f"runs_dir must name a folder, got {self.runs_dir!r}")
+        if self.run_name and (not RUN_NAME_PATTERN.match(self.run_name) or self.run_name in (".", "..")):
+            raise NmGymError(
+                f"run_name must be one folder name of letters, digits, '.', '_', '-' (at most 100, not starting with '.'), got {self.run_name!r}"
+            )
+        if len(set(self.drop_obs_fields)) != len(self.drop_obs_fields):
+            raise NmGymError(f"drop_obs_fields names a field twice: {self.drop_obs_fields!r}")
+        if self.nm_power_p is None:
+            if self.env_id != MATCHED_TORQUE_ID:
+                raise NmGymError(
+                    f"nm_power_p none means the matched-torque task's NM-p*; {self.env_id} draws new tasks: give nm_power_p (the family recipe: 0.2)"
+                )
+            if self.nm_power_k is not None:
+                raise NmGymError(f"nm_power_k ({self.nm_power_k!r}) needs nm_power_p: NM-p*'s k goes with its own p")
+        if self.lagrangian_max < self.lagrangian_init:
+            raise NmGymError(
+                f"lagrangian_max must be >= lagrangian_init ({self.lagrangian_init!r}), got {self.lagrangian_max!r}"
+            )
 
-    def policy_name(self) -> str:
-        """The SB3 policy the model is built with."""
-        return "MlpPolicy"
-
-    def policy_kwargs(self) -> dict[str, Any]:
-        """``policy_kwargs`` of the SB3 model."""
-        import torch.nn as nn
-
-        return {
-            "net_arch": list(self.net_arch),
-            "activation_fn": {"tanh": nn.Tanh, "relu": nn.ReLU}[self.activation],
-            "log_std_init": self.log_std_init,
-        }
-
-    def algo_kwargs(self) -> dict[str, Any]:
-        """Keyword arguments of the SB3 algorithm's constructor (no env, policy, seed)."""
-        return {"learning_rate": self.learning_rate, "gamma": self.gamma, "batch_size": self.batch_size}
-
+    # -- JSON ----------------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict of all fields."""
-        return dataclasses.asdict(self)
+        """``{"format", "algo", every field}``, JSON-ready (what ``config.json`` holds)."""
+        return {"format": CONFIG_FORMAT, "algo": self.algo, **dataclasses.asdict(self)}
 
-    def save(self, path: str | Path) -> None:
-        """Write the config as JSON (indented, keys in field order)."""
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+    def replace(self, **changes: Any) -> TrainConfig:
+        """A validated copy with ``changes`` (field names; values checked as from JSON)."""
+        return config_from_dict({**self.to_dict(), **changes}, "changes")
 
+    @property
+    def uses_cost(self) -> bool:
+        """Training charges the cap as a cost (``constraint`` lagrangian or penalty): the env runs in ``limit_mode="cost"``."""
+        return self.constraint in COST_CONSTRAINTS
 
-@dataclass
-class PPOConfig(TrainConfig):
-    """PPO run; the extra fields are SB3 PPO's arguments of the same name.
-
-    Attributes:
-        n_steps: steps per env per rollout (the update sees ``n_steps * n_envs``).
-        n_epochs: passes over each rollout.
-        gae_lambda: GAE's lambda.
-        clip_range: PPO's ratio clip.
-        ent_coef: entropy bonus weight.
-        vf_coef: value loss weight.
-        max_grad_norm: gradient clip.
-        target_kl: early stop of the epochs at this KL (0: off).
-    """
-
-    algo: str = "ppo"
-    # The PPO protocol's recipe (train/agents/protocol): PPO-Lagrangian on the NM-p* residual, 100k steps.
-    constraint: str = "lagrangian"
-    nm_base: str = "nm-p*"
-    total_timesteps: int = 100_000
-    gamma: float = 0.995
-    batch_size: int = 400
-    log_std_init: float = -2.0
-    n_steps: int = 1200
-    n_epochs: int = 10
-    gae_lambda: float = 0.95
-    clip_range: float = 0.2
-    ent_coef: float = 0.0
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    target_kl: float = 0.0
-
-    def validate(self) -> None:
-        super().validate()
-        for name in ("n_steps", "n_epochs"):
-            _check(self, name, lambda v: v >= 1, ">= 1")
-        _check(self, "gae_lambda", lambda v: 0.0 <= v <= 1.0, "in [0, 1]")
-        for name in ("clip_range", "max_grad_norm"):
-            _check(self, name, lambda v: v > 0.0, "> 0")
-        for name in ("ent_coef", "vf_coef", "target_kl"):
-            _check(self, name, lambda v: v >= 0.0, ">= 0")
-
-    def policy_kwargs(self) -> dict[str, Any]:
-        kwargs = super().policy_kwargs()
-        kwargs["net_arch"] = {"pi": list(self.net_arch), "vf": list(self.net_arch)}
-        return kwargs
-
-    def algo_kwargs(self) -> dict[str, Any]:
-        return {
-            **super().algo_kwargs(),
-            "n_steps": self.n_steps,
-            "n_epochs": self.n_epochs,
-            "gae_lambda": self.gae_lambda,
-            "clip_range": self.clip_range,
-            "ent_coef": self.ent_coef,
-            "vf_coef": self.vf_coef,
-            "max_grad_norm": self.max_grad_norm,
-            "target_kl": self.target_kl if self.target_kl > 0 else None,
-            "use_sde": self.use_sde,
-            "sde_sample_freq": self.sde_sample_freq,
-        }
+    @property
+    def n_training_envs(self) -> int:
+        """Training envs stepped side by side (1 unless the algorithm has ``n_envs``)."""
+        return int(getattr(self, "n_envs", 1))
 
 
 @dataclass
-class SACConfig(TrainConfig):
-    """SAC run; the extra fields are SB3 SAC's arguments of the same name.
+class SB3Config(TrainConfig):
+    """Settings of Stable-Baselines3's gradient methods (PPO, SAC): envs, network, return normalisation."""
 
-    Attributes:
-        buffer_size: replay buffer capacity (transitions).
-        learning_starts: random steps before the first update.
-        tau: target network soft-update rate.
-        train_freq: env steps (per env) between updates.
-        gradient_steps: gradient steps per update (-1: as many as env steps).
-        ent_coef: entropy coefficient, a number or ``"auto"`` / ``"auto_<init>"``.
-        target_entropy: ``"auto"`` or a number.
-        save_replay_buffer: checkpoints include the replay buffer (so a resume keeps it).
-    """
-
-    algo: str = "sac"
-    total_timesteps: int = 100_000
-    eval_freq: int = 6_000
-    log_std_init: float = -3.0
-    learning_rate: float = 7.3e-4
-    buffer_size: int = 300_000
-    learning_starts: int = 2_000
-    tau: float = 0.02
-    train_freq: int = 8
-    gradient_steps: int = 8
-    ent_coef: str = "auto"
-    target_entropy: str = "auto"
-    save_replay_buffer: bool = True
+    n_envs: int = _opt(8, low=1, high=64)
+    """training envs stepped side by side, one policy call for all (env i seeded seed + i)"""
+    learning_rate: float = _opt(3e-4, low=0.0, high=1.0, open_low=True)
+    """Adam's step size"""
+    batch_size: int = _opt(400, low=2, high=10**6)
+    """the minibatch size (transitions)"""
+    gamma: float = _opt(0.995, low=0.0, high=1.0)
+    """discount factor (also the return scale of the reward normalisation)"""
+    net_arch: list[int] = field(default_factory=lambda: [64, 64], metadata=_meta(low=1, high=1024))
+    """hidden layer sizes of the actor and the critic (a JSON list, at most 8 layers)"""
+    activation: str = _opt("tanh", choices=ACTIVATIONS)
+    """activation of the hidden layers: tanh or relu"""
+    norm_reward: bool = True
+    """scale rewards by the running std of the discounted return (VecNormalize; observations are always normalised)"""
 
     def validate(self) -> None:
         super().validate()
-        _check(self, "buffer_size", lambda v: v >= 1, ">= 1")
-        _check(self, "learning_starts", lambda v: v >= 0, ">= 0")
-        _check(self, "tau", lambda v: 0.0 < v <= 1.0, "in (0, 1]")
-        _check(self, "train_freq", lambda v: v >= 1, ">= 1")
-        _check(self, "gradient_steps", lambda v: v == -1 or v >= 1, "-1 or >= 1")
-        if not self.ent_coef.startswith("auto") and not _is_number(self.ent_coef):
-            raise NmGymError(f'ent_coef must be a number, "auto" or "auto_<initial value>", got {self.ent_coef!r}')
-        if self.target_entropy != "auto" and not _is_number(self.target_entropy):
-            raise NmGymError(f'target_entropy must be a number or "auto", got {self.target_entropy!r}')
+        if len(self.net_arch) > 8:
+            raise NmGymError(f"net_arch has at most 8 layers, got {self.net_arch!r}")
 
-    def policy_kwargs(self) -> dict[str, Any]:
-        kwargs = super().policy_kwargs()
-        if not self.use_sde:
-            kwargs.pop("log_std_init")  # SAC's squashed Gaussian only takes it with gSDE
-        return kwargs
 
-    def algo_kwargs(self) -> dict[str, Any]:
-        return {
-            **super().algo_kwargs(),
-            "buffer_size": self.buffer_size,
-            "learning_starts": self.learning_starts,
-            "tau": self.tau,
-            "train_freq": self.train_freq,
-            "gradient_steps": self.gradient_steps,
-            "ent_coef": self.ent_coef if self.ent_coef.startswith("auto") else float(self.ent_coef),
-            "target_entropy": self.target_entropy if self.target_entropy == "auto" else float(self.target_entropy),
-            "use_sde": self.use_sde,
-            "sde_sample_freq": self.sde_sample_freq,
-        }
+@dataclass
+class PPOConfig(SB3Config):
+    """PPO (Schulman et al. 2017; SB3's PPO): the shipped family recipe, PPO-Lagrangian on the task family.
+
+    The defaults train ``train/agents/family``: NM-p at p = 0.2 with 0.95 x each task's
+    probe-calibrated k as the residual's base, the cost against 0.94 x the cap and the
+    joint speed limits, 8 envs x 300 steps per rollout, 300k steps, a checkpoint every 50k
+    (the experiment scores them on the validation tasks).
+    """
+
+    algo: ClassVar[str] = "ppo"
+
+    n_steps: int = _opt(300, low=1, high=100_000)
+    """steps per env per rollout (an update sees n_steps x n_envs transitions, at most 10**6)"""
+    n_epochs: int = _opt(10, low=1, high=1000)
+    """passes of minibatch updates over each rollout"""
+    gae_lambda: float = _opt(0.95, low=0.0, high=1.0)
+    """GAE's lambda (the bias-variance trade-off of the advantage estimate)"""
+    clip_range: float = _opt(0.2, low=0.0, high=10.0, open_low=True)
+    """PPO's probability-ratio clip"""
+    ent_coef: float = _opt(0.0, low=0.0, high=1e3)
+    """the entropy bonus weight in the loss"""
+    vf_coef: float = _opt(0.5, low=0.0, high=1e3)
+    """the value loss weight in the loss"""
+    max_grad_norm: float = _opt(0.5, low=0.0, high=1e6, open_low=True)
+    """the largest gradient norm of an update (clipped above)"""
+    log_std_init: float = _opt(-2.0, low=-20.0, high=5.0)
+    """initial log standard deviation of the Gaussian policy (-2: exploration noise 0.14 of the action range's half-width)"""
+
+    def validate(self) -> None:
+        super().validate()
+        if self.n_steps * self.n_envs > 10**6:
+            raise NmGymError(f"n_steps x n_envs must be at most 10**6 transitions, got {self.n_steps} x {self.n_envs}")
+
+
+@dataclass
+class SACConfig(SB3Config):
+    """SAC (Haarnoja et al. 2018; SB3's SAC, entropy coefficient tuned automatically) on the same action and observation."""
+
+    algo: ClassVar[str] = "sac"
+
+    total_timesteps: int = _opt(100_000, low=1, high=10**9)
+    """env steps to train for, over all envs (a resumed run counts the checkpoint's steps)"""
+    constraint: str = _opt("none", choices=CONSTRAINTS)
+    """how training handles the cap: none (the benchmark's own reward: crossing the cap ends the episode and costs 5 m), lagrangian (limit_mode cost, the reward r - lambda c, lambda updated per rollout) or penalty (the same cost at a fixed lambda = cost_penalty)"""
+    n_envs: int = _opt(1, low=1, high=64)
+    """training envs stepped side by side (env i seeded seed + i)"""
+    learning_rate: float = _opt(7.3e-4, low=0.0, high=1.0, open_low=True)
+    """Adam's step size (actor, critic and entropy coefficient)"""
+    batch_size: int = _opt(256, low=2, high=10**6)
+    """the minibatch size (transitions)"""
+    gamma: float = _opt(0.99, low=0.0, high=1.0)
+    """discount factor (also the return scale of the reward normalisation)"""
+    buffer_size: int = _opt(300_000, low=1, high=2_000_000)
+    """replay buffer capacity (transitions; saved with every checkpoint)"""
+    learning_starts: int = _opt(2_000, low=0, high=10**9)
+    """random-action steps before the first update"""
+    tau: float = _opt(0.02, low=0.0, high=1.0, open_low=True)
+    """target network soft-update rate"""
+    train_freq: int = _opt(8, low=1, high=10**6)
+    """env steps (per env) between updates"""
+    gradient_steps: int = _opt(8, low=-1, high=10_000)
+    """gradient steps per update (-1: as many as env steps)"""
+
+    def validate(self) -> None:
+        super().validate()
+        if self.gradient_steps == 0:
+            raise NmGymError("gradient_steps must be -1 or >= 1, got 0")
 
 
 @dataclass
 class ARSConfig(TrainConfig):
-    """ARS run (Augmented Random Search, Mania, Guy & Recht 2018; sb3-contrib's ``ARS``).
+    """ARS (augmented random search, Mania, Guy & Recht 2018; sb3-contrib's ARS): the shipped matched-torque recipe.
 
-    ARS perturbs the policy's parameters ``theta`` along ``n_delta`` random directions
-    ``delta_i``, runs one *deterministic* episode of each ``theta +- delta_std delta_i``, and
-    steps along the ``n_top`` best directions' return differences, scaled by their return
-    std. No action noise: the episodes it learns from are those of the policies it
-    evaluates, so a constraint needs no margin for exploration noise. The env is
-    deterministic, so one episode per candidate is its exact return (``n_envs`` 1).
-
-    The extra fields are sb3-contrib ARS's arguments of the same name; ``learning_rate``
-    is its step size.
-
-    Attributes:
-        policy: ``"linear"`` (a linear map of the normalised observation, ARS's own) or
-            ``"mlp"`` (``net_arch`` / ``activation``), :data:`ARS_POLICIES`.
-        with_bias: the policy has a bias (the linear policy's constant action).
-        n_delta: random directions per update (the update runs ``2 n_delta`` episodes).
-        n_top: best directions used in the update (<= ``n_delta``).
-        delta_std: the perturbation's scale (parameter units, > 0).
-        zero_policy: start from all-zero parameters (the residual's base).
-        lr_schedule: ``"constant"`` or ``"linear"`` (the step size falls linearly from
-            ``learning_rate`` to 0 over ``total_timesteps``, so the last updates barely move
-            the final policy), :data:`LR_SCHEDULES`.
-        feasible_steps: > 0: after each update the new policy's own deterministic training
-            episode must keep the constraint (no episode cost, no limit end), else the step
-            is halved, up to this many times, then dropped
-            (:class:`nm_gym.train.random_search.FeasibleStepARS`); 0: sb3-contrib's ARS.
+    Each update runs one deterministic episode of each of ``2 n_delta`` perturbed linear
+    policies ``theta +- delta_std delta_i`` and steps ``theta`` along their return
+    differences; no action noise, so the constraint is paid by the policies it evaluates.
+    One env (the benchmark is deterministic: one episode is a candidate's exact return).
+    The defaults train ``train/agents/matched_torque``: the NM-p* residual at 0.95 x k*,
+    log-gain smoothing 0.2, 13 inputs (det J, the phase's harmonics 1..4, laps, time
+    left, ramp, running peak torque), the cap as a fixed penalty of 20 m per unit of excess
+    over 0.98 x cap, feasibility-checked steps (3 halvings), 1.6M steps.
     """
 
-    algo: str = "ars"
-    constraint: str = "penalty"
-    nm_base: str = "nm-p*"
-    nm_gain_fraction: float = 0.95
-    cost_cap_fraction: float = 0.98
-    log_gain_smoothing: float = 0.2
-    obs_phase_harmonics: int = 4
-    drop_obs_fields: list[str] = field(default_factory=lambda: list(ARS_DROP_OBS_FIELDS))
-    n_envs: int = 1
-    norm_reward: bool = False
-    total_timesteps: int = 1_200_000
-    eval_freq: int = 24_000
-    checkpoint_freq: int = 200_000
-    learning_rate: float = 0.01
-    policy: str = "linear"
-    with_bias: bool = True
-    n_delta: int = 8
-    n_top: int = 8
-    delta_std: float = 0.005
-    zero_policy: bool = True
-    lr_schedule: str = "constant"
-    feasible_steps: int = 0
+    algo: ClassVar[str] = "ars"
+
+    env_id: str = _opt(MATCHED_TORQUE_ID, choices=BENCHMARK_IDS)
+    """the benchmark to train on: nm_gym/PA10MatchedTorque-v1 (the study's circle under CS-1's peak torque) or nm_gym/PA10PathFamily-v1 (a new task every episode)"""
+    total_timesteps: int = _opt(1_600_000, low=1, high=10**9)
+    """env steps to train for (a resumed run counts the checkpoint's steps)"""
+    checkpoint_freq: int = _opt(200_000, low=0, high=10**9)
+    """env steps between checkpoints (RUN/checkpoints/STEPS/: an agent plus the learner state that --resume needs), taken at the first update boundary past each multiple; 0: none"""
+    nm_power_p: float | None = _opt(None, low=0.0, high=0.99)
+    """exponent p of the residual's base command c = k sgn(det J) |det J|^(1-p) (0 is NM, study eq. 8); none: the matched-torque task's NM-p* from nm_gym.references (p and k written into the run's config when training starts)"""
+    log_gain_smoothing: float = _opt(0.2, low=0.0, high=1.0, open_low=True)
+    """fraction of its distance to the action's target that l moves per step, before the log_gain_step limit (a first-order low pass)"""
+    drop_obs_fields: list[str] = field(
+        default_factory=lambda: list(ARS_DROP_OBS_FIELDS), metadata=_meta(choices=tuple(OBS_INDEX))
+    )
+    """base observation fields the agent does not see (names of nm_gym.envs.circle_tracking.OBSERVATION_FIELDS, as a JSON list)"""
+    obs_phase_harmonics: int = _opt(4, low=1, high=16)
+    """J: the agent sees the path phase's harmonics cos(j q*), sin(j q*) for j = 1..J (J > 1 appends 2..J to the env's j = 1)"""
+    constraint: str = _opt("penalty", choices=CONSTRAINTS)
+    """how training handles the cap: none (the benchmark's own reward: crossing the cap ends the episode and costs 5 m) or penalty (limit_mode cost, the reward r - cost_penalty c); ARS has no rollouts to update a Lagrange multiplier from"""
+    cost_cap_fraction: float = _opt(0.98, low=0.0, high=1.0, open_low=True)
+    """penalty: the cost charges the running peak joint torque above this fraction of the cap and the joint speeds above this fraction of their limits"""
+    learning_rate: float = _opt(0.01, low=0.0, high=1.0, open_low=True)
+    """ARS's step size (divided by n_top x the std of the candidates' returns)"""
+    n_delta: int = _opt(8, low=1, high=1024)
+    """random directions per update (the update runs 2 n_delta episodes)"""
+    n_top: int = _opt(8, low=1, high=1024)
+    """best directions used by the update (at most n_delta)"""
+    delta_std: float = _opt(0.005, low=0.0, high=10.0, open_low=True)
+    """the perturbation's scale (parameter units)"""
+    feasible_steps: int = _opt(3, low=0, high=20)
+    """after each update the new policy's own deterministic episode must keep the constraint, else the step is halved, up to this many times, then dropped (FeasibleStepARS); 0: sb3-contrib's ARS"""
 
     def validate(self) -> None:
         super().validate()
-        if self.policy not in ARS_POLICIES:
-            raise NmGymError(f"policy must be one of {tuple(ARS_POLICIES)}, got {self.policy!r}")
         if self.constraint == "lagrangian":
-            raise NmGymError('ARS takes constraint "none" or "penalty" (a fixed multiplier); "lagrangian" updates it from stochastic rollouts ARS does not have')
-        if self.norm_reward:
-            raise NmGymError("norm_reward must be false for ARS: it ranks raw episode returns (a running reward scale would change them between candidates)")
-        if self.n_envs != 1:
-            raise NmGymError(f"n_envs must be 1 for ARS (one deterministic episode per candidate), got {self.n_envs!r}")
-        if self.use_sde:
-            raise NmGymError("use_sde is a stochastic policy's exploration; ARS explores in parameter space")
-        for name in ("n_delta", "n_top"):
-            _check(self, name, lambda v: v >= 1, ">= 1")
-        _check(self, "n_top", lambda v: v <= self.n_delta, f"<= n_delta ({self.n_delta})")
-        _check(self, "delta_std", lambda v: v > 0.0, "> 0")
-        if isinstance(self.feasible_steps, bool) or not isinstance(self.feasible_steps, int) or self.feasible_steps < 0:
-            raise NmGymError(f"feasible_steps must be an integer >= 0, got {self.feasible_steps!r}")
-        if self.lr_schedule not in LR_SCHEDULES:
-            raise NmGymError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
-
-    def policy_name(self) -> str:
-        return ARS_POLICIES[self.policy]
-
-    def policy_kwargs(self) -> dict[str, Any]:
-        if self.policy == "linear":
-            return {"with_bias": self.with_bias}
-        kwargs = super().policy_kwargs()
-        kwargs.pop("log_std_init")  # a deterministic policy: no action noise
-        return {**kwargs, "with_bias": self.with_bias}
-
-    def algo_kwargs(self) -> dict[str, Any]:
-        from stable_baselines3.common.utils import LinearSchedule
-
-        return {
-            "learning_rate": LinearSchedule(self.learning_rate, 0.0, 1.0) if self.lr_schedule == "linear" else self.learning_rate,
-            "n_delta": self.n_delta,
-            "n_top": self.n_top,
-            "delta_std": self.delta_std,
-            "zero_policy": self.zero_policy,
-            "feasible_steps": self.feasible_steps,
-        }
-
-
-def _check(config: TrainConfig, name: str, ok: typing.Callable[[float], bool], want: str) -> None:
-    """Raise :class:`NmGymError` unless field ``name`` is a finite number with ``ok(value)``."""
-    value = getattr(config, name)
-    number = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if not number or not ok(value):
-        raise NmGymError(f"{name} must be {want}, got {value!r}")
-
-
-def _is_number(text: str) -> bool:
-    try:
-        return math.isfinite(float(text))
-    except ValueError:
-        return False
-
-
-def check_device(device: str) -> str:
-    """``device`` if torch knows it (``"auto"`` too), else :class:`NmGymError` naming it."""
-    if device == "auto":
-        return device
-    import torch
-
-    try:
-        torch.device(device)
-    except (RuntimeError, TypeError) as exc:
-        raise NmGymError(f'device must be a torch device such as "cpu", "cuda", "cuda:0" or "auto", got {device!r}') from exc
-    return device
+            raise NmGymError(
+                'ARS takes constraint "none" or "penalty": "lagrangian" updates its multiplier from rollouts ARS does not have'
+            )
+        if self.n_top > self.n_delta:
+            raise NmGymError(f"n_top must be <= n_delta ({self.n_delta}), got {self.n_top!r}")
 
 
 CONFIG_CLASSES: dict[str, type[TrainConfig]] = {"ppo": PPOConfig, "sac": SACConfig, "ars": ARSConfig}
@@ -569,113 +368,240 @@ CONFIG_CLASSES: dict[str, type[TrainConfig]] = {"ppo": PPOConfig, "sac": SACConf
 
 def config_class(algo: str) -> type[TrainConfig]:
     """The config dataclass of ``algo`` (``"ppo"``, ``"sac"`` or ``"ars"``)."""
-    try:
-        return CONFIG_CLASSES[algo]
-    except KeyError:
-        raise NmGymError(f"algo must be one of {sorted(CONFIG_CLASSES)}, got {algo!r}") from None
+    if algo not in CONFIG_CLASSES:
+        raise NmGymError(f"algo must be one of {sorted(CONFIG_CLASSES)}, got {algo!r}")
+    return CONFIG_CLASSES[algo]
 
 
-def config_from_dict(data: dict[str, Any]) -> TrainConfig:
-    """Rebuild a config from :meth:`TrainConfig.to_dict` output (e.g. a run's ``config.json``).
+# -- strict field values ---------------------------------------------------------------------------
+_HINTS: dict[str, dict[str, Any]] = {}
+_HELP: dict[str, dict[str, str]] = {}
+
+
+def _hints(cls: type[TrainConfig]) -> dict[str, Any]:
+    key = f"{cls.__module__}.{cls.__qualname__}"
+    if key not in _HINTS:
+        _HINTS[key] = typing.get_type_hints(cls)
+    return _HINTS[key]
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _checked(f: dataclasses.Field[Any], hint: Any, value: Any) -> Any:
+    """``value`` of field ``f`` checked against its type (strictly, as from JSON) and its bounds or choices."""
+    name, meta = f.name, f.metadata
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    optional = origin in (typing.Union, types.UnionType) and type(None) in args
+    if optional:
+        if value is None:
+            return None
+        hint = next(a for a in args if a is not type(None))
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise NmGymError(f"{name} must be true or false, got {value!r} ({type(value).__name__})")
+        return value
+    if hint is int:
+        if not _is_int(value):
+            raise NmGymError(f"{name} must be an integer, got {value!r} ({type(value).__name__})")
+        _bounds(name, value, meta)
+        return value
+    if hint is float:
+        if not (_is_int(value) or isinstance(value, float)) or not math.isfinite(value):
+            raise NmGymError(f"{name} must be a finite number, got {value!r} ({type(value).__name__})")
+        _bounds(name, float(value), meta)
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise NmGymError(f"{name} must be a string, got {value!r} ({type(value).__name__})")
+        if meta.get("choices") and value not in meta["choices"]:
+            raise NmGymError(f"{name} must be one of {list(meta['choices'])}, got {value!r}")
+        return value
+    if origin is list:
+        (item,) = args
+        if not isinstance(value, list):
+            raise NmGymError(f"{name} must be a JSON list, got {value!r} ({type(value).__name__})")
+        if item is str:
+            if not all(isinstance(v, str) for v in value):
+                raise NmGymError(f"{name} must be a list of strings, got {value!r}")
+            unknown = [v for v in value if meta.get("choices") and v not in meta["choices"]]
+            if unknown:
+                raise NmGymError(f"{name}: unknown {unknown}; known: {list(meta['choices'])}")
+        elif item is int:
+            if not all(_is_int(v) for v in value):
+                raise NmGymError(f"{name} must be a list of integers, got {value!r}")
+            for v in value:
+                _bounds(name, v, meta)
+        return list(value)
+    raise NmGymError(f"{name}: unsupported field type {hint!r}")  # pragma: no cover (a new field of another type)
+
+
+def _bounds(name: str, value: float, meta: Mapping[str, Any]) -> None:
+    low, high, open_low = meta.get("low"), meta.get("high"), meta.get("open_low", False)
+    if low is not None and (value <= low if open_low else value < low):
+        raise NmGymError(f"{name} must be {'>' if open_low else '>='} {low:g}, got {value!r}")
+    if high is not None and value > high:
+        raise NmGymError(f"{name} must be <= {high:g}, got {value!r}")
+
+
+def config_from_dict(data: Any, where: str = "config") -> TrainConfig:
+    """A validated config from its JSON form (:meth:`TrainConfig.to_dict`; missing fields take the defaults).
+
+    Args:
+        data: the parsed JSON object; ``"algo"`` picks the class.
+        where: what the data came from, for the messages (e.g. a file name).
 
     Raises:
-        NmGymError: unknown algo or unknown field.
+        NmGymError: not an object, an unknown algo, format or field, or a bad value, naming ``where``.
     """
-    cls = config_class(str(data.get("algo", "")))
+    if not isinstance(data, dict):
+        raise NmGymError(f"{where}: a config must be a JSON object, got {type(data).__name__}")
+    body = dict(data)
+    fmt = body.pop("format", CONFIG_FORMAT)
+    if fmt != CONFIG_FORMAT:
+        raise NmGymError(f"{where}: config format must be {CONFIG_FORMAT}, got {fmt!r}")
+    algo = body.pop("algo", None)
+    try:
+        cls = config_class(algo)  # type: ignore[arg-type]
+    except NmGymError as exc:
+        raise NmGymError(f"{where}: {exc}") from None
     names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
+    unknown = sorted(set(body) - names)
     if unknown:
-        raise NmGymError(f"unknown {cls.__name__} field(s) {unknown}")
-    return cls(**data)
+        raise NmGymError(f"{where}: unknown {cls.__name__} field(s) {unknown}")
+    config = cls()
+    for name, value in body.items():
+        setattr(config, name, value)
+    try:
+        config.validate()
+    except NmGymError as exc:
+        raise NmGymError(f"{where}: {exc}") from None
+    return config
+
+
+def read_json_file(path: str | Path, what: str) -> Any:
+    """A JSON file's value, refused (naming the file) when missing, larger than 1 MB, nested too deep or malformed."""
+    p = Path(path)
+    try:
+        if p.stat().st_size > MAX_CONFIG_BYTES:
+            raise NmGymError(f"{what} {str(p)!r} is larger than {MAX_CONFIG_BYTES} bytes")
+        return json.loads(p.read_text())
+    except OSError as exc:
+        raise NmGymError(f"{what} {str(p)!r} cannot be read: {exc}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
+        raise NmGymError(f"{what} {str(p)!r} is not valid JSON: {type(exc).__name__}: {str(exc)[:200]}") from None
 
 
 def load_config(path: str | Path) -> TrainConfig:
-    """Read a ``config.json`` written by :meth:`TrainConfig.save`."""
-    return config_from_dict(json.loads(Path(path).read_text()))
+    """A run's or an agent's ``config.json``, strictly validated.
 
-
-def _parse_bool(text: str) -> bool:
-    low = text.strip().lower()
-    if low in ("1", "true", "yes", "on"):
-        return True
-    if low in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected true/false, got {text!r}")
-
-
-def _parse_json(text: str) -> Any:
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise argparse.ArgumentTypeError(f"expected JSON, got {text!r}: {exc}") from exc
-
-
-def _arg_type(hint: Any) -> Any:
-    origin = typing.get_origin(hint) or hint
-    if origin is bool:
-        return _parse_bool
-    if origin in (dict, list, tuple):
-        return _parse_json
-    return origin
-
-
-def build_parser(cls: type[TrainConfig], description: str = "") -> argparse.ArgumentParser:
-    """An argparse parser with one ``--field-name`` option per field of ``cls``.
-
-    Defaults are left unset (``argparse.SUPPRESS``), so the parsed namespace holds only
-    the options given on the command line. ``--resume PATH`` is added as well.
+    Raises:
+        NmGymError: naming the file and the bad field.
     """
-    parser = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    hints = typing.get_type_hints(cls)
-    defaults = cls()
+    return config_from_dict(read_json_file(path, "config"), str(path))
+
+
+def make_config(algo: str, overrides: Mapping[str, Any] | None = None) -> TrainConfig:
+    """The algorithm's defaults (the shipped recipe) with ``overrides`` (JSON-typed values), validated."""
+    return config_from_dict({"algo": algo, **dict(overrides or {})}, "config")
+
+
+# -- --help from the field docstrings --------------------------------------------------------------
+def field_help(cls: type[TrainConfig]) -> dict[str, str]:
+    """``{field: help text}``: the string literal under each field in the class body (the nearest class's wins).
+
+    Read from the source, as tyro reads CleanRL's ``Args``; cached per class.
+    """
+    key = f"{cls.__module__}.{cls.__qualname__}"
+    if key in _HELP:
+        return _HELP[key]
+    out: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not (isinstance(klass, type) and issubclass(klass, TrainConfig)):
+            continue
+        tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        body = tree.body[0].body  # type: ignore[attr-defined]
+        for node, nxt in itertools.pairwise(body):
+            if (
+                isinstance(node, ast.AnnAssign)
+                and isinstance(node.target, ast.Name)
+                and isinstance(nxt, ast.Expr)
+                and isinstance(nxt.value, ast.Constant)
+                and isinstance(nxt.value.value, str)
+            ):
+                out[node.target.id] = " ".join(nxt.value.value.split())
+    _HELP[key] = out
+    return out
+
+
+def option_name(field_name: str) -> str:
+    """``--field-name`` of a field."""
+    return "--" + field_name.replace("_", "-")
+
+
+def _cli_value(hint: Any, text: str) -> Any:
+    """A command-line string as the JSON-typed value of a field of type ``hint`` (checked strictly afterwards)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if type(None) in args:
+        if text.strip().lower() in ("none", "null"):
+            return None
+        hint = next(a for a in args if a is not type(None))
+        origin = typing.get_origin(hint)
+    if hint is bool:
+        low = text.strip().lower()
+        if low not in ("true", "false"):
+            raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+        return low == "true"
+    if hint is int:
+        if not re.fullmatch(r"\s*[+-]?\d{1,30}\s*", text):
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}")
+        return int(text)
+    if hint is float:
+        try:
+            return float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if origin is list:
+        try:
+            value = json.loads(text)
+        except (json.JSONDecodeError, RecursionError):
+            raise argparse.ArgumentTypeError(f"expected a JSON list, got {text!r}") from None
+        if not isinstance(value, list):
+            raise argparse.ArgumentTypeError(f'expected a JSON list such as ["a", "b"] or [64, 64], got {text!r}')
+        return value
+    return text
+
+
+def add_config_options(parser: argparse.ArgumentParser, cls: type[TrainConfig], skip: Sequence[str] = ()) -> None:
+    """One ``--field-name`` option per field of ``cls``, its help the field's docstring and default (unset values stay absent)."""
+    hints, helps, defaults = _hints(cls), field_help(cls), cls()
     for f in dataclasses.fields(cls):
-        if f.name in ("algo", "resume_from"):
+        if f.name in skip:
             continue
         hint = hints[f.name]
         default = getattr(defaults, f.name)
         parser.add_argument(
-            f"--{f.name.replace('_', '-')}",
+            option_name(f.name),
             dest=f.name,
-            type=_arg_type(hint),
+            type=functools.partial(_cli_value, hint),
             default=argparse.SUPPRESS,
-            help=f"(default: {json.dumps(default)})",
+            metavar=_metavar(hint, f),
+            help=f"{helps.get(f.name, '')} (default: {json.dumps(default)})".replace("%", "%%"),
         )
-    parser.add_argument(
-        "--resume",
-        dest="resume",
-        default=argparse.SUPPRESS,
-        help="continue training from this checkpoint .zip (its run's config.json and VecNormalize stats)",
-    )
-    return parser
 
 
-def parse_overrides(algo: str, argv: Sequence[str] | None = None) -> tuple[dict[str, Any], str | None]:
-    """The config fields given on the command line, and the ``--resume`` checkpoint.
-
-    Args:
-        algo: ``"ppo"`` or ``"sac"`` (picks the fields that are options).
-        argv: the arguments (``None``: ``sys.argv[1:]``).
-
-    Returns:
-        ``(overrides, resume)``: ``{field: value}`` for the options given, and the path
-        of ``--resume`` (``None`` if not given).
-    """
-    cls = config_class(algo)
-    ns = vars(build_parser(cls, f"Train {algo.upper()} on {nm_gym.ENV_ID}").parse_args(argv))
-    resume = ns.pop("resume", None)
-    return ns, resume
+def _metavar(hint: Any, f: dataclasses.Field[Any]) -> str:
+    if f.metadata.get("choices") and hint is str:
+        return "{" + ",".join(f.metadata["choices"]) + "}"
+    args = typing.get_args(hint)
+    base = next((a for a in args if a is not type(None)), hint) if args and type(None) in args else hint
+    name = {bool: "true|false", int: "INT", float: "X", str: "TEXT"}.get(base, "JSON")
+    return f"{name}|none" if type(None) in args else name
 
 
-def make_config(algo: str, overrides: dict[str, Any] | None = None, base: TrainConfig | None = None) -> TrainConfig:
-    """A validated config of ``algo``: ``base`` (or the defaults) with ``overrides`` applied.
-
-    Raises:
-        NmGymError: unknown field or invalid value.
-    """
-    cls = config_class(algo)
-    data = base.to_dict() if base is not None else {}
-    data.update(overrides or {})
-    data["algo"] = algo
-    config = config_from_dict(data) if data else cls()
-    config.validate()
-    return config
+def config_from_namespace(cls: type[TrainConfig], values: Mapping[str, Any]) -> dict[str, Any]:
+    """The config fields among parsed ``values`` (the options given on the command line)."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    return {k: v for k, v in values.items() if k in names}

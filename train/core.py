@@ -1,336 +1,339 @@
-"""Training loop shared by ``nm_gym.train.ppo``, ``nm_gym.train.sac`` and ``nm_gym.train.run``.
+"""Training: ``nm-gym train --algo ppo|sac|ars [--option value ...]`` and ``nm-gym train --resume CHECKPOINT``.
 
-A run lives in ``<runs_dir>/<env>__<algo>__<seed>__<unix time>/`` (the env id with
-``/`` replaced by ``-``)::
+The one way to start training. The options are the fields of the algorithm's config
+(:mod:`nm_gym.train.config`, ``nm-gym train --algo ars --help`` lists them with their
+help); the defaults are the shipped recipes. Everything is validated before the run
+directory is created, and a failure while the run is set up removes it again.
 
-    config.json           the resolved TrainConfig (set-up caps included)
-    model.zip             final model          vecnormalize.pkl       its VecNormalize stats
-    best_model.zip        best eval return     best_vecnormalize.pkl  its stats
-    best_safe_model.zip   farthest eval that kept every limit (+ best_safe_vecnormalize.pkl, best_safe.json)
-    checkpoints/          model_<n>_steps.zip + model_vecnormalize_<n>_steps.pkl (+ SAC replay buffer)
-    monitor/<i>.monitor.csv   training episodes with the episode metrics (Monitor info_keywords)
-    eval/evaluations.npz  EvalCallback's log     eval/metrics.json  episode metrics per evaluation
-    tb/                   TensorBoard logs     summary.json  wall time, steps, last evaluation
-    lagrangian.json       constraint "lagrangian": multiplier and mean episode cost per rollout
+A run lives in ``RUNS_DIR/RUN_NAME/``::
+
+    config.json                  the resolved config (the base's numbers written in)
+    policy.pt, obs_stats.npz     the final model, an agent (nm_gym.train.agent)
+    learner.pt, learner.json     the final learner state (optimisers, step count, multiplier, ...)
+    checkpoints/STEPS/           the same five files at a rollout boundary (every checkpoint_freq steps)
+    monitor/I.monitor.csv        the training episodes (episode metrics, limit flags, episode cost)
+    lagrangian.json              constraint lagrangian: the multiplier and the mean episode cost per rollout
+    summary.json                 wall time, steps, steps/s
+    tb/                          TensorBoard logs (--tensorboard true)
+
+A checkpoint holds the whole learner state, none of it pickled: the policy's and the
+optimisers' state dicts (``torch.load(weights_only=True)``), the observation and return
+statistics (``.npz``), the step and update counts and the Lagrange multiplier (JSON),
+SAC's replay buffer (``.npz``). ``--resume`` rebuilds the model from the checkpoint's config
+and loads that state into it, in a new run directory; the step count carries on, so
+``--total-timesteps`` is the total including the checkpoint's steps.
 """
 
 from __future__ import annotations
 
-import functools
+import argparse
+import dataclasses
 import json
-import re
+import os
+import shutil
+import sys
 import time
-import zipfile
-from collections.abc import Callable
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback
-from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.utils import set_random_seed
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
-from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
+from stable_baselines3.common.vec_env import VecNormalize
 
-import nm_gym  # noqa: F401  # registers the env
 from nm_gym.envs.circle_tracking import EPISODE_METRICS, LIMIT_FLAGS
 from nm_gym.errors import NmGymError
-from nm_gym.model import JOINT_SPEED_LIMITS_RAD_S
-from nm_gym.params import EnvParams
-from nm_gym.train.config import COST_CONSTRAINTS, TrainConfig, load_config, make_config
-from nm_gym.train.random_search import FeasibleStepARS
-from nm_gym.train.setups import cap_of, matched_torque_env_kwargs, setup_env_kwargs, tasks_base_kwargs
-from nm_gym.train.wrappers import wrap_env
+from nm_gym.outputs import atomic_write_text, check_output_dir
+from nm_gym.train.agent import (
+    AGENT_FILES,
+    CONFIG_FILE,
+    POLICY_FILE,
+    STATS_FILE,
+    ObsStats,
+    agent_spaces,
+    policy_spec,
+    read_weights,
+    save_agent,
+)
+from nm_gym.train.ars import FeasibleStepARS
+from nm_gym.train.config import (
+    CONFIG_CLASSES,
+    ARSConfig,
+    PPOConfig,
+    SACConfig,
+    TrainConfig,
+    add_config_options,
+    config_from_dict,
+    config_from_namespace,
+    load_config,
+    read_json_file,
+)
+from nm_gym.train.envs import make_vec_env, normalize
+from nm_gym.train.lagrangian import LagrangeMultiplier, LagrangianCallback
+from nm_gym.train.residual import resolve_base
 
-# "ars": sb3-contrib's ARS, with the optional feasibility-checked step (feasible_steps 0: ARS itself).
-ALGOS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC, "ars": FeasibleStepARS}
-
-# Episode figures and limit flags the Monitor records (and the callbacks log): env info keys.
-INFO_KEYWORDS = (*EPISODE_METRICS, *LIMIT_FLAGS)
-
-# The eval env's seed offset from the run's seed (training env i uses seed + i).
-EVAL_SEED_OFFSET = 10_000
+LEARNER_WEIGHTS, LEARNER_FILE, REPLAY_FILE = "learner.pt", "learner.json", "replay_buffer.npz"
+CHECKPOINTS_DIR = "checkpoints"
+LEARNER_FORMAT = 1
+# What --resume may change: bookkeeping, never the task or the recipe.
+RESUMABLE_FIELDS: tuple[str, ...] = (
+    "total_timesteps",
+    "runs_dir",
+    "run_name",
+    "checkpoint_freq",
+    "device",
+    "torch_threads",
+    "tensorboard",
+    "progress_bar",
+    "verbose",
+)
+# SAC's replay buffer arrays (stable_baselines3.common.buffers.ReplayBuffer).
+_REPLAY_ARRAYS: tuple[str, ...] = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 
 
 def run_dir_name(config: TrainConfig) -> str:
-    """``<env>__<algo>__<seed>__<unix time>`` (CleanRL's run name), env id with ``/`` -> ``-``."""
+    """``BENCHMARK__ALGO__SEED__UNIXTIME`` (CleanRL's run name), the id's ``/`` as ``-``."""
     return f"{config.env_id.replace('/', '-')}__{config.algo}__{config.seed}__{int(time.time())}"
 
 
-def _new_run_dir(config: TrainConfig) -> Path:
-    base = Path(config.runs_dir) / (config.run_name or run_dir_name(config))
-    path, i = base, 1
-    while path.exists():  # two runs started in the same second
-        path = base.with_name(f"{base.name}_{i}")
-        i += 1
+def new_run_dir(config: TrainConfig) -> Path:
+    """Create the run's directory: ``runs_dir/run_name`` (refused if it exists), or a generated name (a suffix if taken).
+
+    Raises:
+        NmGymError: a named run directory that exists, or a runs folder that cannot be written.
+    """
+    check_output_dir("runs_dir", config.runs_dir)
+    root = Path(config.runs_dir)
+    if config.run_name:
+        path = root / config.run_name
+        if path.exists():
+            raise NmGymError(f"run directory {str(path)!r} exists; choose another --run-name")
+    else:
+        base = root / run_dir_name(config)
+        path, i = base, 1
+        while path.exists():  # two runs started in the same second
+            path, i = base.with_name(f"{base.name}_{i}"), i + 1
     path.mkdir(parents=True)
     return path
 
 
-def resolve_config(config: TrainConfig) -> TrainConfig:
-    """A copy of ``config`` whose ``env_kwargs`` are the set-up's, resolved (caps measured).
-
-    ``"nm-residual"`` with ``nm_gain_rad_s_m3`` 0 also gets its gain: ``nm_gain_fraction``
-    x NM-3's calibrated ``b`` in the resolved env kwargs (``nm_base="nm-p*"``: x NM-p*'s
-    ``k``, and ``nm_power_p`` = ``p*``; ``"nm-p"``: x the ``k`` of NM-p at ``nm_power_p``
-    calibrated to the cap; ``"search"``: x the ``k`` of the search's best schedule in
-    ``nm_base_file``, with its ``p`` and phase terms). Set-up ``tasks``: the same on the
-    study's task (CS-1's cap) in the family's base physics, for the record: each task's
-    gain is set on reset.
-    """
-    env_kwargs = setup_env_kwargs(config.setup, config.env_kwargs)
-    overrides: dict[str, Any] = {"env_kwargs": env_kwargs}
-    if config.command_mode.startswith("nm-residual") and config.nm_gain_rad_s_m3 <= 0.0:
-        from nm_gym.train.references import nm_case, nm_power_gain, nm_power_star
-
-        # Set-up "tasks": the study's task in the family's base physics gives p* and the recorded gain; k per task at reset.
-        capped = matched_torque_env_kwargs(tasks_base_kwargs(env_kwargs)) if config.setup == "tasks" else env_kwargs
-        if config.nm_base == "search":
-            from nm_gym.baselines.search import best_schedule
-
-            k, p, a, b = best_schedule(config.nm_base_file)
-            overrides.update(nm_gain_rad_s_m3=config.nm_gain_fraction * k, nm_power_p=p, nm_phase_cos=a, nm_phase_sin=b)
-        elif config.nm_base == "nm-p":
-            overrides["nm_gain_rad_s_m3"] = config.nm_gain_fraction * nm_power_gain(capped, config.nm_power_p)
-        elif config.nm_base == "nm-p*":
-            p, k, _ = nm_power_star(capped)
-            overrides["nm_power_p"], overrides["nm_gain_rad_s_m3"] = p, config.nm_gain_fraction * k
-        else:
-            overrides["nm_gain_rad_s_m3"] = config.nm_gain_fraction * nm_case("NM-3", env_kwargs)[0]
-    return make_config(config.algo, overrides, base=config)
+def build_model(config: TrainConfig, venv: VecNormalize, run_dir: Path | None) -> BaseAlgorithm:
+    """The config's learner on ``venv``, as the shipped recipes build it."""
+    name, policy_kwargs = policy_spec(config)
+    common: dict[str, Any] = {
+        "policy_kwargs": policy_kwargs,
+        "seed": config.seed,
+        "device": config.device,
+        "verbose": config.verbose,
+        "tensorboard_log": str(run_dir / "tb") if config.tensorboard and run_dir is not None else None,
+    }
+    if isinstance(config, PPOConfig):
+        return PPO(
+            name, venv, learning_rate=config.learning_rate, n_steps=config.n_steps, batch_size=config.batch_size,
+            n_epochs=config.n_epochs, gamma=config.gamma, gae_lambda=config.gae_lambda, clip_range=config.clip_range,
+            ent_coef=config.ent_coef, vf_coef=config.vf_coef, max_grad_norm=config.max_grad_norm, **common,
+        )  # fmt: skip
+    if isinstance(config, SACConfig):
+        return SAC(
+            name, venv, learning_rate=config.learning_rate, buffer_size=config.buffer_size, learning_starts=config.learning_starts,
+            batch_size=config.batch_size, tau=config.tau, gamma=config.gamma, train_freq=config.train_freq,
+            gradient_steps=config.gradient_steps, **common,
+        )  # fmt: skip
+    if isinstance(config, ARSConfig):
+        return FeasibleStepARS(
+            name, venv, n_delta=config.n_delta, n_top=config.n_top, delta_std=config.delta_std, learning_rate=config.learning_rate,
+            zero_policy=True, feasible_steps=config.feasible_steps, **common,
+        )  # fmt: skip
+    raise NmGymError(f"no learner for a {type(config).__name__}")
 
 
-def make_agent_env(config: TrainConfig, training: bool = False, safety_margin: float | None = None) -> gym.Env:
-    """One env as the agent of ``config`` sees it: the (resolved) env kwargs and its action wrapper.
-
-    Args:
-        config: the run's (resolved) config.
-        training: build the *training* env. With ``constraint="lagrangian"`` or ``"penalty"``
-            that env runs without the torque termination, behind
-            :class:`nm_gym.train.lagrangian.PeakTorqueCost` (cost against ``cost_cap_fraction``
-            x the set-up's cap; its multiplier ``lagrangian_init``, updated by the callback,
-            or the fixed ``cost_penalty``); evaluation envs (``training=False``) always keep
-            the set-up's cap as a termination.
-        safety_margin: put :class:`nm_gym.train.safety.LimitShield` (the one-step safety
-            layer, keeping ``1 - safety_margin`` of the limits) between the env and the
-            action wrapper; ``None``: no layer.
-    """
-    if config.command_mode.startswith("nm-residual") and config.nm_gain_rad_s_m3 <= 0.0:
-        raise NmGymError("nm-residual needs a resolved nm_gain_rad_s_m3 (see resolve_config)")
-    gain_of_task = None
-    if config.setup == "tasks" and config.command_mode.startswith("nm-residual"):
-        from nm_gym.train.references import task_base_gain
-
-        gain_of_task = functools.partial(
-            task_base_gain, p=config.nm_power_p, fraction=config.nm_gain_fraction, base_kwargs=tasks_base_kwargs(config.env_kwargs)
-        )
-    constrained = training and config.constraint in COST_CONSTRAINTS
-    multiplier = config.lagrangian_init if config.constraint == "lagrangian" else config.cost_penalty
-    if constrained and config.setup == "tasks":
-        from nm_gym.train.lagrangian import PeakTorqueCost
-
-        # The speed limits are charged against the same fraction as the cap: the env's cost_speed is relative to them.
-        raw = EnvParams.from_kwargs(tasks_base_kwargs(config.env_kwargs)).joint_speed_limits  # "pa10", None, a number or 7
-        speed_limits = None if raw is None else np.broadcast_to(JOINT_SPEED_LIMITS_RAD_S if raw == "pa10" else np.asarray(raw), (len(JOINT_SPEED_LIMITS_RAD_S),))
-        fractional = None if speed_limits is None else [float(v) for v in config.cost_cap_fraction * speed_limits]
-        base: gym.Env = PeakTorqueCost(
-            gym.make(config.env_id, **{**config.env_kwargs, "limit_mode": "cost", "joint_speed_limits": fractional}),
-            None,
-            multiplier,
-            cap_fraction=config.cost_cap_fraction,
-        )
-    elif constrained:
-        from nm_gym.train.lagrangian import PeakTorqueCost
-
-        cap = cap_of(config.setup, config.env_kwargs)
-        if cap is None:
-            raise NmGymError(f"constraint {config.constraint} needs a torque cap in env_kwargs, got {config.env_kwargs!r}")
-        base = PeakTorqueCost(
-            gym.make(config.env_id, **{**config.env_kwargs, "joint_torque_limits": None}),
-            cap[1],
-            multiplier,
-            cap_fraction=config.cost_cap_fraction,
-        )
-    else:
-        base = gym.make(config.env_id, **config.env_kwargs)
-    if safety_margin is not None:
-        from nm_gym.train.safety import LimitShield
-
-        base = LimitShield(base, margin=safety_margin)
-    return wrap_env(
-        base,
-        config.command_step_rad_s,
-        config.drop_obs_fields,
-        config.initial_command_rad_s,
-        config.command_mode,
-        nm_gain_rad_s_m3=config.nm_gain_rad_s_m3,
-        log_gain_step=config.log_gain_step,
-        log_gain_min=config.log_gain_min,
-        log_gain_max=config.log_gain_max,
-        log_gain_smoothing=config.log_gain_smoothing,
-        observe_log_gain=config.observe_log_gain,
-        nm_power_p=config.nm_power_p,
-        gain_of_task=gain_of_task,
-        nm_phase_cos=config.nm_phase_cos,
-        nm_phase_sin=config.nm_phase_sin,
-        obs_phase_harmonics=config.obs_phase_harmonics,
-    )
-
-
-class ShallowInfoDummyVecEnv(DummyVecEnv):
-    """SB3's :class:`~stable_baselines3.common.vec_env.DummyVecEnv` that copies the list of infos, not the infos.
-
-    ``DummyVecEnv.step_wait`` returns ``deepcopy`` of its info buffer so that a caller's
-    changes cannot reach the next step's infos; every env of this package returns a new
-    info dict on every step (and its wrappers write only into that dict), so a copy of the
-    list is enough. Observations, rewards and dones are unchanged (the same step, bit for
-    bit); ``python -m nm_gym.train.throughput --algo ars`` times the vec env's share of a
-    step with SB3's class and with this one.
-    """
-
-    def step_wait(self) -> VecEnvStepReturn:
-        for env_idx in range(self.num_envs):
-            obs, self.buf_rews[env_idx], terminated, truncated, self.buf_infos[env_idx] = self.envs[env_idx].step(  # type: ignore[assignment]
-                self.actions[env_idx]
+# -- the learner state -------------------------------------------------------------------------------
+def save_state(
+    directory: Path, model: BaseAlgorithm, config: TrainConfig, lagrangian: LagrangianCallback | None
+) -> None:
+    """Write an agent and the learner state of ``model`` into ``directory`` (existing): everything ``--resume`` needs."""
+    venv = model.get_vec_normalize_env()
+    if venv is None:
+        raise NmGymError("the model has no VecNormalize: its observation statistics cannot be saved")
+    save_agent(directory, config, model.policy, ObsStats.of(venv.obs_rms, venv.clip_obs, venv.epsilon))
+    names, variables = model._get_torch_save_params()
+    params = model.get_parameters()
+    weights = {
+        "optimizers": {name: params[name] for name in names if name != "policy"},
+        "variables": {name: getattr(model, name).detach().cpu().clone() for name in variables},
+    }
+    torch.save(weights, directory / LEARNER_WEIGHTS)
+    if isinstance(model, SAC) and model.replay_buffer is not None:
+        buffer = model.replay_buffer
+        with (directory / REPLAY_FILE).open("wb") as f:
+            np.savez(
+                f,
+                pos=np.int64(buffer.pos),
+                full=np.bool_(buffer.full),
+                **{k: getattr(buffer, k) for k in _REPLAY_ARRAYS if getattr(buffer, k, None) is not None},
             )
-            self.buf_dones[env_idx] = terminated or truncated
-            self.buf_infos[env_idx]["TimeLimit.truncated"] = truncated and not terminated
-            if self.buf_dones[env_idx]:
-                self.buf_infos[env_idx]["terminal_observation"] = obs
-                obs, self.reset_infos[env_idx] = self.envs[env_idx].reset()
-            self._save_obs(env_idx, obs)
-        return self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones), list(self.buf_infos)
+    ret = venv.ret_rms
+    learner = {
+        "format": LEARNER_FORMAT,
+        "algo": config.algo,
+        "num_timesteps": int(model.num_timesteps),
+        "n_updates": int(getattr(model, "_n_updates", 0)),
+        "return_stats": {
+            "mean": float(np.asarray(ret.mean)),
+            "var": float(np.asarray(ret.var)),
+            "count": float(ret.count),
+        },
+        "multiplier": None if lagrangian is None else lagrangian.multiplier.state(),
+        "lagrangian_log": [] if lagrangian is None else lagrangian.entries,
+    }
+    atomic_write_text(directory / LEARNER_FILE, json.dumps(learner) + "\n")  # written last: the state is complete
 
 
-class RunVecNormalize(VecNormalize):
-    """SB3's :class:`~stable_baselines3.common.vec_env.VecNormalize` that keeps return statistics only when it scales rewards.
+def save_checkpoint(
+    root: Path, model: BaseAlgorithm, config: TrainConfig, lagrangian: LagrangianCallback | None
+) -> Path:
+    """``root/STEPS/``: the state, built in a temporary directory and renamed (a kill leaves no half checkpoint)."""
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / str(int(model.num_timesteps))
+    tmp = root / f".{final.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        save_state(tmp, model, config, lagrangian)
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return final
 
-    With ``norm_reward`` false SB3 still updates the discounted-return statistics
-    (``ret_rms``) on every training step though nothing reads them; here they stay at
-    their initial values. Observations and their statistics are unchanged.
+
+@dataclass(frozen=True)
+class LearnerState:
+    """A checkpoint read for ``--resume``: its files checked, nothing run from them."""
+
+    config: TrainConfig
+    policy: dict[str, Any]
+    optimizers: dict[str, Any]
+    variables: dict[str, Any]
+    obs_stats: ObsStats
+    learner: dict[str, Any]
+    replay: dict[str, np.ndarray] | None
+    path: Path
+
+
+def read_state(path: str | Path) -> LearnerState:
+    """Read a checkpoint (or a finished run) for ``--resume``, each file checked.
+
+    Raises:
+        NmGymError: a missing or malformed file, naming it.
     """
+    folder = Path(path)
+    if not folder.is_dir():
+        raise NmGymError(
+            f"--resume needs a checkpoint directory (RUN/checkpoints/STEPS or a finished RUN), got {str(folder)!r}"
+        )
+    for name in (*AGENT_FILES, LEARNER_WEIGHTS, LEARNER_FILE):
+        if not (folder / name).is_file():
+            extra = (
+                " (an SB3 .zip is not loaded: it can hold pickled code)"
+                if str(folder).endswith(".zip") or (folder / "model.zip").exists()
+                else ""
+            )
+            raise NmGymError(f"checkpoint file {str(folder / name)!r} is missing{extra}")
+    config = load_config(folder / CONFIG_FILE)
+    learner = read_json_file(folder / LEARNER_FILE, "learner state")
+    where = str(folder / LEARNER_FILE)
+    if not isinstance(learner, dict) or learner.get("format") != LEARNER_FORMAT or learner.get("algo") != config.algo:
+        raise NmGymError(f"{where} is not a learner state of format {LEARNER_FORMAT} for algo {config.algo!r}")
+    steps = learner.get("num_timesteps")
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+        raise NmGymError(f"{where}: num_timesteps must be an integer >= 0, got {steps!r}")
+    stats = learner.get("return_stats")
+    if not (
+        isinstance(stats, dict)
+        and all(isinstance(stats.get(k), (int, float)) and np.isfinite(stats[k]) for k in ("mean", "var", "count"))
+    ):
+        raise NmGymError(f"{where}: return_stats must hold finite mean, var and count, got {stats!r}"[:300])
+    policy = read_weights(folder / POLICY_FILE)
+    weights = read_weights(folder / LEARNER_WEIGHTS)
+    if set(weights) != {"optimizers", "variables"} or not all(isinstance(weights[k], dict) for k in weights):
+        raise NmGymError(f"{str(folder / LEARNER_WEIGHTS)!r} must hold {{'optimizers': {{...}}, 'variables': {{...}}}}")
+    obs_stats = ObsStats.load(folder / STATS_FILE, agent_spaces(config)[2].n_features)
+    replay = None
+    if config.algo == "sac":
+        replay = _read_replay(folder / REPLAY_FILE)
+    return LearnerState(config, policy, weights["optimizers"], weights["variables"], obs_stats, learner, replay, folder)
 
-    def _update_reward(self, reward: np.ndarray) -> None:
-        if self.norm_reward:
-            super()._update_reward(reward)
+
+def _read_replay(path: Path) -> dict[str, np.ndarray]:
+    if not path.is_file():
+        raise NmGymError(f"checkpoint file {str(path)!r} is missing (SAC's replay buffer)")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: np.asarray(data[k]) for k in data.files}
+    except (OSError, ValueError, EOFError) as exc:
+        raise NmGymError(
+            f"{str(path)!r} is not a replay buffer of plain arrays: {type(exc).__name__}: {str(exc)[:200]}"
+        ) from None
 
 
-def make_env_fn(config: TrainConfig, monitor_file: str | None, training: bool = False) -> Callable[[], gym.Env]:
-    """A thunk that builds one Monitor-wrapped env (episode metrics as ``info_keywords``).
+def restore(model: BaseAlgorithm, venv: VecNormalize, state: LearnerState) -> None:
+    """Load a checkpoint's learner state into a model built from its config (and its VecNormalize).
 
-    ``training``: see :func:`make_agent_env`; a constrained training env's Monitor also
-    records ``episode_cost``.
+    Raises:
+        NmGymError: a state that does not fit the model, naming the checkpoint.
     """
-    keywords = (*INFO_KEYWORDS, "episode_cost") if training and config.constraint in COST_CONSTRAINTS else INFO_KEYWORDS
-
-    def _init() -> gym.Env:
-        return Monitor(make_agent_env(config, training), filename=monitor_file, info_keywords=keywords)
-
-    return _init
-
-
-def make_vec_env(config: TrainConfig, n_envs: int, monitor_dir: Path | None, prefix: str = "", training: bool = False) -> VecEnv:
-    """``n_envs`` Monitor-wrapped envs with the config's (resolved) env kwargs, not yet normalised."""
-    if monitor_dir is not None:
-        monitor_dir.mkdir(parents=True, exist_ok=True)
-    fns = [
-        make_env_fn(config, None if monitor_dir is None else str(monitor_dir / f"{prefix}{i}"), training)
-        for i in range(n_envs)
-    ]
-    if config.vec_env == "subproc" and n_envs > 1:
-        return SubprocVecEnv(fns)
-    return ShallowInfoDummyVecEnv(fns)
-
-
-def normalize(venv: VecEnv, config: TrainConfig, training: bool, cls: type[VecNormalize] | None = None) -> VecNormalize:
-    """Wrap ``venv`` in :class:`RunVecNormalize` (the eval env: frozen stats, raw rewards); ``cls``: another VecNormalize class."""
-    return (cls or RunVecNormalize)(
-        venv,
-        training=training,
-        norm_obs=config.norm_obs,
-        norm_reward=config.norm_reward and training,
-        clip_obs=config.clip_obs,
-        clip_reward=config.clip_reward,
-        gamma=config.gamma,
+    where = str(state.path)
+    try:
+        params: dict[str, Any] = {"policy": state.policy, **state.optimizers}
+        model.set_parameters(params, exact_match=True, device="cpu")
+        for name, value in state.variables.items():
+            if name not in model._get_torch_save_params()[1] or not isinstance(value, torch.Tensor):
+                raise NmGymError(f"{where}: unknown learner variable {name!r}")
+            getattr(model, name).data.copy_(value)
+    except (RuntimeError, ValueError, KeyError, TypeError) as exc:
+        raise NmGymError(f"{where}: the saved state does not fit the model of its config: {str(exc)[:300]}") from None
+    model.num_timesteps = int(state.learner["num_timesteps"])
+    model._n_updates = int(state.learner.get("n_updates", 0))  # type: ignore[attr-defined]
+    if isinstance(model, FeasibleStepARS):
+        model.weights = torch.nn.utils.parameters_to_vector(model.policy.parameters()).detach().clone()
+    obs_rms = venv.obs_rms
+    if not isinstance(obs_rms, RunningMeanStd):
+        raise NmGymError(f"{where}: the training env's observation statistics are not one array's")
+    obs_rms.mean, obs_rms.var, obs_rms.count = (
+        state.obs_stats.mean.copy(),
+        state.obs_stats.var.copy(),
+        state.obs_stats.count,
     )
+    ret = state.learner["return_stats"]
+    venv.ret_rms.mean, venv.ret_rms.var, venv.ret_rms.count = (
+        np.array(float(ret["mean"])),
+        np.array(float(ret["var"])),
+        float(ret["count"]),
+    )
+    if isinstance(model, SAC) and state.replay is not None and model.replay_buffer is not None:
+        buffer = model.replay_buffer
+        for key in _REPLAY_ARRAYS:
+            old = getattr(buffer, key, None)
+            if old is None:
+                continue
+            new = state.replay.get(key)
+            if new is None or new.shape != old.shape or new.dtype != old.dtype:
+                raise NmGymError(f"{where}: replay buffer {key} must be {old.dtype} {old.shape}")
+            setattr(buffer, key, new.copy())
+        buffer.pos, buffer.full = int(state.replay["pos"]), bool(state.replay["full"])
 
 
-class SaveVecNormalizeCallback(BaseCallback):
-    """Save the training VecNormalize stats to ``path`` (as ``callback_on_new_best``)."""
-
-    def __init__(self, path: Path) -> None:
-        super().__init__()
-        self.path = path
-
-    def _on_step(self) -> bool:
-        vec_normalize = self.model.get_vec_normalize_env()
-        if vec_normalize is not None:
-            vec_normalize.save(str(self.path))
-        return True
-
-
-class MetricsEvalCallback(EvalCallback):
-    """EvalCallback that also logs the episode metrics (``eval/distance_m`` ...) and saves them.
-
-    The metrics come from the Monitor's episode info of each eval episode and go to the
-    logger (TensorBoard) and to ``metrics_path`` (JSON list, one entry per evaluation).
-    """
-
-    def __init__(self, *args: Any, metrics_path: Path | None = None, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self.metrics_path = metrics_path
-        self.evaluations_metrics: list[dict[str, Any]] = []
-        self._episodes: list[dict[str, Any]] = []
-        self.best_safe_distance_m = -np.inf
-
-    def _log_success_callback(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
-        super()._log_success_callback(locals_, globals_)
-        info = locals_["info"]
-        if locals_["done"] and "episode" in info:
-            episode = info["episode"]
-            self._episodes.append({k: float(episode[k]) for k in INFO_KEYWORDS if k in episode})
-            for key in EPISODE_METRICS:
-                if key in episode:
-                    self.logger.record_mean(f"eval/{key}", float(episode[key]))
-
-    def _on_step(self) -> bool:
-        self._episodes = []
-        result = super()._on_step()
-        if self._episodes:
-            entry = {"timesteps": int(self.num_timesteps), "episodes": self._episodes}
-            self.evaluations_metrics.append(entry)
-            if self.metrics_path is not None:
-                self.metrics_path.write_text(json.dumps(self.evaluations_metrics, indent=1) + "\n")
-            self._maybe_save_safe()
-        return result
-
-    def _maybe_save_safe(self) -> None:
-        """Keep the farthest evaluation in which no episode hit a limit (``best_safe_model.zip``).
-
-        The best *reward* can belong to an episode cut by the cap when the penalty is
-        small; the shipped agent must keep the cap, so it is chosen by this criterion.
-        """
-        if self.best_model_save_path is None or any(any(ep.get(f, 0.0) for f in LIMIT_FLAGS) for ep in self._episodes):
-            return
-        distance = float(np.mean([ep["distance_m"] for ep in self._episodes]))
-        if distance <= self.best_safe_distance_m:
-            return
-        self.best_safe_distance_m = distance
-        folder = Path(self.best_model_save_path)
-        self.model.save(str(folder / "best_safe_model.zip"))
-        vec_normalize = self.model.get_vec_normalize_env()
-        if vec_normalize is not None:
-            vec_normalize.save(str(folder / "best_safe_vecnormalize.pkl"))
-        (folder / "best_safe.json").write_text(json.dumps({"timesteps": int(self.num_timesteps), "episodes": self._episodes}, indent=1) + "\n")
-
-
+# -- callbacks -----------------------------------------------------------------------------------------
 class EpisodeMetricsCallback(BaseCallback):
-    """Log the training episodes' metrics (``rollout/ep_distance_m`` ...) to the logger."""
+    """Log the training episodes' metrics (``rollout/ep_distance_m`` ...) and limit hits to the logger."""
 
     def _on_step(self) -> bool:
         for info in self.locals.get("infos", ()):
@@ -344,315 +347,214 @@ class EpisodeMetricsCallback(BaseCallback):
         return True
 
 
+class CheckpointCallback(BaseCallback):
+    """Save the learner state at the first rollout (ARS: update) boundary past each multiple of ``freq`` env steps.
+
+    At a rollout's start the previous update is complete (PPO's gradient steps, ARS's
+    step and its feasibility check, the multiplier's dual step): the state is consistent.
+    """
+
+    def __init__(
+        self, root: Path, config: TrainConfig, freq: int, lagrangian: LagrangianCallback | None, start_steps: int = 0
+    ) -> None:
+        super().__init__()
+        self.root, self.config, self.freq, self.lagrangian = root, config, freq, lagrangian
+        self.next_steps = (start_steps // freq + 1) * freq
+
+    def _on_rollout_start(self) -> None:
+        if self.num_timesteps >= self.next_steps:
+            save_checkpoint(self.root, self.model, self.config, self.lagrangian)
+            self.next_steps = (self.num_timesteps // self.freq + 1) * self.freq
+
+    def _on_step(self) -> bool:
+        return True
+
+
 @dataclass
 class RunResult:
-    """What a finished run reports.
-
-    Attributes:
-        run_dir: the run directory.
-        model: the trained model (its env is the training VecNormalize).
-        wall_time_s: wall time of ``learn`` (Seconds).
-        timesteps: env steps the model has seen (including a checkpoint's).
-        steps_per_s: env steps per second of wall time in this run.
-        last_eval: metrics of the last evaluation episode (empty if none ran).
-    """
+    """A finished run: its directory, model, wall time of ``learn`` (Seconds), steps and steps per second."""
 
     run_dir: Path
     model: BaseAlgorithm
     wall_time_s: float
     timesteps: int
     steps_per_s: float
-    last_eval: dict[str, Any]
-
-
-def _callbacks(config: TrainConfig, run_dir: Path, eval_env: VecEnv | None) -> tuple[list[BaseCallback], MetricsEvalCallback | None]:
-    callbacks: list[BaseCallback] = [EpisodeMetricsCallback()]
-    if config.constraint == "lagrangian":
-        from nm_gym.train.lagrangian import LagrangeMultiplier, LagrangianCallback
-
-        multiplier = LagrangeMultiplier(config.lagrangian_init, config.lagrangian_lr, config.cost_limit, config.lagrangian_max)
-        deterministic_cost = None
-        if config.lagrangian_source == "deterministic":
-            from nm_gym.train.lagrangian import deterministic_episode_cost
-
-            # The deterministic episode runs in an env like a training env (cost, no termination at the cap).
-            deterministic_cost = functools.partial(deterministic_episode_cost, env=make_agent_env(config, training=True))
-        callbacks.append(LagrangianCallback(multiplier, run_dir / "lagrangian.json", deterministic_cost))
-    if config.checkpoint_freq > 0:
-        callbacks.append(
-            CheckpointCallback(
-                save_freq=max(config.checkpoint_freq // config.n_envs, 1),
-                save_path=str(run_dir / "checkpoints"),
-                name_prefix="model",
-                save_vecnormalize=True,
-                save_replay_buffer=bool(getattr(config, "save_replay_buffer", False)),
-            )
-        )
-    eval_cb = None
-    if eval_env is not None:
-        (run_dir / "eval").mkdir(exist_ok=True)
-        eval_cb = MetricsEvalCallback(
-            eval_env,
-            callback_on_new_best=SaveVecNormalizeCallback(run_dir / "best_vecnormalize.pkl"),
-            n_eval_episodes=config.n_eval_episodes,
-            eval_freq=max(config.eval_freq // config.n_envs, 1),
-            log_path=str(run_dir / "eval"),
-            best_model_save_path=str(run_dir),
-            deterministic=True,
-            verbose=config.verbose,
-            metrics_path=run_dir / "eval" / "metrics.json",
-        )
-        callbacks.append(eval_cb)
-    return callbacks, eval_cb
 
 
 def _learn(
     config: TrainConfig,
     run_dir: Path,
     model: BaseAlgorithm,
-    venv: VecNormalize,
-    reset_num_timesteps: bool,
+    lagrangian: LagrangianCallback | None,
+    resumed_from: str = "",
 ) -> RunResult:
-    eval_env = None
-    if config.eval_freq > 0:
-        eval_env = normalize(make_vec_env(config, 1, run_dir / "eval", prefix="monitor_"), config, training=False)
-        eval_env.seed(config.seed + EVAL_SEED_OFFSET)
-    callbacks, eval_cb = _callbacks(config, run_dir, eval_env)
-    remaining = config.total_timesteps - (0 if reset_num_timesteps else model.num_timesteps)
-    start_steps = 0 if reset_num_timesteps else model.num_timesteps
+    start_steps = int(model.num_timesteps)
+    callbacks: list[BaseCallback] = [EpisodeMetricsCallback()]
+    if lagrangian is not None:
+        callbacks.append(lagrangian)
+    if config.checkpoint_freq > 0:
+        callbacks.append(
+            CheckpointCallback(run_dir / CHECKPOINTS_DIR, config, config.checkpoint_freq, lagrangian, start_steps)
+        )
     t0 = time.perf_counter()
-    if remaining > 0:
+    if config.total_timesteps > start_steps:
         model.learn(
-            total_timesteps=remaining,
+            total_timesteps=config.total_timesteps - start_steps,
             callback=CallbackList(callbacks),
             progress_bar=config.progress_bar,
-            reset_num_timesteps=reset_num_timesteps,
+            reset_num_timesteps=start_steps == 0,
             tb_log_name=config.algo,
         )
     wall_time_s = time.perf_counter() - t0
-    model.save(str(run_dir / "model.zip"))
-    venv.save(str(run_dir / "vecnormalize.pkl"))
-    last_eval: dict[str, Any] = {}
-    if eval_cb is not None and eval_cb.evaluations_metrics:
-        last_eval = eval_cb.evaluations_metrics[-1]["episodes"][-1]
+    save_state(run_dir, model, config, lagrangian)
     steps = int(model.num_timesteps)
-    result = RunResult(run_dir, model, wall_time_s, steps, (steps - start_steps) / max(wall_time_s, 1e-9), last_eval)
+    result = RunResult(run_dir, model, wall_time_s, steps, (steps - start_steps) / max(wall_time_s, 1e-9))
     summary = {
         "wall_time_s": wall_time_s,
         "timesteps": steps,
         "timesteps_this_run": steps - start_steps,
         "steps_per_s": result.steps_per_s,
-        "last_eval": last_eval,
-        "best_mean_reward": None if eval_cb is None else float(eval_cb.best_mean_reward),
+        "resumed_from": resumed_from,
     }
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    venv.close()
-    if eval_env is not None:
-        eval_env.close()
-    print(
-        f"run {run_dir}: {steps - start_steps} steps in {wall_time_s:.1f} s wall time "
-        f"({result.steps_per_s:.0f} steps/s; model at {steps} steps)"
-    )
-    if last_eval:
-        print("last evaluation: " + ", ".join(f"{k}={v:.4g}" for k, v in last_eval.items()))
+    atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=1) + "\n")
+    env = model.get_env()
+    if env is not None:
+        env.close()
     return result
 
 
+def _lagrangian(config: TrainConfig, run_dir: Path) -> LagrangianCallback | None:
+    if config.constraint != "lagrangian":
+        return None
+    multiplier = LagrangeMultiplier(
+        config.lagrangian_init, config.lagrangian_lr, config.cost_limit, config.lagrangian_max
+    )
+    return LagrangianCallback(multiplier, run_dir / "lagrangian.json")
+
+
+def _setup(config: TrainConfig) -> tuple[Path, BaseAlgorithm, VecNormalize]:
+    """Create the run directory, then the envs and the model in it; a failure removes the directory again."""
+    run_dir = new_run_dir(config)
+    try:
+        atomic_write_text(run_dir / CONFIG_FILE, json.dumps(config.to_dict(), indent=1) + "\n")
+        torch.set_num_threads(config.torch_threads)
+        set_random_seed(config.seed)
+        venv = normalize(make_vec_env(config, run_dir / "monitor"), config)
+        model = build_model(config, venv, run_dir)
+    except BaseException:
+        shutil.rmtree(run_dir, ignore_errors=True)
+        raise
+    return run_dir, model, venv
+
+
 def train(config: TrainConfig) -> RunResult:
-    """Train a new model as ``config`` says; returns when done (files in the run dir).
+    """Train a new model as ``config`` says (validated and resolved first); returns when done.
+
+    Raises:
+        NmGymError: a bad setting (before any directory is created).
+    """
+    config = resolve_base(config.replace())  # a validated copy with the base's numbers
+    run_dir, model, _ = _setup(config)
+    return _learn(config, run_dir, model, _lagrangian(config, run_dir))
+
+
+def resume(checkpoint: str | Path, overrides: dict[str, Any] | None = None) -> RunResult:
+    """Continue a checkpoint's training in a new run directory (the step count carries on).
 
     Args:
-        config: the run's settings (its set-up's env kwargs are resolved here).
-
-    Returns:
-        The run's directory, model and timings.
-    """
-    config.validate()
-    config = resolve_config(config)
-    run_dir = _new_run_dir(config)
-    config.save(run_dir / "config.json")
-    torch.set_num_threads(config.torch_threads)
-    set_random_seed(config.seed)
-    venv = normalize(make_vec_env(config, config.n_envs, run_dir / "monitor", training=True), config, training=True)
-    algo_cls = ALGOS[config.algo]
-    model = algo_cls(
-        config.policy_name(),
-        venv,
-        policy_kwargs=config.policy_kwargs(),
-        seed=config.seed,
-        device=config.device,
-        verbose=config.verbose,
-        tensorboard_log=str(run_dir / "tb") if config.tensorboard else None,
-        **config.algo_kwargs(),
-    )
-    return _learn(config, run_dir, model, venv, reset_num_timesteps=True)
-
-
-_CHECKPOINT_RE = re.compile(r"^(?P<prefix>.+)_(?P<steps>\d+)_steps\.zip$")
-
-
-def checkpoint_files(checkpoint: str | Path) -> tuple[Path, Path, Path | None, Path]:
-    """``(model zip, vecnormalize pkl, replay buffer pkl or None, config.json)`` of a checkpoint.
-
-    Accepts a CheckpointCallback file (``checkpoints/model_<n>_steps.zip``), a run's
-    ``model.zip`` or ``best_model.zip``, or a shipped agent's ``model.zip``.
+        checkpoint: ``RUN/checkpoints/STEPS/`` or a finished ``RUN/``.
+        overrides: fields of :data:`RESUMABLE_FIELDS` to change (e.g. a larger ``total_timesteps``).
 
     Raises:
-        NmGymError: a file is missing.
+        NmGymError: a malformed checkpoint, an override of the task or recipe, or a
+            ``total_timesteps`` the checkpoint has reached (all before any directory is created).
     """
-    zip_path = Path(checkpoint)
-    if not zip_path.is_file():
-        raise NmGymError(f"checkpoint {str(checkpoint)!r} does not exist")
-    folder = zip_path.parent
-    match = _CHECKPOINT_RE.match(zip_path.name)
-    replay: Path | None = None
-    if match:
-        prefix, steps = match["prefix"], match["steps"]
-        vecnorm = folder / f"{prefix}_vecnormalize_{steps}_steps.pkl"
-        replay = folder / f"{prefix}_replay_buffer_{steps}_steps.pkl"
-    elif zip_path.name in ("best_model.zip", "best_safe_model.zip"):
-        vecnorm = folder / zip_path.name.replace("model.zip", "vecnormalize.pkl")
-    else:
-        vecnorm = folder / "vecnormalize.pkl"
-    if not vecnorm.is_file():
-        raise NmGymError(f"no VecNormalize stats next to {str(zip_path)!r} (looked for {vecnorm.name})")
-    config_path = next((p for p in (folder / "config.json", folder.parent / "config.json") if p.is_file()), None)
-    if config_path is None:
-        raise NmGymError(f"no config.json in {str(folder)!r} or its parent")
-    return zip_path, vecnorm, (replay if replay is not None and replay.is_file() else None), config_path
-
-
-def checkpoint_data(checkpoint: str | Path) -> dict[str, Any]:
-    """The JSON ``data`` entry of an SB3 model zip (step count, hyperparameters), without loading it.
-
-    Raises:
-        NmGymError: the file is not an SB3 model zip.
-    """
-    try:
-        with zipfile.ZipFile(checkpoint) as archive:
-            data = json.loads(archive.read("data"))
-    except (OSError, KeyError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
-        raise NmGymError(f"{str(checkpoint)!r} is not a Stable-Baselines3 model zip: {exc}") from exc
-    if not isinstance(data, dict) or "num_timesteps" not in data:
-        raise NmGymError(f"{str(checkpoint)!r} is not a Stable-Baselines3 model zip (no num_timesteps)")
-    return data
-
-
-def checkpoint_algo(data: dict[str, Any]) -> str | None:
-    """``"ppo"`` / ``"sac"`` / ``"ars"`` from a model zip's :func:`checkpoint_data` (their own hyperparameters), else ``None``."""
-    if "n_epochs" in data and "gae_lambda" in data:
-        return "ppo"
-    if "learning_starts" in data and "tau" in data:
-        return "sac"
-    if "n_delta" in data and "delta_std_schedule" in data:
-        return "ars"
-    return None
-
-
-def resume(checkpoint: str | Path, overrides: dict[str, Any] | None = None, algo: str | None = None) -> RunResult:
-    """Continue training from a checkpoint in a new run directory.
-
-    The saved config (with ``overrides`` applied, e.g. a larger ``total_timesteps``)
-    is used; the model, its VecNormalize stats and (SAC) replay buffer are loaded, and
-    the step count carries on, so ``total_timesteps`` counts the checkpoint's steps.
-    Everything is checked before the run directory is created.
-
-    Args:
-        checkpoint: see :func:`checkpoint_files`.
-        overrides: config fields to change (``env_kwargs``, ``setup``, ``env_id`` and ``algo`` cannot).
-        algo: the algorithm the caller means to train (``None``: the checkpoint's).
-
-    Raises:
-        NmGymError: missing files, an override that would change the task, a checkpoint
-            of another algorithm than ``algo``, or ``total_timesteps`` not above the
-            checkpoint's step count.
-    """
-    zip_path, vecnorm_path, replay_path, config_path = checkpoint_files(checkpoint)
-    saved = load_config(config_path)
-    data = checkpoint_data(zip_path)
-    model_algo = checkpoint_algo(data) or saved.algo
-    if model_algo != saved.algo:
-        raise NmGymError(f"checkpoint {str(zip_path)!r} holds a {model_algo} model but its config.json says algo {saved.algo!r}")
-    if algo is not None and algo != saved.algo:
-        raise NmGymError(f"cannot resume {algo} from {str(zip_path)!r}: it is a {saved.algo} checkpoint")
-    overrides = dict(overrides or {})
-    for name in ("algo", "env_kwargs", "setup", "env_id"):
-        if name in overrides and overrides[name] != getattr(saved, name):
-            raise NmGymError(f"cannot change {name} when resuming ({getattr(saved, name)!r} -> {overrides[name]!r})")
-    overrides["resume_from"] = str(zip_path)
-    overrides.setdefault("run_name", "")
-    config = make_config(saved.algo, overrides, base=saved)
-    steps = int(data["num_timesteps"])
-    if steps >= config.total_timesteps:
+    state = read_state(checkpoint)
+    changes = dict(overrides or {})
+    fixed = sorted(k for k in changes if k not in RESUMABLE_FIELDS and changes[k] != getattr(state.config, k, None))
+    if fixed:
         raise NmGymError(
-            f"total_timesteps ({config.total_timesteps}) must exceed the {steps} steps of checkpoint "
-            f"{str(zip_path)!r} (it counts them); give a larger --total-timesteps"
+            f"--resume continues the checkpoint's recipe; it cannot change {fixed} (only {list(RESUMABLE_FIELDS)})"
         )
-    run_dir = _new_run_dir(config)
-    config.save(run_dir / "config.json")
-    torch.set_num_threads(config.torch_threads)
-    set_random_seed(config.seed)
-    venv = VecNormalize.load(str(vecnorm_path), make_vec_env(config, config.n_envs, run_dir / "monitor", training=True))
-    venv.training, venv.norm_reward = True, config.norm_reward
-    model = ALGOS[config.algo].load(
-        str(zip_path),
-        env=venv,
-        device=config.device,
-        tensorboard_log=str(run_dir / "tb") if config.tensorboard else None,
-        verbose=config.verbose,
-    )
-    model.set_random_seed(config.seed + int(model.num_timesteps))  # fresh noise, reproducible
-    if replay_path is not None and hasattr(model, "load_replay_buffer"):
-        model.load_replay_buffer(str(replay_path))
-    return _learn(config, run_dir, model, venv, reset_num_timesteps=False)
-
-
-def run_cli(algo: str | None, argv: list[str] | None = None) -> int:
-    """``python -m nm_gym.train.ppo|sac|ars|run``: :func:`main`; a bad option exits 2 with its message.
-
-    Returns:
-        0 when the run finished.
-    """
-    import sys
-
+    changes.setdefault("run_name", "")
+    config = state.config.replace(**changes)
+    steps = int(state.learner["num_timesteps"])
+    if config.total_timesteps <= steps:
+        raise NmGymError(
+            f"total_timesteps ({config.total_timesteps}) must exceed the checkpoint's {steps} steps (it counts them): give a larger --total-timesteps"
+        )
+    run_dir, model, venv = _setup(config)
     try:
-        main(algo, argv)
+        restore(model, venv, state)
+        model.set_random_seed(config.seed + steps)  # fresh noise, reproducible
+        lagrangian = _lagrangian(config, run_dir)
+        if lagrangian is not None:
+            saved = state.learner.get("multiplier")
+            if saved is None:
+                raise NmGymError(f"{str(state.path / LEARNER_FILE)!r} holds no multiplier for constraint lagrangian")
+            lagrangian.multiplier.restore(saved, str(state.path / LEARNER_FILE))
+            log = state.learner.get("lagrangian_log", [])
+            lagrangian.entries = list(log) if isinstance(log, list) else []
+    except BaseException:
+        shutil.rmtree(run_dir, ignore_errors=True)
+        raise
+    return _learn(config, run_dir, model, lagrangian, resumed_from=str(state.path))
+
+
+# -- the command line ------------------------------------------------------------------------------------
+def build_parser(cls: type[TrainConfig] | None, resumable_only: bool = False) -> argparse.ArgumentParser:
+    """``nm-gym train``'s parser: ``--algo``, ``--resume`` and (with ``cls``) one option per config field."""
+    parser = argparse.ArgumentParser(
+        prog="nm-gym train",
+        description="Train an agent on a benchmark id. The defaults are the shipped recipes: --algo ars the matched-torque agents, --algo ppo the family agents.",
+        epilog="nm-gym train --algo ppo --help lists PPO's options (likewise sac, ars). A run goes to RUNS_DIR/RUN_NAME/.",
+    )
+    parser.add_argument(
+        "--algo", choices=sorted(CONFIG_CLASSES), help="the algorithm (its config's defaults are its recipe)"
+    )
+    parser.add_argument(
+        "--resume",
+        metavar="CHECKPOINT",
+        help="continue RUN/checkpoints/STEPS (or a finished RUN) in a new run directory",
+    )
+    if cls is not None:
+        skip = [f.name for f in dataclasses.fields(cls) if f.name not in RESUMABLE_FIELDS] if resumable_only else []
+        add_config_options(parser, cls, skip)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``nm-gym train``: exit 0 when the run finished, 2 on a bad option (with its message, no traceback)."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    pre = argparse.ArgumentParser(prog="nm-gym train", add_help=False)
+    pre.add_argument("--algo", default=None)
+    pre.add_argument("--resume", default=None)
+    known, _ = pre.parse_known_args(args)
+    full = build_parser(None)
+    try:
+        if known.resume is not None:
+            saved = load_config(Path(known.resume) / CONFIG_FILE)
+            if known.algo is not None and known.algo != saved.algo:
+                full.error(f"--algo {known.algo} cannot resume {known.resume!r}: it is a {saved.algo} checkpoint")
+            parser = build_parser(type(saved), resumable_only=True)
+            ns = vars(parser.parse_args(args))
+            result = resume(known.resume, config_from_namespace(type(saved), ns))
+        else:
+            if known.algo not in CONFIG_CLASSES:
+                if "-h" in args or "--help" in args:
+                    full.print_help()
+                    return 0
+                full.error("--algo ppo|sac|ars is required (or --resume CHECKPOINT)")
+            cls = CONFIG_CLASSES[known.algo]
+            ns = vars(build_parser(cls).parse_args(args))
+            result = train(config_from_dict({"algo": known.algo, **config_from_namespace(cls, ns)}, "the options"))
     except NmGymError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
+        full.error(str(exc))
+    print(
+        f"run {result.run_dir}: {result.timesteps} steps, {result.wall_time_s:.1f} s ({result.steps_per_s:.0f} steps/s)"
+    )
     return 0
 
 
-def main(algo: str | None, argv: list[str] | None = None) -> RunResult:
-    """Command-line entry: parse ``argv`` into a config of ``algo`` and train or resume.
-
-    Args:
-        algo: ``"ppo"`` / ``"sac"``, or ``None`` to read ``--algo`` from ``argv``.
-        argv: arguments (``None``: ``sys.argv[1:]``).
-    """
-    import argparse
-    import sys
-
-    from nm_gym.train.config import parse_overrides
-
-    args = list(sys.argv[1:] if argv is None else argv)
-    if algo is None:
-        pre = argparse.ArgumentParser(add_help=False)
-        pre.add_argument("--algo", choices=sorted(ALGOS), default=None)
-        known, args = pre.parse_known_args(args)
-        if known.algo is None:
-            if "--resume" in args:
-                # the checkpoint's config names the algorithm
-                path = args[args.index("--resume") + 1]
-                known.algo = load_config(checkpoint_files(path)[3]).algo
-            elif "-h" in args or "--help" in args:
-                print("usage: python -m nm_gym.train.run --algo ppo|sac|ars [options]  (--algo ppo --help lists the options)")
-                raise SystemExit(0)
-            else:
-                pre.error("--algo ppo|sac|ars is required")
-        algo = known.algo
-    overrides, resume_path = parse_overrides(algo, args)
-    if resume_path is not None:
-        return resume(resume_path, overrides, algo)
-    return train(make_config(algo, overrides))
-
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,157 @@
+"""The residual law and the observation features (nm_gym.train.residual), against their independent sources."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import nm_gym
+from nm_gym import references
+from nm_gym.benchmarks import MATCHED_TORQUE_ID, PATH_FAMILY_ID
+from nm_gym.envs.circle_tracking import OBS_INDEX
+from nm_gym.errors import NmGymError
+from nm_gym.model import JOINT_SPEED_LIMITS_RAD_S
+from nm_gym.policies import NaturalMotionPower
+from nm_gym.rollout import make_env, rollout
+from nm_gym.tasks import Task, TaskDistribution
+from nm_gym.train.config import make_config
+from nm_gym.train.envs import make_agent_env
+from nm_gym.train.residual import (
+    ObservationFeatures,
+    ResidualLaw,
+    family_task_of_observation,
+    resolve_base,
+    task_nm_power_gain,
+)
+
+
+def _law(**overrides: object) -> ResidualLaw:
+    kwargs: dict = {
+        "p": 0.3,
+        "k": 4.0,
+        "fraction": 0.95,
+        "log_gain_step": 0.02,
+        "log_gain_min": math.log(0.25),
+        "log_gain_max": math.log(8.0),
+        "smoothing": 0.2,
+    }
+    return ResidualLaw(**{**kwargs, **overrides})
+
+
+def test_the_zero_action_is_the_base_nm_p_schedule_step_for_step() -> None:
+    config = resolve_base(make_config("ars"))
+    entry = references.entries("matched_torque")[0]["nm_p_star"]
+    assert (config.nm_power_p, config.nm_power_k) == (
+        entry["p"],
+        entry["k"],
+    )  # the references' NM-p*, written into the config
+    env = make_agent_env(config)
+    base = NaturalMotionPower(config.nm_gain_fraction * entry["k"], entry["p"])
+    env.reset(seed=0)
+    for _ in range(300):
+        expected = base.predict(env.raw_observation)[0]
+        _, _, _, _, info = env.step(np.zeros(1, np.float32))
+        assert info["command_rad_s"] == env.unwrapped.action_to_rate(expected)  # the env received NM-p's action
+    env.close()
+
+
+def test_the_log_gain_follows_the_target_low_passed_and_rate_limited() -> None:
+    law = _law()
+    obs = np.zeros((1, 23), np.float32)
+    obs[0, OBS_INDEX["det_j_scaled"]] = 1.1  # det J = 0.011 m^3
+    law.reset(obs)
+    target = math.log(8.0)
+    for _ in range(400):
+        before = law.log_gain[0]
+        law.act(obs, [[1.0]])
+        change = law.log_gain[0] - before
+        assert change == pytest.approx(min(0.2 * (target - before), 0.02))  # the low pass, then the rate limit
+    assert law.log_gain[0] == pytest.approx(target, abs=1e-6)
+    det_j = 0.011
+    assert law.command_rad_s[0] == pytest.approx(0.95 * 4.0 * det_j**0.7 * math.exp(law.log_gain[0]))
+    for _ in range(400):  # the action -1 targets log_gain_min; l never leaves its range
+        law.act(obs, [[-5.0]])
+    assert law.log_gain[0] == pytest.approx(math.log(0.25), abs=1e-6) and law.log_gain[0] >= math.log(0.25)
+    with pytest.raises(NmGymError, match="finite"):
+        law.act(obs, [[math.nan]])
+
+
+def test_rows_of_a_batch_are_independent_episodes() -> None:
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-1.0, 1.0, (3, 23)).astype(np.float32)
+    obs[:, OBS_INDEX["det_j_scaled"]] = [1.0, 0.5, 2.0]
+    batch, singles = _law(), [_law() for _ in range(3)]
+    batch.reset(obs)
+    for i, law in enumerate(singles):
+        law.reset(obs[i : i + 1])
+    for t in range(50):
+        actions = rng.uniform(-1.0, 1.0, (3, 1))
+        if t == 20:  # row 1 starts a new episode, the others carry on
+            batch.reset(obs, [False, True, False])
+            singles[1].reset(obs[1:2])
+        out = batch.act(obs, actions)
+        expected = np.concatenate([law.act(obs[i : i + 1], actions[i : i + 1]) for i, law in enumerate(singles)])
+        np.testing.assert_array_equal(out, expected)
+    with pytest.raises(NmGymError, match="every row"):
+        batch.reset(obs[:2], [True, False])
+
+
+def test_features_drop_fields_and_add_the_phase_harmonics() -> None:
+    features = ObservationFeatures(30, ["tracking_error", "work"], 3)
+    rng = np.random.default_rng(1)
+    obs = rng.uniform(-1.0, 1.0, (4, 30)).astype(np.float32)
+    q = rng.uniform(-math.pi, math.pi, 4)
+    obs[:, OBS_INDEX["cos_q_star"]], obs[:, OBS_INDEX["sin_q_star"]] = np.cos(q), np.sin(q)
+    out = features(obs)
+    assert out.shape == (4, 23 - 2 + 7 + 4) and out.dtype == np.float32
+    kept = [i for name, i in OBS_INDEX.items() if name not in ("tracking_error", "work")]
+    np.testing.assert_array_equal(out[:, : len(kept)], obs[:, kept])
+    np.testing.assert_array_equal(out[:, len(kept) : len(kept) + 7], obs[:, 23:])  # the family's task fields stay
+    c, s = obs[:, OBS_INDEX["cos_q_star"]].astype(float), obs[:, OBS_INDEX["sin_q_star"]].astype(float)
+    np.testing.assert_allclose(
+        out[:, -4:], np.column_stack([c * c - s * s, 2 * s * c, 4 * c**3 - 3 * c, 3 * s - 4 * s**3]), atol=1e-6
+    )
+    np.testing.assert_array_equal(out, np.stack([features.row(r) for r in obs]))  # a row does not depend on its batch
+    with pytest.raises(NmGymError, match="unknown"):
+        ObservationFeatures(23, ["no_such"], 1)
+
+
+def test_the_family_observation_states_its_task_exactly() -> None:
+    env = gym.make(PATH_FAMILY_ID, task_set="validation")
+    for index in range(0, 24, 3):
+        obs, info = env.reset(options={"task_index": index})
+        assert family_task_of_observation(obs) == Task.from_dict(info["task"])
+    rng = np.random.default_rng(5)
+    drawn = TaskDistribution().sample(rng)
+    obs, info = env.reset(options={"task": drawn})
+    assert family_task_of_observation(obs) == drawn
+    env.close()
+    with pytest.raises(NmGymError, match="fields"):
+        family_task_of_observation(np.zeros(23))
+
+
+def test_the_probe_gain_puts_nm_p_at_the_cap_or_a_speed_limit() -> None:
+    task = Task.from_dict(references.entries("validation")[1]["task"])
+    k = task_nm_power_gain(task, 0.2)
+    env = make_env({**task.env_kwargs(), "joint_torque_limits": None, "joint_speed_limits": None})
+    series = rollout(env, NaturalMotionPower.from_env(env, k, 0.2), seed=0, record_series=True)
+    torque = series.metrics.peak_joint_torque_nm / task.torque_cap_nm
+    assert series.series is not None
+    speed = float(np.max(np.max(np.abs(series.series.joint_speed_rad_s), axis=0) / JOINT_SPEED_LIMITS_RAD_S[:6]))
+    assert max(torque, speed) == pytest.approx(1.0, abs=0.05)  # the probe rule's tolerance: 2 % per probe, 3 probes
+    assert task_nm_power_gain(task, 0.2) == k  # cached, the same number
+    with pytest.raises(NmGymError, match="p must"):
+        task_nm_power_gain(task, 1.0)
+
+
+def test_the_matched_torque_base_needs_no_probe_and_the_family_law_needs_a_task() -> None:
+    assert resolve_base(make_config("ppo")).nm_power_p == 0.2  # p given: nothing resolved, k per task
+    assert ResidualLaw.from_config(resolve_base(make_config("ars"))).k is not None
+    assert nm_gym.MATCHED_TORQUE_ID == MATCHED_TORQUE_ID
+    with pytest.raises(NmGymError, match="task_of_observation"):
+        _law(k=None)
+    with pytest.raises(NmGymError, match="resolve_base"):
+        ResidualLaw.from_config(make_config("ars"))

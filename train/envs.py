@@ -1,0 +1,206 @@
+"""The one env pipeline: a benchmark id -> (the cap as a cost) -> the residual action and the agent's observation.
+
+* :func:`make_benchmark_env`: ``gym.make`` of a benchmark id; for training under a cost
+  constraint, ``limit_mode="cost"`` with the joint speed limits at ``cost_cap_fraction`` x
+  the PA-10's (the cost charges both; no other setting differs from the benchmark).
+* :class:`~nm_gym.train.lagrangian.PeakTorqueCost` on top when training charges the cap.
+* :class:`AgentEnv`: the agent's action through :class:`~nm_gym.train.residual.ResidualLaw`
+  and its observation through :class:`~nm_gym.train.residual.ObservationFeatures`.
+* :func:`make_vec_env`: Monitor-wrapped copies in :class:`ShallowInfoDummyVecEnv`, then
+  :func:`normalize` (:class:`RunVecNormalize`).
+
+:func:`training_steps_per_second` builds the shipped ARS recipe's training env as
+training does and steps it: what ``nm-gym bench`` can time.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
+
+import nm_gym  # noqa: F401  # registers the benchmark ids
+from nm_gym.envs.circle_tracking import EPISODE_METRICS, LIMIT_FLAGS
+from nm_gym.errors import NmGymError
+from nm_gym.model import JOINT_SPEED_LIMITS_RAD_S
+from nm_gym.train.config import ARSConfig, TrainConfig
+from nm_gym.train.lagrangian import PeakTorqueCost
+from nm_gym.train.residual import ObservationFeatures, ResidualLaw, resolve_base
+
+# Episode figures and limit flags the Monitor records (env info keys).
+INFO_KEYWORDS: tuple[str, ...] = (*EPISODE_METRICS, *LIMIT_FLAGS)
+# VecNormalize's clip of the normalised observation and reward, and its epsilon (SB3's defaults).
+CLIP_OBS = 10.0
+CLIP_REWARD = 10.0
+NORM_EPSILON = 1e-8
+# The warning a benchmark id gives when made with other settings (training's cost mode is deliberate).
+_NOT_THE_BENCHMARK = r".*is not the benchmark task.*"
+
+
+def training_env_kwargs(config: TrainConfig) -> dict[str, Any]:
+    """The settings a training env changes on its benchmark id: under a cost constraint, the cost mode and the speed limits at ``cost_cap_fraction`` x the PA-10's."""
+    if not config.uses_cost:
+        return {}
+    return {
+        "limit_mode": "cost",
+        "joint_speed_limits": [float(config.cost_cap_fraction * v) for v in JOINT_SPEED_LIMITS_RAD_S],
+    }
+
+
+def make_benchmark_env(env_id: str, **kwargs: Any) -> gym.Env:
+    """``gym.make(env_id, **kwargs)`` of a benchmark id, without the warning that other settings are not the benchmark (training's are)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=_NOT_THE_BENCHMARK)
+        return gym.make(env_id, **kwargs)
+
+
+class AgentEnv(gym.Wrapper):
+    """The env as the agent sees it: its action steers the residual law, its observation is the features.
+
+    The wrapped env is a benchmark (possibly under :class:`PeakTorqueCost`); ``step``
+    gives it ``law.act(latest raw observation, action)``, and both ``reset`` and ``step``
+    return ``features(raw observation)``. The raw observation is :attr:`raw_observation`.
+    """
+
+    def __init__(self, env: gym.Env, law: ResidualLaw, features: ObservationFeatures) -> None:
+        super().__init__(env)
+        raw = env.observation_space
+        if not isinstance(raw, spaces.Box) or raw.shape != (features.n_raw,):
+            raise NmGymError(f"the features expect a raw observation of {features.n_raw} fields, the env gives {raw}")
+        self.law, self.features = law, features
+        self.observation_space = features.space(raw)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.raw_observation = np.zeros(features.n_raw, dtype=np.float32)
+
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self.raw_observation = obs
+        self.law.reset(obs[None, :])
+        return self.features.row(obs), info
+
+    def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+        env_action = self.law.act(self.raw_observation[None, :], action)[0]
+        obs, reward, terminated, truncated, info = self.env.step(env_action)
+        self.raw_observation = obs
+        return self.features.row(obs), reward, terminated, truncated, info
+
+
+def make_agent_env(config: TrainConfig, training: bool = False) -> AgentEnv:
+    """One env of ``config`` as its agent sees it (a resolved config: :func:`~nm_gym.train.residual.resolve_base`).
+
+    Args:
+        config: the run's config.
+        training: the training env (under a cost constraint: cost mode and :class:`PeakTorqueCost`
+            at ``lagrangian_init`` or the fixed ``cost_penalty``); else the benchmark itself.
+    """
+    env = make_benchmark_env(config.env_id, **(training_env_kwargs(config) if training else {}))
+    if training and config.uses_cost:
+        multiplier = config.lagrangian_init if config.constraint == "lagrangian" else config.cost_penalty
+        env = PeakTorqueCost(env, multiplier, config.cost_cap_fraction)
+    raw = env.observation_space
+    if not isinstance(raw, spaces.Box) or raw.shape is None:
+        raise NmGymError(f"{config.env_id} has no Box observation")
+    features = ObservationFeatures(int(raw.shape[0]), config.drop_obs_fields, config.obs_phase_harmonics)
+    return AgentEnv(env, ResidualLaw.from_config(config), features)
+
+
+class ShallowInfoDummyVecEnv(DummyVecEnv):
+    """SB3's :class:`~stable_baselines3.common.vec_env.DummyVecEnv` that copies the list of infos, not the infos.
+
+    ``DummyVecEnv.step_wait`` returns a ``deepcopy`` of its info buffer so that a caller's
+    changes cannot reach the next step's infos; every env here returns a new info dict on
+    every step (and its wrappers write only into that dict), so a copy of the list is
+    enough. Observations, rewards and dones are unchanged (bit for bit; a test holds it).
+    """
+
+    def step_wait(self) -> VecEnvStepReturn:
+        for env_idx in range(self.num_envs):
+            obs, self.buf_rews[env_idx], terminated, truncated, self.buf_infos[env_idx] = self.envs[env_idx].step(  # type: ignore[assignment]
+                self.actions[env_idx]
+            )
+            self.buf_dones[env_idx] = terminated or truncated
+            self.buf_infos[env_idx]["TimeLimit.truncated"] = truncated and not terminated
+            if self.buf_dones[env_idx]:
+                self.buf_infos[env_idx]["terminal_observation"] = obs
+                obs, self.reset_infos[env_idx] = self.envs[env_idx].reset()
+            self._save_obs(env_idx, obs)
+        return self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones), list(self.buf_infos)
+
+
+class RunVecNormalize(VecNormalize):
+    """SB3's VecNormalize that keeps return statistics only when it scales rewards (observations unchanged, bit for bit)."""
+
+    def _update_reward(self, reward: np.ndarray) -> None:
+        if self.norm_reward:
+            super()._update_reward(reward)
+
+
+def make_env_fn(config: TrainConfig, monitor_file: str | None) -> Callable[[], gym.Env]:
+    """A thunk building one Monitor-wrapped training env (episode metrics, limit flags and, under a cost, the episode cost)."""
+    keywords = (*INFO_KEYWORDS, "episode_cost") if config.uses_cost else INFO_KEYWORDS
+
+    def _init() -> gym.Env:
+        return Monitor(make_agent_env(config, training=True), filename=monitor_file, info_keywords=keywords)
+
+    return _init
+
+
+def make_vec_env(config: TrainConfig, monitor_dir: Path | None) -> VecEnv:
+    """The config's training envs (``n_envs`` of them), Monitor-wrapped, not yet normalised."""
+    if monitor_dir is not None:
+        monitor_dir.mkdir(parents=True, exist_ok=True)
+    fns = [
+        make_env_fn(config, None if monitor_dir is None else str(monitor_dir / str(i)))
+        for i in range(config.n_training_envs)
+    ]
+    return ShallowInfoDummyVecEnv(fns)
+
+
+def normalize(venv: VecEnv, config: TrainConfig) -> RunVecNormalize:
+    """``venv`` behind the running observation (and, where the config asks, reward) normalisation."""
+    norm_reward = bool(getattr(config, "norm_reward", False))
+    gamma = float(getattr(config, "gamma", 0.99))
+    return RunVecNormalize(
+        venv,
+        training=True,
+        norm_obs=True,
+        norm_reward=norm_reward,
+        clip_obs=CLIP_OBS,
+        clip_reward=CLIP_REWARD,
+        gamma=gamma,
+        epsilon=NORM_EPSILON,
+    )
+
+
+def training_steps_per_second(config: TrainConfig | None = None, n_steps: int = 2400, seed: int = 0) -> float:
+    """Env steps per second of wall time of a config's training env as training builds it (default: the shipped ARS recipe's).
+
+    The vec env with its Monitor and VecNormalize, stepped with the zero action (the
+    residual's base) from ``reset(seed)``; policy calls and updates are not included.
+
+    Raises:
+        NmGymError: ``n_steps`` not a positive integer.
+    """
+    if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 1:
+        raise NmGymError(f"n_steps must be a positive integer, got {n_steps!r}")
+    resolved = resolve_base(config if config is not None else ARSConfig())
+    venv = normalize(make_vec_env(resolved, None), resolved)
+    try:
+        venv.seed(seed)
+        venv.reset()
+        actions = np.zeros((venv.num_envs, 1), dtype=np.float32)
+        start = time.perf_counter()
+        for _ in range(n_steps):
+            venv.step(actions)
+        return n_steps * venv.num_envs / (time.perf_counter() - start)
+    finally:
+        venv.close()

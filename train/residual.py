@@ -1,0 +1,392 @@
+"""The agent's action and observation, written once: the NM-p residual law and the observation features.
+
+The action steers a log gain ``l`` on a scripted base command, natural motion to a power
+(:class:`nm_gym.policies.NaturalMotionPower`; ``p = 0`` is the study's eq. 8)::
+
+    c = f k sgn(det J) |det J|^(1-p) exp(l)          (rad/s of path angle, before the env's ramp)
+
+``f`` is ``nm_gain_fraction``, ``k`` the base's gain ((rad/s)/m^(3(1-p))). The action
+``a`` in [-1, 1] picks a *target* of ``l`` (``a log_gain_max`` for ``a >= 0``, ``|a|
+log_gain_min`` below); ``l`` moves by ``log_gain_smoothing`` x its distance to the target
+per control step, by at most ``log_gain_step``, and stays in ``[log_gain_min,
+log_gain_max]``. ``l = 0`` at every episode's start, so the zero action is the base, and
+the command stays smooth (det J is smooth and ``l`` rate-limited). det J comes from the
+latest raw observation (``det_j_scaled * DET_J_SCALE_M3``).
+
+:class:`ResidualLaw` is that state machine for a batch of rows (one per env or episode,
+each reset on its own). The training env (:class:`nm_gym.train.envs.AgentEnv`) and a
+loaded agent's policy (:class:`nm_gym.train.agent.AgentPolicy`) both run it, so an agent
+acts on the raw benchmark env exactly as it trained. :class:`ObservationFeatures` is what
+the agent's network sees of a raw observation (fields dropped, phase harmonics added),
+shared the same way.
+
+The base's ``k``: a number (``nm_power_k``; the matched-torque recipe's is NM-p*'s, from
+:mod:`nm_gym.references`, written into the run's config by :func:`resolve_base`), or per
+task, by probe runs (:func:`task_nm_power_gain`) on the task the episode's first
+observation states (:func:`family_task_of_observation`: the family's observation carries
+its task's cap, geometry and timing), so the policy needs nothing but observations.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+from collections.abc import Callable, Sequence
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import ArrayLike, NDArray
+
+from nm_gym.baselines.calibrate import initial_k_guess
+from nm_gym.benchmarks import MATCHED_TORQUE_ID, PATH_FAMILY_ID, STUDY_CS_RATE_RAD_S, matched_torque_entry
+from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, OBS_INDEX
+from nm_gym.envs.path_tracking import OBS_INDEX as FAMILY_OBS_INDEX
+from nm_gym.errors import NmGymError
+from nm_gym.params import EnvParams, rate_map
+from nm_gym.policies import NaturalMotionPower
+from nm_gym.rollout import make_env, rollout
+from nm_gym.tasks import Task
+from nm_gym.train.config import TrainConfig
+
+N_BASE_FIELDS = len(OBS_INDEX)
+_DET_J = OBS_INDEX["det_j_scaled"]
+_COS, _SIN = OBS_INDEX["cos_q_star"], OBS_INDEX["sin_q_star"]
+
+
+# -- observation features --------------------------------------------------------------------------
+class ObservationFeatures:
+    """What the agent's network sees of a raw observation (rows of a batch, float32).
+
+    The base fields not dropped (in the env's order), then every field after the base 23
+    (the family's task fields), then ``cos(j q*), sin(j q*)`` for ``j = 2..J`` (the powers
+    ``(cos q* + i sin q*)^j``, de Moivre, as :func:`nm_gym.policies.phase_modulation`).
+
+    Args:
+        n_raw: the raw observation's length (23 matched torque, 30 the family).
+        drop_obs_fields: base field names the agent does not see.
+        harmonics: ``J`` (>= 1; 1 adds nothing).
+
+    Raises:
+        NmGymError: an unknown field or a bad size.
+    """
+
+    def __init__(self, n_raw: int, drop_obs_fields: Sequence[str], harmonics: int) -> None:
+        unknown = sorted(set(drop_obs_fields) - set(OBS_INDEX))
+        if unknown:
+            raise NmGymError(f"unknown observation field(s) {unknown}; known: {list(OBS_INDEX)}")
+        if n_raw < N_BASE_FIELDS:
+            raise NmGymError(
+                f"the raw observation must start with the base env's {N_BASE_FIELDS} fields, got length {n_raw}"
+            )
+        if harmonics < 1:
+            raise NmGymError(f"harmonics must be >= 1, got {harmonics!r}")
+        dropped = set(drop_obs_fields)
+        self.n_raw = n_raw
+        self.keep = np.array(
+            [i for name, i in OBS_INDEX.items() if name not in dropped] + list(range(N_BASE_FIELDS, n_raw)),
+            dtype=np.intp,
+        )
+        self.powers = np.arange(2, harmonics + 1)
+        self.n_features = int(self.keep.size + 2 * self.powers.size)
+
+    def __call__(self, observations: NDArray[np.float32]) -> NDArray[np.float32]:
+        """Features (n, n_features) of raw observations (n, n_raw), row by row (a row's features do not depend on the batch)."""
+        obs = np.asarray(observations, dtype=np.float32)
+        if obs.ndim != 2 or obs.shape[1] != self.n_raw:
+            raise NmGymError(f"observations must have shape (n, {self.n_raw}), got {obs.shape}")
+        if not self.powers.size:
+            return obs[:, self.keep]
+        return np.stack([self.row(row) for row in obs])
+
+    def row(self, observation: NDArray[np.float32]) -> NDArray[np.float32]:
+        """The features (n_features,) of one raw observation (n_raw,) float32."""
+        if not self.powers.size:
+            return observation[self.keep]
+        z = complex(float(observation[_COS]), float(observation[_SIN])) ** self.powers  # exp(i j q*), j = 2..J
+        extra = np.column_stack([z.real, z.imag]).ravel()  # cos 2q*, sin 2q*, cos 3q*, ...
+        return np.concatenate([observation[self.keep], extra.astype(np.float32)])
+
+    def space(self, raw: spaces.Box) -> spaces.Box:
+        """The features' Box from the raw observation's (the harmonics lie in [-1, 1])."""
+        n = 2 * self.powers.size
+        low = np.concatenate([raw.low[self.keep], -np.ones(n, np.float32)]).astype(np.float32)
+        high = np.concatenate([raw.high[self.keep], np.ones(n, np.float32)]).astype(np.float32)
+        return spaces.Box(low, high, dtype=np.float32)
+
+
+# -- the base's gain per task ----------------------------------------------------------------------
+# Probe runs of task_nm_power_gain at most, and the relative change of k that ends them.
+TASK_GAIN_MAX_PROBES = 3
+TASK_GAIN_RTOL = 0.02
+
+
+@functools.lru_cache(maxsize=4096)
+def _task_gain(task_key: str, p: float) -> float:
+    task = Task.from_dict(json.loads(task_key))
+    kwargs = task.env_kwargs()
+    params = EnvParams.from_kwargs(kwargs)
+    speed_limits = params.joint_speed_limits_rad_s
+    # The probe runs with the limits off, so its peaks are measured, not cut off.
+    env = make_env(
+        {**params.physics_kwargs(), "signed_rate": False, "joint_speed_limits": None, "joint_torque_limits": None}
+    )
+    try:
+        k = initial_k_guess(env, STUDY_CS_RATE_RAD_S, p)
+        for _ in range(TASK_GAIN_MAX_PROBES):
+            episode = rollout(
+                env, NaturalMotionPower.from_env(env, k, p), seed=0, record_series=speed_limits is not None
+            )
+            peak = episode.metrics.peak_joint_torque_nm
+            if not peak > 0.0:
+                raise NmGymError(f"NM-p probe of k = {k!r} moved no joint (peak torque {peak!r} N m)")
+            scale = (task.torque_cap_nm / peak) ** 0.5
+            if speed_limits is not None and episode.series is not None:
+                speeds = np.max(np.abs(episode.series.joint_speed_rad_s), axis=0)  # per joint, over the sampled steps
+                scale = min(scale, float(np.min(speed_limits[: speeds.size] / np.maximum(speeds, 1e-12))))
+            new_k = k * scale
+            done = abs(new_k / k - 1.0) < TASK_GAIN_RTOL
+            k = new_k
+            if done:
+                break
+        return float(k)
+    finally:
+        env.close()
+
+
+def task_nm_power_gain(task: Task, p: float) -> float:
+    """NM-p's ``k`` ((rad/s)/m^(3(1-p))) whose peak joint torque is about the task's cap and whose joint speeds keep their limits, from probe runs.
+
+    With gravity off the inverse-dynamics torque is quadratic in the path rate and the
+    joint speeds linear, so a run at ``k_0`` with peak torque ``tau_0`` and peak joint
+    speeds ``w_i`` gives ``k_1 = k_0 min(sqrt(cap / tau_0), min_i(limit_i / w_i))`` (the
+    PA-10's speed limits). From NM-p starting at CS-1's rate
+    (:func:`nm_gym.baselines.calibrate.initial_k_guess`), probes run until ``k`` changes by
+    less than :data:`TASK_GAIN_RTOL` (at most :data:`TASK_GAIN_MAX_PROBES`, about a second
+    per new task); cached per process. The benchmark's reference NM-p* runs use the
+    bracketing calibration instead (:func:`nm_gym.baselines.calibrate.calibrate_nm_power`).
+
+    Raises:
+        NmGymError: ``p`` outside [0, 1).
+    """
+    if not (isinstance(p, (int, float)) and not isinstance(p, bool) and 0.0 <= p < 1.0):
+        raise NmGymError(f"p must lie in [0, 1), got {p!r}")
+    return _task_gain(task.key(), float(p))
+
+
+# Family observation fields that state the episode's task (nm_gym.envs.path_tracking).
+_CAP, _D = FAMILY_OBS_INDEX["torque_cap"], FAMILY_OBS_INDEX["singular_distance"]
+_AX, _AY = FAMILY_OBS_INDEX["path_semi_axis_x"], FAMILY_OBS_INDEX["path_semi_axis_y"]
+_DUR, _RAMP = FAMILY_OBS_INDEX["duration"], FAMILY_OBS_INDEX["ramp_time"]
+# The task family's resolution: its draws are rounded to 1e-6 (nm_gym.tasks.TaskDistribution).
+TASK_DECIMALS = 6
+
+
+def family_task_of_observation(observation: ArrayLike) -> Task:
+    """The task an episode's first observation of ``nm_gym/PA10PathFamily-v1`` states.
+
+    Cap, closest approach to P, semi-axes, duration and ramp are fields 23-29; the start
+    phase is ``atan2(sin q*, cos q*)`` at reset (taken in [-pi/2, 3pi/2)). The fields are
+    float32, within 1e-7 of the task's numbers: rounded to the family's 1e-6 resolution
+    they give the drawn task exactly (every held-out task and every draw of the
+    distribution); a task pinned at a finer resolution is read to 1e-6.
+
+    Raises:
+        NmGymError: not a family observation, or the fields make no valid task.
+    """
+    obs = np.asarray(observation, dtype=np.float64).reshape(-1)
+    if obs.size != len(FAMILY_OBS_INDEX):
+        raise NmGymError(f"a family observation has {len(FAMILY_OBS_INDEX)} fields, got {obs.size}")
+    r = round(float(obs[_AX]), TASK_DECIMALS)
+    ratio = round(float(obs[_AY]) / float(obs[_AX]), TASK_DECIMALS) if obs[_AX] > 0.0 else 1.0
+    phase = math.atan2(float(obs[_SIN]), float(obs[_COS]))
+    if phase < -0.5 * math.pi:
+        phase += 2.0 * math.pi
+    fields = {
+        "torque_cap_nm": round(float(obs[_CAP]), TASK_DECIMALS),
+        "path_shape": "circle" if ratio == 1.0 else "ellipse",
+        "radius_m": r,
+        "ellipse_ratio": ratio,
+        "singular_distance_m": round(float(obs[_D]), TASK_DECIMALS),
+        "start_phase_rad": round(phase, TASK_DECIMALS),
+        "duration_s": round(float(obs[_DUR]), TASK_DECIMALS),
+        "ramp_time_s": round(float(obs[_RAMP]), TASK_DECIMALS),
+    }
+    try:
+        return Task(**fields)  # type: ignore[arg-type]
+    except NmGymError as exc:
+        raise NmGymError(f"the observation states no valid task ({fields}): {exc}") from None
+
+
+@functools.cache
+def matched_torque_task() -> Task:
+    """The matched-torque benchmark's one task (its shipped references entry)."""
+    return Task.from_dict(matched_torque_entry()["task"])
+
+
+def resolve_base(config: TrainConfig) -> TrainConfig:
+    """``config`` with the base's numbers written in: ``nm_power_p`` none becomes NM-p*'s ``(p, k)`` from the references.
+
+    The run's ``config.json`` then holds the numbers the agent acts with, so a later
+    regeneration of the references does not change a trained agent.
+    """
+    if config.nm_power_p is not None:
+        return config
+    run = matched_torque_entry()["nm_p_star"]
+    return config.replace(nm_power_p=float(run["p"]), nm_power_k=float(run["k"]))
+
+
+def action_map_rad_s(env_id: str) -> float:
+    """The path rate (rad/s) the action +1 commands on a benchmark id (its registered ``max_path_rate``)."""
+    if env_id not in (MATCHED_TORQUE_ID, PATH_FAMILY_ID):
+        raise NmGymError(f"env_id must be a benchmark id, got {env_id!r}")
+    kwargs = gym.spec(env_id).kwargs or {}
+    return float(kwargs.get("max_path_rate", EnvParams().max_path_rate))
+
+
+# -- the law ----------------------------------------------------------------------------------------
+class ResidualLaw:
+    """The residual's state machine, one row per env or episode: observation and action -> the env's action.
+
+    Args:
+        p: the base's exponent in [0, 1).
+        k: the base's gain ((rad/s)/m^(3(1-p))) before ``fraction``; ``None``: per task,
+            :func:`task_nm_power_gain` of ``task_of_observation(first observation)``.
+        fraction: ``nm_gain_fraction`` (> 0).
+        log_gain_step, log_gain_min, log_gain_max, smoothing: the log gain's rate limit,
+            range and low pass (module docstring).
+        task_of_observation: the task of an episode's first observation (needed when ``k`` is ``None``).
+        max_path_rate_rad_s: the env's action map (action +1 commands this rate).
+
+    Raises:
+        NmGymError: a bad argument.
+    """
+
+    def __init__(
+        self,
+        *,
+        p: float,
+        k: float | None,
+        fraction: float,
+        log_gain_step: float,
+        log_gain_min: float,
+        log_gain_max: float,
+        smoothing: float,
+        task_of_observation: Callable[[NDArray[np.float32]], Task] | None = None,
+        max_path_rate_rad_s: float = EnvParams().max_path_rate,
+    ) -> None:
+        if not 0.0 <= p < 1.0:
+            raise NmGymError(f"p must lie in [0, 1), got {p!r}")
+        if k is None and task_of_observation is None:
+            raise NmGymError("a per-task gain (k None) needs task_of_observation")
+        if k is not None and not (math.isfinite(k) and k > 0.0):
+            raise NmGymError(f"k must be positive and finite, got {k!r}")
+        if not (
+            fraction > 0.0 and log_gain_step > 0.0 and log_gain_min <= 0.0 <= log_gain_max and 0.0 < smoothing <= 1.0
+        ):
+            raise NmGymError(
+                f"need fraction > 0, log_gain_step > 0, log_gain_min <= 0 <= log_gain_max, 0 < smoothing <= 1; got "
+                f"{fraction!r}, {log_gain_step!r}, {log_gain_min!r}, {log_gain_max!r}, {smoothing!r}"
+            )
+        self.p, self.k, self.fraction = float(p), k, float(fraction)
+        self.log_gain_step, self.log_gain_min, self.log_gain_max = (
+            float(log_gain_step),
+            float(log_gain_min),
+            float(log_gain_max),
+        )
+        self.smoothing = float(smoothing)
+        self.task_of_observation = task_of_observation
+        self.max_path_rate_rad_s = float(max_path_rate_rad_s)
+        self._scale, self._offset = rate_map(self.max_path_rate_rad_s, False)
+        self.log_gain: list[float] = []
+        self.gain: list[float] = []
+        self.command_rad_s: list[float] = []
+
+    @classmethod
+    def from_config(cls, config: TrainConfig) -> ResidualLaw:
+        """The law of a resolved config (:func:`resolve_base`: ``nm_power_p`` set)."""
+        if config.nm_power_p is None:
+            raise NmGymError("the config's base is not resolved (nm_power_p none): resolve_base(config) first")
+        task_of: Callable[[NDArray[np.float32]], Task] | None = None
+        if config.nm_power_k is None:
+            task_of = (
+                family_task_of_observation if config.env_id == PATH_FAMILY_ID else (lambda obs: matched_torque_task())
+            )
+        return cls(
+            p=config.nm_power_p,
+            k=config.nm_power_k,
+            fraction=config.nm_gain_fraction,
+            log_gain_step=config.log_gain_step,
+            log_gain_min=config.log_gain_min,
+            log_gain_max=config.log_gain_max,
+            smoothing=config.log_gain_smoothing,
+            task_of_observation=task_of,
+            max_path_rate_rad_s=action_map_rad_s(config.env_id),
+        )
+
+    @property
+    def n_rows(self) -> int:
+        """Rows the law holds state for."""
+        return len(self.log_gain)
+
+    def reset(self, observations: NDArray[np.float32], mask: ArrayLike | None = None) -> None:
+        """Start new episodes in the rows of ``mask`` (``None``: every row) from their first observations (n, d).
+
+        A batch of another size than the state's starts over (every row must be a new episode).
+
+        Raises:
+            NmGymError: a batch of a new size with a row that is not an episode start.
+        """
+        obs = np.asarray(observations)
+        n = obs.shape[0]
+        starts = np.ones(n, dtype=bool) if mask is None else np.asarray(mask, dtype=bool).reshape(-1)
+        if starts.size != n:
+            raise NmGymError(f"episode_start has {starts.size} entries for {n} observations")
+        if n != self.n_rows:
+            if not starts.all():
+                raise NmGymError(f"a batch of {n} observations after {self.n_rows}: every row must start an episode")
+            self.log_gain, self.gain, self.command_rad_s = [0.0] * n, [0.0] * n, [0.0] * n
+        for i in np.flatnonzero(starts):
+            self.log_gain[i] = 0.0
+            self.command_rad_s[i] = 0.0
+            if self.k is not None:
+                self.gain[i] = self.fraction * self.k
+            elif self.task_of_observation is not None:  # __init__ ensures one of the two
+                self.gain[i] = self.fraction * task_nm_power_gain(self.task_of_observation(obs[i]), self.p)
+
+    def target_log_gain(self, action: float) -> float:
+        """The target of ``l`` of an action in [-1, 1] (``a log_gain_max`` / ``|a| log_gain_min``)."""
+        return action * self.log_gain_max if action >= 0.0 else -action * self.log_gain_min
+
+    def act(self, observations: NDArray[np.float32], actions: ArrayLike) -> NDArray[np.float32]:
+        """The env actions (n, 1) float32 of the agent's actions (n, 1) at observations (n, d); advances ``l``.
+
+        Raises:
+            NmGymError: shapes that do not match the state, or a non-finite action.
+        """
+        obs = np.asarray(observations)
+        a = np.asarray(actions, dtype=np.float64).reshape(obs.shape[0], -1)
+        if obs.shape[0] != self.n_rows or a.shape[1] != 1:
+            raise NmGymError(
+                f"act needs one action per row of the {self.n_rows} reset rows, got actions {np.shape(actions)} for observations {obs.shape}"
+            )
+        if not np.all(np.isfinite(a)):
+            raise NmGymError(f"actions must be finite, got {actions!r}")
+        out = np.empty((obs.shape[0], 1), dtype=np.float32)
+        for i in range(obs.shape[0]):
+            out[i, 0] = self._step_row(i, float(a[i, 0]), float(obs[i, _DET_J]))
+        return out
+
+    def _step_row(self, i: int, action: float, det_j_scaled: float) -> np.float32:
+        x = min(max(action, -1.0), 1.0)
+        change = self.smoothing * (self.target_log_gain(x) - self.log_gain[i])
+        x = min(max(change / self.log_gain_step, -1.0), 1.0)
+        log_gain = min(max(self.log_gain[i] + self.log_gain_step * x, self.log_gain_min), self.log_gain_max)
+        det_j = det_j_scaled * DET_J_SCALE_M3
+        base = det_j if self.p == 0.0 else math.copysign(abs(det_j) ** (1.0 - self.p), det_j)
+        self.log_gain[i] = log_gain
+        command = self.gain[i] * base * math.exp(log_gain)
+        self.command_rad_s[i] = command
+        # nm_gym.params.rates_to_actions, one row: (c - offset) / scale clipped to [-1, 1], then float32.
+        return np.float32(min(max((command - self._offset) / self._scale, -1.0), 1.0))
