@@ -138,13 +138,28 @@ def episode_score(info: dict[str, Any], ceiling_m: float) -> float:
 
 
 def registrations() -> list[dict[str, Any]]:
-    """The ``gymnasium.register`` arguments of the suite (what ``import nm_gym`` registers)."""
+    """The ``gymnasium.register`` arguments of the suite (what ``import nm_gym`` registers).
+
+    Every id has a ``vector_entry_point`` (:mod:`nm_gym.vector`): ``gym.make_vec(id,
+    num_envs=N, vectorization_mode="vector_entry_point", **kwargs)`` steps N sub-envs of
+    ``gym.make(id, **kwargs)`` in one call (``accelerator="numba"`` among the kwargs: the
+    compiled step).
+    """
     return [
         {
             "id": CONFIGURABLE_ENV_ID,
             "entry_point": "nm_gym.envs.circle_tracking:PA10CircleTrackingEnv",
             "vector_entry_point": "nm_gym.vector:make_vector_env",
         },
-        {"id": MATCHED_TORQUE_ID, "entry_point": "nm_gym.benchmarks:make_matched_torque", "kwargs": matched_torque_kwargs()},
-        {"id": PATH_FAMILY_ID, "entry_point": "nm_gym.envs.path_tracking:PA10PathTrackingEnv"},
+        {
+            "id": MATCHED_TORQUE_ID,
+            "entry_point": "nm_gym.benchmarks:make_matched_torque",
+            "vector_entry_point": "nm_gym.vector:make_matched_torque_vector_env",
+            "kwargs": matched_torque_kwargs(),
+        },
+        {
+            "id": PATH_FAMILY_ID,
+            "entry_point": "nm_gym.envs.path_tracking:PA10PathTrackingEnv",
+            "vector_entry_point": "nm_gym.vector:make_path_family_vector_env",
+        },
     ]

@@ -1,4 +1,4 @@
-"""The ``nm-gym`` command: every command's ``--help``, exit codes, and a benchmark smoke run."""
+"""The ``nm-gym`` command: every command's ``--help`` and exit codes (the benchmark's smoke run: tests/test_benchmark.py)."""
 
 from __future__ import annotations
 
@@ -71,24 +71,3 @@ def test_console_script_and_python_m_agree() -> None:
         proc = subprocess.run(argv, capture_output=True, text=True, timeout=60)
         assert proc.returncode == 2, argv
         assert "unknown command 'nope'" in proc.stderr
-
-
-def test_benchmark_smoke(capsys) -> None:
-    assert cli.main(["bench", "--steps", "20", "--rounds", "1"]) == 0
-    out = capsys.readouterr().out
-    assert "median of 1 rounds x 20 steps" in out
-    for name in (nm_gym.ENV_ID, "Pusher-v5", "Reacher-v5"):
-        rate = re.search(rf"^  {re.escape(name)}\s+(\d+) steps/s", out, flags=re.MULTILINE)
-        assert rate is not None and int(rate.group(1)) > 0, out
-    ratios = re.findall(r"ratio \S+ / (Pusher-v5|Reacher-v5) = (\d+\.\d+)", out)
-    assert [r[0] for r in ratios] == ["Pusher-v5", "Reacher-v5"] and all(float(r[1]) > 0 for r in ratios)
-
-
-@pytest.mark.parametrize("argv", [["--steps", "0"], ["--rounds", "0"]])
-def test_benchmark_rejects_non_positive_counts(argv: list[str], capsys) -> None:
-    from nm_gym import benchmark
-
-    with pytest.raises(SystemExit) as exc:
-        benchmark.main(argv)
-    assert exc.value.code == 2
-    assert "must be >= 1" in capsys.readouterr().err

@@ -42,6 +42,7 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv
 from gymnasium.vector.utils import batch_space
 
 from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, LIMIT_FLAGS, OBSERVATION_FIELDS, PA10CircleTrackingEnv
+from nm_gym.envs.path_tracking import OBSERVATION_FIELDS as FAMILY_OBSERVATION_FIELDS
 from nm_gym.errors import NmGymError
 from nm_gym.params import EnvParams
 from nm_gym.vector import PA10CircleTrackingVectorEnv, SubEnvTask, make_vector_env, sub_env_info
@@ -84,6 +85,9 @@ _OBS_FLOORS = np.array(
     dtype=np.float64,
 )
 assert len(_OBS_FLOORS) == len(OBSERVATION_FIELDS)
+# The task family's seven task fields (nm_gym.envs.path_tracking): data, but the running peak torque over the cap.
+_FAMILY_OBS_FLOORS = np.array([0.0, _TORQUE, 0.0, 0.0, 0.0, 0.0, 0.0])
+_FIELD_NAMES = [name for name, _, _ in FAMILY_OBSERVATION_FIELDS]  # the base env's 23 first
 # The joint of a running peak is noise below this (a peak of rounding at rest).
 _JOINT_NAME_FLOOR = {
     "peak_joint_speed_joint": ("peak_joint_speed_rad_s", 1e3 * _RATE),
@@ -154,22 +158,26 @@ def compare(step: int, vec: tuple, ref: tuple, conditioned: bool = False) -> Non
     scale = np.abs(obs_r).astype(np.float64)
     for joints in (slice(0, 6), slice(6, 12)):  # the joint angle and rate vectors: relative to their magnitude
         scale[:, joints] = scale[:, joints].max(axis=1, keepdims=True)
-    tol = np.maximum(np.spacing(np.abs(obs_r)).astype(np.float64), rtol[:, None] * (scale + _OBS_FLOORS / RTOL))
+    floors = _OBS_FLOORS if obs_r.shape[1] == len(_OBS_FLOORS) else np.concatenate((_OBS_FLOORS, _FAMILY_OBS_FLOORS))
+    tol = np.maximum(np.spacing(np.abs(obs_r)).astype(np.float64), rtol[:, None] * (scale + floors / RTOL))
     bad = ~(np.abs(obs_v.astype(np.float64) - obs_r) <= tol)
     if bad.any():
         rows, cols = np.nonzero(bad)
         raise Mismatch(
-            f"step {step}: observation fields {[OBSERVATION_FIELDS[c][0] for c in cols[:4]]} of sub-envs {rows[:4]}: {obs_v[bad][:4]} / {obs_r[bad][:4]}"
+            f"step {step}: observation fields {[_FIELD_NAMES[c] for c in cols[:4]]} of sub-envs {rows[:4]}: {obs_v[bad][:4]} / {obs_r[bad][:4]}"
         )
     if set(info_v) != set(info_r):
         raise Mismatch(f"step {step}: info keys differ: {sorted(set(info_v) ^ set(info_r))}")
     for key, ref_value in info_r.items():
         value = info_v[key]
+        if isinstance(ref_value, dict):  # the task family's info["task"]: data, equal to the bit
+            _exactly_equal(step, key, value, ref_value)
+            continue
         if value.dtype != ref_value.dtype or value.shape != ref_value.shape:
             raise Mismatch(
                 f"step {step}: info {key!r} is {value.dtype} {value.shape}, SyncVectorEnv's {ref_value.dtype} {ref_value.shape}"
             )
-        if key.startswith("_") or value.dtype == bool:
+        if key.startswith("_") or value.dtype == bool or value.dtype.kind == "i":
             if not np.array_equal(value, ref_value):
                 raise Mismatch(f"step {step}: info {key!r} is {value}, SyncVectorEnv's {ref_value}")
             continue
@@ -181,6 +189,17 @@ def compare(step: int, vec: tuple, ref: tuple, conditioned: bool = False) -> Non
                 raise Mismatch(f"step {step}: info {key!r} is {value}, SyncVectorEnv's {ref_value}")
             continue
         _close(key, step, value[mask], ref_value[mask], FLOORS[key], rtol[mask], vectors=value.ndim == 2)
+
+
+def _exactly_equal(step: int, key: str, value: object, ref_value: dict) -> None:
+    """A nested info dict (SyncVectorEnv's form of a dict-valued info) equal key by key, dtype by dtype, value by value."""
+    if not isinstance(value, dict) or set(value) != set(ref_value):
+        raise Mismatch(f"step {step}: info {key!r} is {value!r}, SyncVectorEnv's {ref_value!r}")
+    for name, ref in ref_value.items():
+        mine = value[name]
+        same = np.array_equal(mine, ref, equal_nan=ref.dtype.kind == "f")  # NaN: a None of SyncVectorEnv's float array
+        if mine.dtype != ref.dtype or mine.shape != ref.shape or not same:
+            raise Mismatch(f"step {step}: info {key!r}[{name!r}] is {mine!r}, SyncVectorEnv's {ref!r}")
 
 
 def sync_env(num_envs: int, **kwargs) -> SyncVectorEnv:

@@ -261,6 +261,17 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         """The current task's base env settings."""
         return self.base_env.params
 
+    @property
+    def next_task_index(self) -> int:
+        """With a ``task_set``: the index of the task the next reset without options takes."""
+        return self._next_index
+
+    @next_task_index.setter
+    def next_task_index(self, index: int) -> None:
+        if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not 0 <= index < max(1, len(self.set_tasks)):
+            raise NmGymError(f"next_task_index must be an integer in [0, {max(1, len(self.set_tasks)) - 1}], got {index!r}")
+        self._next_index = int(index)
+
     # -- observation ------------------------------------------------------------------------------
     def _obs(self, base_obs: NDArray[np.float32], info: Mapping[str, Any]) -> NDArray[np.float32]:
         # The base env keeps its fields inside its bounds (ours are the same or wider); of the

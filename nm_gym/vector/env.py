@@ -25,10 +25,13 @@ and torque caps, tracking-error limit, score ceiling: :class:`SubEnvTask`) live 
 one column per sub-env: :meth:`PA10CircleTrackingVectorEnv.set_task` changes one sub-env's
 task for its next reset without reallocating the batch.
 
-Speed: the default runs on numpy arrays; ``from_params(..., accelerator="numba")`` runs the
-exact law's step and the per-step bookkeeping as compiled kernels (numba, an optional
-dependency; :mod:`nm_gym.vector._numba_kernels`), for the same numbers.
-:mod:`nm_gym.vector.bench` measures both against the single env. The vector env does not
+Speed: the default runs on numpy arrays; ``accelerator="numba"`` (a keyword of the
+constructor, of :meth:`from_params` and of ``gym.make_vec``) runs the exact law's step and the
+per-step bookkeeping as compiled kernels (numba, an optional dependency;
+:mod:`nm_gym.vector._numba_kernels`), for the same numbers. The first step of a process
+compiles them, or loads them from numba's cache next to the module (``cache=True``): about
+20 s the first time on a machine, under a second after. ``nm-gym bench``
+(:mod:`nm_gym.benchmark`) measures both against the single env. The vector env does not
 render (``render_mode`` must be None).
 """
 
@@ -42,10 +45,11 @@ from typing import Any, cast
 import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import seeding
-from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector import VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import ArrayLike, NDArray
 
+from nm_gym.benchmarks import make_matched_torque
 from nm_gym.envs.circle_tracking import (
     DET_J_SCALE_M3,
     LIMIT_FLAGS,
@@ -62,6 +66,13 @@ from nm_gym.vector.tracker import ACCELERATORS, SOLVERS, BatchTracker, quintic_r
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+
+try:  # Gymnasium >= 1.1 names the autoreset mode in the metadata; 1.0's vector envs all reset at the next step
+    from gymnasium.vector import AutoresetMode
+
+    _AUTORESET_METADATA: dict[str, Any] = {"autoreset_mode": AutoresetMode.NEXT_STEP}
+except ImportError:  # pragma: no cover (gymnasium 1.0, .ci/lowest)
+    _AUTORESET_METADATA = {}
 
 # The largest batch (a mistake beyond it; 256 sub-envs take about 10 MB of state).
 MAX_NUM_ENVS = 1 << 20
@@ -152,6 +163,8 @@ class PA10CircleTrackingVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.floa
 
     Args:
         num_envs: number of sub-envs (>= 1).
+        accelerator: ``"numpy"`` (the default) or ``"numba"`` (the exact law's step compiled;
+            needs numba, ``pip install 'nm-gym[fast]'``); also a keyword of ``gym.make_vec``.
         **env_kwargs: the keyword arguments of
             :class:`~nm_gym.envs.circle_tracking.PA10CircleTrackingEnv`, validated by
             :class:`~nm_gym.params.EnvParams`.
@@ -161,10 +174,10 @@ class PA10CircleTrackingVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.floa
             ``render_mode`` set (the vector env does not render).
     """
 
-    metadata: dict[str, Any] = {"render_modes": [], "render_fps": 20, "autoreset_mode": AutoresetMode.NEXT_STEP}
+    metadata: dict[str, Any] = {"render_modes": [], "render_fps": 20, **_AUTORESET_METADATA}
 
-    def __init__(self, num_envs: int = 1, **env_kwargs: Any) -> None:
-        self._init(num_envs, EnvParams.from_kwargs(env_kwargs), "auto", "numpy")
+    def __init__(self, num_envs: int = 1, *, accelerator: str = "numpy", **env_kwargs: Any) -> None:
+        self._init(num_envs, EnvParams.from_kwargs(env_kwargs), "auto", accelerator)
 
     @classmethod
     def from_params(
@@ -338,18 +351,19 @@ class PA10CircleTrackingVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.floa
         for i in rows:
             if seeds[i] is not None:
                 self._rngs[i] = seeding.np_random(seeds[i])[0]
-        self._reset_rows(rows)
+        self._reset_rows(rows, [seeds[i] for i in rows], options)
         self._started = True
         obs = self._observations()
         no_flags = np.zeros((len(LIMIT_FLAGS), n), dtype=bool)
         return obs, self._assemble_infos(self._info_floats(np.zeros((3, n))), no_flags, mask)
 
-    def _reset_rows(self, rows: NDArray[np.int64]) -> None:
+    def _reset_rows(
+        self, rows: NDArray[np.int64], seeds: Sequence[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> None:
+        """Start new episodes of the sub-envs ``rows`` (a reset, or an autoreset with no seeds and no options)."""
         if rows.size == 0:
             return
-        if self.params.initial_qpos_noise_deg > 0.0:
-            for i in rows:
-                self._draw_start(int(i))
+        self._begin_episodes(rows, seeds, options)
         self.tracker.reset(rows, self._start_qpos[:, rows], self.start_phase_rad[rows])
         ramp_now = self._ramp_now.copy()  # rho(0): 0 under a ramp, as quintic_ramp
         ramp_now[rows] = (
@@ -359,6 +373,18 @@ class PA10CircleTrackingVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.floa
         self._command[rows] = 0.0
         self._steps[rows] = 0
         self._autoreset[rows] = False
+
+    def _begin_episodes(
+        self, rows: NDArray[np.int64], seeds: Sequence[int | None] | None, options: dict[str, Any] | None
+    ) -> None:
+        """Set the task of each new episode of ``rows`` before their trackers reset: here, a perturbed start where asked.
+
+        ``seeds`` (one per row, already given to the rows' generators) and ``options`` are the
+        reset's; a task family's vector env chooses each row's task here.
+        """
+        if self.params.initial_qpos_noise_deg > 0.0:
+            for i in rows:
+                self._draw_start(int(i))
 
     def _actions(self, actions: ArrayLike, stepped: BoolArray) -> FloatArray:
         """The (num_envs,) actions as floats, strictly: shape (num_envs, 1), real numbers, no NaN where stepped."""
@@ -735,11 +761,15 @@ def sub_env_info(infos: dict[str, Any], i: int) -> dict[str, Any]:
     """Sub-env ``i``'s info from a vector info dict, as the single env returns it.
 
     The keys whose ``_key`` mask holds for ``i``; numpy scalars become Python ``float``,
-    ``bool`` and ``str`` (arrays stay arrays, copied).
+    ``int``, ``bool`` and ``str`` (arrays stay arrays, copied); a dict of arrays (the family's
+    ``task``) becomes the dict it was, NaN in a float array the None it was.
     """
     out: dict[str, Any] = {}
     for name, value in infos.items():
         if name.startswith("_") or not infos[f"_{name}"][i]:
+            continue
+        if isinstance(value, dict):
+            out[name] = {k: (None if isinstance(v, float) and v != v else v) for k, v in sub_env_info(value, i).items()}
             continue
         item = value[i]
         out[name] = (
@@ -748,10 +778,28 @@ def sub_env_info(infos: dict[str, Any], i: int) -> dict[str, Any]:
     return out
 
 
-def make_vector_env(num_envs: int = 1, **env_kwargs: Any) -> PA10CircleTrackingVectorEnv:
-    """The Gymnasium ``vector_entry_point`` of the tracking env: ``PA10CircleTrackingVectorEnv(num_envs, **env_kwargs)``.
+def make_vector_env(num_envs: int = 1, *, accelerator: str = "numpy", **env_kwargs: Any) -> PA10CircleTrackingVectorEnv:
+    """The Gymnasium ``vector_entry_point`` of ``nm_gym/PA10CircleTracking-v1``: ``PA10CircleTrackingVectorEnv(num_envs, **env_kwargs)``.
 
     ``gym.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point", **kwargs)`` calls
-    this with the registered kwargs and the caller's on top.
+    this with the registered kwargs and the caller's on top; ``accelerator="numba"`` there
+    selects the compiled step.
     """
-    return PA10CircleTrackingVectorEnv(num_envs, **env_kwargs)
+    return PA10CircleTrackingVectorEnv(num_envs, accelerator=accelerator, **env_kwargs)
+
+
+def make_matched_torque_vector_env(
+    num_envs: int = 1, *, accelerator: str = "numpy", **kwargs: Any
+) -> PA10CircleTrackingVectorEnv:
+    """The ``vector_entry_point`` of ``nm_gym/PA10MatchedTorque-v1``: ``num_envs`` sub-envs of its single env.
+
+    Every sub-env is what :func:`nm_gym.benchmarks.make_matched_torque` makes of the same
+    keyword arguments (``gym.make_vec`` passes the registered ones with the caller's on top):
+    the benchmark task, or, when an argument other than rendering changes it, that other
+    task without a score (the same warning says so).
+    """
+    single = make_matched_torque(**kwargs)
+    try:
+        return PA10CircleTrackingVectorEnv.from_params(num_envs, single.params, accelerator=accelerator)
+    finally:
+        single.close()
