@@ -12,10 +12,12 @@ import sys
 import time
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
+from nm_gym.benchmarks import PATH_FAMILY_ID
 from nm_gym.errors import NmGymError
 from nm_gym.train import core
 from nm_gym.train.agent import load_agent
@@ -61,6 +63,11 @@ def test_a_run_writes_its_agent_learner_state_checkpoints_and_logs(ppo_run: core
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["2400"]  # the rollout boundary past 2400 steps
     config = json.loads((run / "config.json").read_text())
     assert config["nm_power_p"] is not None and config["nm_power_k"] is not None  # the base's numbers written in
+    assert config["vec_env"] == "native" and config["accelerator"] in (
+        "numpy",
+        "numba",
+    )  # the path that ran, written in
+    assert (run / "monitor" / "1.monitor.csv").is_file()  # one record file per row of the vector env
     learner = json.loads((run / "learner.json").read_text())
     log = json.loads((run / "lagrangian.json").read_text())
     assert learner["num_timesteps"] == 4800 and learner["multiplier"]["value"] == log[-1]["multiplier"]
@@ -183,3 +190,30 @@ def test_a_named_run_directory_is_never_overwritten(tmp_path: Path) -> None:
     with pytest.raises(SystemExit) as exit_info:
         core.main(["--algo", "ars", "--runs-dir", str(tmp_path), "--run-name", "taken"])
     assert exit_info.value.code == 2
+
+
+@pytest.mark.parametrize("vec_env", ["native", "dummy"])
+def test_the_ars_training_speed_of_either_path(vec_env: str) -> None:
+    speed = core.ars_training_speed(
+        vec_env, "numpy", updates=1, config=make_config("ars", {"n_delta": 1, "n_top": 1, "feasible_steps": 0})
+    )
+    assert (speed.vec_env, speed.accelerator, speed.updates) == (vec_env, "numpy", 1)
+    assert (
+        speed.steps == 2 * 1200 and speed.steps_per_s > 0.0 and speed.steps_per_cpu_s > 0.0
+    )  # two candidates' episodes
+    with pytest.raises(NmGymError, match="updates"):
+        core.ars_training_speed(updates=0)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    gym.spec(PATH_FAMILY_ID).vector_entry_point is None, reason="the task family's vector env is not registered here"
+)
+def test_the_family_recipe_trains_on_the_family_vector_env(tmp_path: Path) -> None:
+    """PPO's shipped recipe (8 envs, a task per env, each its probe-calibrated base gain) on the native vector env, tiny."""
+    fields = {"n_steps": 16, "batch_size": 64, "n_epochs": 1, "total_timesteps": 128, "checkpoint_freq": 0}
+    result = train(make_config("ppo", {**fields, "runs_dir": str(tmp_path)}))
+    config = json.loads((result.run_dir / "config.json").read_text())
+    assert config["vec_env"] == "native" and config["n_envs"] == 8 and result.timesteps == 128
+    assert len(list((result.run_dir / "monitor").glob("*.monitor.csv"))) == 8
+    load_agent(result.run_dir)

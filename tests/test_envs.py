@@ -1,4 +1,7 @@
-"""The env pipeline (nm_gym.train.envs): the training env is the benchmark but for the cost; the faster vec env paths are SB3's bit for bit."""
+"""The env pipeline (nm_gym.train.envs): the training env is the benchmark but for the cost; the faster vec env paths are SB3's bit for bit; auto resolves into the run's config.
+
+The native vector env's path (nm_gym.train.vec_env) against the single envs: tests/test_vec_env.py.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +14,7 @@ import pytest
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
+import nm_gym
 from nm_gym.benchmarks import MATCHED_TORQUE_ID, PATH_FAMILY_ID
 from nm_gym.errors import NmGymError
 from nm_gym.model import JOINT_SPEED_LIMITS_RAD_S
@@ -22,6 +26,7 @@ from nm_gym.train.envs import (
     ShallowInfoDummyVecEnv,
     make_agent_env,
     make_benchmark_env,
+    resolve_vec_env,
     training_env_kwargs,
     training_steps_per_second,
 )
@@ -123,7 +128,28 @@ def test_run_vec_normalize_matches_vec_normalize_and_skips_unused_return_stats(n
         assert lean.ret_rms.count == initial_ret.count and sb3.ret_rms.count > initial_ret.count
 
 
-def test_the_bench_hook_steps_the_shipped_ars_training_env() -> None:
+def test_the_bench_hook_steps_the_shipped_ars_training_env_on_either_path() -> None:
     assert training_steps_per_second(n_steps=50) > 0.0
+    assert training_steps_per_second(n_steps=20, vec_env="native", accelerator="numpy") > 0.0
     with pytest.raises(NmGymError, match="n_steps"):
         training_steps_per_second(n_steps=0)
+    with pytest.raises(NmGymError, match="vec_env"):
+        training_steps_per_second(n_steps=1, vec_env="fast")
+
+
+def test_auto_is_resolved_into_the_runs_config(monkeypatch: pytest.MonkeyPatch) -> None:
+    ars = resolve_vec_env(resolve_base(make_config("ars")))
+    assert ars.vec_env == "native" and ars.accelerator == ("numpy" if nm_gym.missing_modules("fast") else "numba")
+    assert ars.n_training_envs == 16  # one row per candidate (2 n_delta), at least feasible_steps + 1
+    assert resolve_vec_env(ars) is ars  # nothing left to resolve
+    assert resolve_vec_env(ars.replace(vec_env="dummy")).n_training_envs == 1
+    assert resolve_vec_env(resolve_base(make_config("ars", {"n_delta": 1, "n_top": 1}))).n_training_envs == 4
+    monkeypatch.setattr(nm_gym, "missing_modules", lambda extra: ["numba"])  # as without the 'fast' extra
+    assert resolve_vec_env(resolve_base(make_config("ars"))).accelerator == "numpy"
+    with pytest.raises(NmGymError, match="fast"):
+        resolve_vec_env(resolve_base(make_config("ars", {"accelerator": "numba"})))
+    monkeypatch.setattr(gym.spec(PATH_FAMILY_ID), "vector_entry_point", None)  # a benchmark without a vector env
+    ppo = resolve_base(make_config("ppo"))
+    assert resolve_vec_env(ppo).vec_env == "dummy"
+    with pytest.raises(NmGymError, match="no native vector env"):
+        resolve_vec_env(ppo.replace(vec_env="native"))

@@ -9,7 +9,7 @@ from nm_gym.benchmarks import MATCHED_TORQUE_ID
 from nm_gym.errors import NmGymError
 from nm_gym.model import JOINT_SPEED_LIMITS_RAD_S
 from nm_gym.train.envs import make_benchmark_env
-from nm_gym.train.lagrangian import LagrangeMultiplier, PeakTorqueCost, relative_excess
+from nm_gym.train.lagrangian import BatchPeakTorqueCost, LagrangeMultiplier, PeakTorqueCost, relative_excess
 
 SHORT = {"duration": 10.0, "ramp_time": 2.0}  # a 200-step episode of the matched-torque physics
 
@@ -95,3 +95,54 @@ def test_under_the_cost_fraction_nothing_is_charged() -> None:
         assert info["cost"] == 0.0 and reward == info["reward_unconstrained"]
         done = terminated or truncated
     assert info["episode_cost"] == 0.0
+
+
+def test_the_batched_cost_is_the_wrappers_row_by_row_to_the_bit() -> None:
+    """BatchPeakTorqueCost on peaks and speed excesses of three rows, each against its own PeakTorqueCost (the same info stream)."""
+    rng = np.random.default_rng(4)
+    caps = np.array([0.7, 0.5, 0.9])
+    batch = BatchPeakTorqueCost(3, 20.0, 0.98)
+    singles = []
+    for cap in caps:
+        single = PeakTorqueCost.__new__(PeakTorqueCost)  # the wrapper's arithmetic on a scripted info stream
+        single.cap_fraction, single.multiplier = 0.98, 20.0
+        single.cap_nm = 0.98 * float(cap)
+        singles.append(single)
+    peaks, speed = rng.uniform(0.3, 0.6, 3), np.zeros(3)
+    batch.reset(np.arange(3), caps, peaks)
+    for single, peak in zip(singles, peaks):
+        single._excess, single._speed_excess, single._episode_cost = (
+            relative_excess(float(peak), single.cap_nm),
+            0.0,
+            0.0,
+        )
+    for t in range(300):
+        peaks = peaks + rng.exponential(0.002, 3) * (rng.random(3) < 0.3)  # running peaks: never fall
+        speed = rng.exponential(0.01, 3) * (rng.random(3) < 0.2)
+        rewards = rng.normal(0.01, 0.001, 3)
+        cost = batch.step(peaks, speed)
+        shaped = batch.penalised(rewards, cost)
+        for i, single in enumerate(singles):
+            excess = relative_excess(float(peaks[i]), single.cap_nm)
+            speed_excess = max(single._speed_excess, float(speed[i]))
+            c = (excess - single._excess) + (speed_excess - single._speed_excess)
+            single._excess, single._speed_excess = excess, speed_excess
+            single._episode_cost += c
+            assert cost[i] == c and batch.episode_cost[i] == single._episode_cost
+            assert shaped[i] == float(rewards[i]) - single.multiplier * c
+        if t == 150:  # row 1 starts over
+            batch.reset(np.array([1]), caps, peaks)
+            singles[1]._excess, singles[1]._speed_excess, singles[1]._episode_cost = (
+                relative_excess(float(peaks[1]), singles[1].cap_nm),
+                0.0,
+                0.0,
+            )
+    assert batch.episode_cost.min() > 0.0  # the stream passed every cap
+    batch.set_multiplier(3.0, [2])
+    assert batch.multiplier.tolist() == [20.0, 20.0, 3.0]
+    with pytest.raises(NmGymError, match="cap"):
+        batch.reset(np.array([0]), np.array([np.inf, 1.0, 1.0]), peaks)
+    with pytest.raises(NmGymError, match="cap_fraction"):
+        BatchPeakTorqueCost(2, 1.0, 0.0)
+    with pytest.raises(NmGymError, match="multiplier"):
+        batch.set_multiplier(-1.0)

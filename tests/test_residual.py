@@ -11,7 +11,7 @@ import pytest
 import nm_gym
 from nm_gym import references
 from nm_gym.benchmarks import MATCHED_TORQUE_ID, PATH_FAMILY_ID
-from nm_gym.envs.circle_tracking import OBS_INDEX
+from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, OBS_INDEX
 from nm_gym.errors import NmGymError
 from nm_gym.model import JOINT_SPEED_LIMITS_RAD_S
 from nm_gym.policies import NaturalMotionPower
@@ -155,3 +155,43 @@ def test_the_matched_torque_base_needs_no_probe_and_the_family_law_needs_a_task(
         _law(k=None)
     with pytest.raises(NmGymError, match="resolve_base"):
         ResidualLaw.from_config(make_config("ars"))
+
+
+def _scalar_law_step(law: ResidualLaw, state: list[float], action: float, det_j_scaled: float) -> np.float32:
+    """One row of the law as it was written before the batch form (Python floats, libm), the reference of its numbers."""
+    x = min(max(action, -1.0), 1.0)
+    target = x * law.log_gain_max if x >= 0.0 else -x * law.log_gain_min
+    x = min(max(law.smoothing * (target - state[0]) / law.log_gain_step, -1.0), 1.0)
+    state[0] = min(max(state[0] + law.log_gain_step * x, law.log_gain_min), law.log_gain_max)
+    det_j = det_j_scaled * DET_J_SCALE_M3
+    base = det_j if law.p == 0.0 else math.copysign(abs(det_j) ** (1.0 - law.p), det_j)
+    command = state[1] * base * math.exp(state[0])
+    return np.float32(min(max((command - law._offset) / law._scale, -1.0), 1.0))
+
+
+@pytest.mark.parametrize("p", [0.0, 0.3])
+def test_the_batch_law_is_the_scalar_law_bit_for_bit_and_a_row_does_not_depend_on_its_batch(p: float) -> None:
+    rng = np.random.default_rng(2)
+    law, one = _law(p=p), _law(p=p)
+    obs = rng.normal(size=(16, 23)).astype(np.float32)
+    law.reset(obs)
+    one.reset(obs[5:6])
+    states = [[0.0, 0.95 * 4.0] for _ in range(16)]
+    for t in range(600):
+        obs = rng.normal(size=(16, 23)).astype(np.float32)
+        actions = rng.uniform(-1.5, 1.5, (16, 1))
+        if t % 97 == 13:
+            starts = rng.random(16) < 0.4
+            law.reset(obs, starts)
+            for i in np.flatnonzero(starts):
+                states[i][0] = 0.0
+            if starts[5]:
+                one.reset(obs[5:6])
+        out = law.act(obs, actions)
+        expected = [
+            _scalar_law_step(law, states[i], float(actions[i, 0]), float(obs[i, OBS_INDEX["det_j_scaled"]]))
+            for i in range(16)
+        ]
+        np.testing.assert_array_equal(out[:, 0], np.array(expected, dtype=np.float32))
+        np.testing.assert_array_equal(one.act(obs[5:6], actions[5:6]), out[5:6])
+    assert law.log_gain.tolist() == [s[0] for s in states]

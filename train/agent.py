@@ -44,6 +44,7 @@ from nm_gym.train.config import (
     RUN_NAME_PATTERN,
     SEED_BOUND,
     ARSConfig,
+    PPOConfig,
     SB3Config,
     TrainConfig,
     config_from_dict,
@@ -72,7 +73,7 @@ def policy_spec(config: TrainConfig) -> tuple[str, dict[str, Any]]:
     if not isinstance(config, SB3Config):
         raise NmGymError(f"no policy for a {type(config).__name__}")
     kwargs: dict[str, Any] = {"activation_fn": ACTIVATION_FNS[config.activation]}
-    if config.algo == "ppo":
+    if isinstance(config, PPOConfig):
         kwargs["net_arch"] = {"pi": list(config.net_arch), "vf": list(config.net_arch)}
         kwargs["log_std_init"] = float(config.log_std_init)
     else:
@@ -197,7 +198,7 @@ def _config_text(config: TrainConfig) -> str:
     return json.dumps(config.to_dict(), indent=1) + "\n"
 
 
-def read_weights(path: Path) -> dict[str, torch.Tensor]:
+def read_weights(path: Path) -> dict[str, Any]:
     """A ``policy.pt`` (or a checkpoint's ``learner.pt``) read with ``torch.load(weights_only=True)``: tensors and plain containers only.
 
     Raises:

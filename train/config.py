@@ -47,6 +47,10 @@ MAX_CONFIG_BYTES = 1_000_000
 SEED_BOUND = 2**32  # seeds are integers in [0, 2**32), numpy's and torch's range
 
 CONSTRAINTS = ("none", "lagrangian", "penalty")
+# The training envs: one batched nm_gym.vector env (native) or SB3's DummyVecEnv of single envs (dummy); auto: native where the benchmark has one.
+VEC_ENVS = ("auto", "native", "dummy")
+# The native vector env's step: numba (the 'fast' extra) or numpy; auto: numba when installed.
+ACCELERATORS = ("auto", "numpy", "numba")
 # The constraints whose training env charges the cap as a cost (limit_mode="cost") instead of ending the episode.
 COST_CONSTRAINTS = ("lagrangian", "penalty")
 ACTIVATIONS = ("tanh", "relu")
@@ -148,6 +152,10 @@ class TrainConfig:
     lagrangian_max: float = _opt(50.0, low=0.0, high=1e6)
     """lagrangian: the upper clip of lambda (at least lagrangian_init; 50 x a 10 % excess is the 5 m penalty of constraint none)"""
 
+    vec_env: str = _opt("auto", choices=VEC_ENVS)
+    """the training envs: native (one batched nm_gym.vector env steps every training env in one call; ARS runs its 2 n_delta candidates side by side), dummy (SB3's DummyVecEnv of single envs, one after the other), or auto (native where the benchmark has a vector env; written into the run's config when training starts)"""
+    accelerator: str = _opt("auto", choices=ACCELERATORS)
+    """the native vector env's step: numba (compiled, the 'fast' extra: pip install 'nm-gym[fast]'), numpy, or auto (numba when installed; written into the run's config when training starts); the same numbers either way"""
     device: str = "cpu"
     """torch device: cpu, cuda, cuda:N, mps or auto"""
     torch_threads: int = _opt(1, low=1, high=256)
@@ -313,7 +321,9 @@ class ARSConfig(TrainConfig):
     Each update runs one deterministic episode of each of ``2 n_delta`` perturbed linear
     policies ``theta +- delta_std delta_i`` and steps ``theta`` along their return
     differences; no action noise, so the constraint is paid by the policies it evaluates.
-    One env (the benchmark is deterministic: one episode is a candidate's exact return).
+    One episode per candidate (the benchmark is deterministic: one episode is a candidate's
+    exact return); on the native vector env the candidates run side by side, one sub-env
+    each (:class:`~nm_gym.train.ars.FeasibleStepARS`).
     The defaults train ``train/agents/matched_torque``: the NM-p* residual at 0.95 x k*,
     log-gain smoothing 0.2, 13 inputs (det J, the phase's harmonics 1..4, laps, time
     left, ramp, running peak torque), the cap as a fixed penalty of 20 m per unit of excess
@@ -361,6 +371,14 @@ class ARSConfig(TrainConfig):
             )
         if self.n_top > self.n_delta:
             raise NmGymError(f"n_top must be <= n_delta ({self.n_delta}), got {self.n_top!r}")
+
+    @property
+    def n_training_envs(self) -> int:
+        """Sub-envs of the training env: on the native vector env, one per candidate (2 n_delta) and at least one per
+        halving of the feasibility check (``feasible_steps + 1``), run side by side; else one env, one episode after the other."""
+        if self.vec_env == "dummy":
+            return 1
+        return max(2 * self.n_delta, self.feasible_steps + 1)
 
 
 CONFIG_CLASSES: dict[str, type[TrainConfig]] = {"ppo": PPOConfig, "sac": SACConfig, "ars": ARSConfig}

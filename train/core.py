@@ -7,11 +7,11 @@ directory is created, and a failure while the run is set up removes it again.
 
 A run lives in ``RUNS_DIR/RUN_NAME/``::
 
-    config.json                  the resolved config (the base's numbers written in)
+    config.json                  the resolved config (the base's numbers and the training envs' path written in)
     policy.pt, obs_stats.npz     the final model, an agent (nm_gym.train.agent)
     learner.pt, learner.json     the final learner state (optimisers, step count, multiplier, ...)
     checkpoints/STEPS/           the same five files at a rollout boundary (every checkpoint_freq steps)
-    monitor/I.monitor.csv        the training episodes (episode metrics, limit flags, episode cost)
+    monitor/I.monitor.csv        the training episodes of env I (episode metrics, limit flags, episode cost)
     lagrangian.json              constraint lagrangian: the multiplier and the mean episode cost per rollout
     summary.json                 wall time, steps, steps/s
     tb/                          TensorBoard logs (--tensorboard true)
@@ -74,7 +74,7 @@ from nm_gym.train.config import (
     load_config,
     read_json_file,
 )
-from nm_gym.train.envs import make_vec_env, normalize
+from nm_gym.train.envs import make_vec_env, normalize, resolve_vec_env
 from nm_gym.train.lagrangian import LagrangeMultiplier, LagrangianCallback
 from nm_gym.train.residual import resolve_base
 
@@ -87,6 +87,7 @@ RESUMABLE_FIELDS: tuple[str, ...] = (
     "runs_dir",
     "run_name",
     "checkpoint_freq",
+    "accelerator",
     "device",
     "torch_threads",
     "tensorboard",
@@ -161,6 +162,8 @@ def save_state(
     venv = model.get_vec_normalize_env()
     if venv is None:
         raise NmGymError("the model has no VecNormalize: its observation statistics cannot be saved")
+    if not isinstance(venv.obs_rms, RunningMeanStd):
+        raise NmGymError("the training env's observation statistics are not one array's")
     save_agent(directory, config, model.policy, ObsStats.of(venv.obs_rms, venv.clip_obs, venv.epsilon))
     names, variables = model._get_torch_save_params()
     params = model.get_parameters()
@@ -303,7 +306,7 @@ def restore(model: BaseAlgorithm, venv: VecNormalize, state: LearnerState) -> No
     model.num_timesteps = int(state.learner["num_timesteps"])
     model._n_updates = int(state.learner.get("n_updates", 0))  # type: ignore[attr-defined]
     if isinstance(model, FeasibleStepARS):
-        model.weights = torch.nn.utils.parameters_to_vector(model.policy.parameters()).detach().clone()
+        model.weights = torch.nn.utils.parameters_to_vector(model.policy.parameters()).detach().clone()  # type: ignore[assignment]
     obs_rms = venv.obs_rms
     if not isinstance(obs_rms, RunningMeanStd):
         raise NmGymError(f"{where}: the training env's observation statistics are not one array's")
@@ -453,7 +456,9 @@ def train(config: TrainConfig) -> RunResult:
     Raises:
         NmGymError: a bad setting (before any directory is created).
     """
-    config = resolve_base(config.replace())  # a validated copy with the base's numbers
+    config = resolve_vec_env(
+        resolve_base(config.replace())
+    )  # a validated copy with the base's numbers and the env's path
     run_dir, model, _ = _setup(config)
     return _learn(config, run_dir, model, _lagrangian(config, run_dir))
 
@@ -477,7 +482,7 @@ def resume(checkpoint: str | Path, overrides: dict[str, Any] | None = None) -> R
             f"--resume continues the checkpoint's recipe; it cannot change {fixed} (only {list(RESUMABLE_FIELDS)})"
         )
     changes.setdefault("run_name", "")
-    config = state.config.replace(**changes)
+    config = resolve_vec_env(state.config.replace(**changes))
     steps = int(state.learner["num_timesteps"])
     if config.total_timesteps <= steps:
         raise NmGymError(
@@ -499,6 +504,89 @@ def resume(checkpoint: str | Path, overrides: dict[str, Any] | None = None) -> R
         shutil.rmtree(run_dir, ignore_errors=True)
         raise
     return _learn(config, run_dir, model, lagrangian, resumed_from=str(state.path))
+
+
+# -- the speed of a training step (nm-gym bench) ------------------------------------------------------------
+@dataclass(frozen=True)
+class TrainingSpeed:
+    """Timed ARS updates: the path, the env steps they counted and their wall and CPU time (Seconds, this process's)."""
+
+    vec_env: str
+    accelerator: str
+    updates: int
+    steps: int
+    wall_s: float
+    cpu_s: float
+
+    @property
+    def steps_per_s(self) -> float:
+        """Training steps per second of wall time."""
+        return self.steps / max(self.wall_s, 1e-9)
+
+    @property
+    def steps_per_cpu_s(self) -> float:
+        """Training steps per second of CPU time (one core's work: steady on a shared machine)."""
+        return self.steps / max(self.cpu_s, 1e-9)
+
+
+class ARSTrainingWorkload:
+    """The ARS recipe's training (default the shipped one's) on one path, one update per call: returns the env steps the update counted.
+
+    Everything an update does, as ``nm-gym train`` runs it: the ``2 n_delta`` candidates'
+    episodes, the feasibility check's, the policy, the observation statistics, the
+    records, sb3-contrib's update. ``vec_env`` ``"dummy"`` is the old path (one env, the
+    episodes one after another), ``"native"`` the batched one (``accelerator`` numpy, numba
+    or auto; :attr:`config` says what ran). Nothing is written. A workload of
+    ``nm_gym.benchmark.register_workload`` (``nm-gym bench``'s training rows);
+    :func:`ars_training_speed` times it.
+
+    Raises:
+        NmGymError: a bad path or accelerator.
+    """
+
+    def __init__(
+        self, vec_env: str = "native", accelerator: str = "auto", seed: int = 0, config: ARSConfig | None = None
+    ) -> None:
+        base = config if config is not None else ARSConfig()
+        self.config = resolve_vec_env(
+            resolve_base(base.replace(vec_env=vec_env, accelerator=accelerator, seed=seed, checkpoint_freq=0))
+        )
+        torch.set_num_threads(self.config.torch_threads)
+        set_random_seed(self.config.seed)
+        self.model = build_model(self.config, normalize(make_vec_env(self.config, None), self.config), None)
+
+    def __call__(self) -> int:
+        before = int(self.model.num_timesteps)
+        self.model.learn(total_timesteps=1, reset_num_timesteps=False)  # learn runs until it has passed one more step
+        return int(self.model.num_timesteps) - before
+
+    def close(self) -> None:
+        """Close the training env."""
+        env = self.model.get_env()
+        if env is not None:
+            env.close()
+
+
+def ars_training_speed(
+    vec_env: str = "native", accelerator: str = "auto", updates: int = 1, seed: int = 0, config: ARSConfig | None = None
+) -> TrainingSpeed:
+    """Time ``updates`` updates of an :class:`ARSTrainingWorkload` (wall and CPU time of this process).
+
+    Raises:
+        NmGymError: a bad path, accelerator or count.
+    """
+    if isinstance(updates, bool) or not isinstance(updates, int) or not 1 <= updates <= 1000:
+        raise NmGymError(f"updates must be an integer in [1, 1000], got {updates!r}")
+    work = ARSTrainingWorkload(vec_env, accelerator, seed, config)
+    try:
+        steps = 0
+        wall, cpu = time.perf_counter(), time.process_time()
+        for _ in range(updates):
+            steps += work()
+        wall_s, cpu_s = time.perf_counter() - wall, time.process_time() - cpu
+    finally:
+        work.close()
+    return TrainingSpeed(work.config.vec_env, work.config.accelerator, updates, steps, wall_s, cpu_s)
 
 
 # -- the command line ------------------------------------------------------------------------------------

@@ -6,11 +6,14 @@
 * :class:`~nm_gym.train.lagrangian.PeakTorqueCost` on top when training charges the cap.
 * :class:`AgentEnv`: the agent's action through :class:`~nm_gym.train.residual.ResidualLaw`
   and its observation through :class:`~nm_gym.train.residual.ObservationFeatures`.
-* :func:`make_vec_env`: Monitor-wrapped copies in :class:`ShallowInfoDummyVecEnv`, then
-  :func:`normalize` (:class:`RunVecNormalize`).
+* :func:`make_vec_env`: the training envs, by the config's ``vec_env``: ``native``, one
+  batched vector env of the id behind :class:`~nm_gym.train.vec_env.AgentVecEnv` (the same
+  pipeline on every row at once), or ``dummy``, Monitor-wrapped single envs in
+  :class:`ShallowInfoDummyVecEnv`; then :func:`normalize` (:class:`RunVecNormalize`).
+  :func:`resolve_vec_env` writes the ``auto`` choices into a run's config.
 
 :func:`training_steps_per_second` builds the shipped ARS recipe's training env as
-training does and steps it: what ``nm-gym bench`` can time.
+training does (either path) and steps it: what ``nm-gym bench`` can time.
 """
 
 from __future__ import annotations
@@ -28,13 +31,14 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
-import nm_gym  # noqa: F401  # registers the benchmark ids
+import nm_gym  # registers the benchmark ids
 from nm_gym.envs.circle_tracking import EPISODE_METRICS, LIMIT_FLAGS
 from nm_gym.errors import NmGymError
 from nm_gym.model import JOINT_SPEED_LIMITS_RAD_S
 from nm_gym.train.config import ARSConfig, TrainConfig
-from nm_gym.train.lagrangian import PeakTorqueCost
+from nm_gym.train.lagrangian import BatchPeakTorqueCost, PeakTorqueCost
 from nm_gym.train.residual import ObservationFeatures, ResidualLaw, resolve_base
+from nm_gym.train.vec_env import NOT_THE_BENCHMARK, AgentVecEnv, has_native_vector_env, make_native_vector_env
 
 # Episode figures and limit flags the Monitor records (env info keys).
 INFO_KEYWORDS: tuple[str, ...] = (*EPISODE_METRICS, *LIMIT_FLAGS)
@@ -42,8 +46,6 @@ INFO_KEYWORDS: tuple[str, ...] = (*EPISODE_METRICS, *LIMIT_FLAGS)
 CLIP_OBS = 10.0
 CLIP_REWARD = 10.0
 NORM_EPSILON = 1e-8
-# The warning a benchmark id gives when made with other settings (training's cost mode is deliberate).
-_NOT_THE_BENCHMARK = r".*is not the benchmark task.*"
 
 
 def training_env_kwargs(config: TrainConfig) -> dict[str, Any]:
@@ -56,10 +58,36 @@ def training_env_kwargs(config: TrainConfig) -> dict[str, Any]:
     }
 
 
+def default_accelerator() -> str:
+    """``"numba"`` where the ``fast`` extra is installed, else ``"numpy"`` (the native vector env's step)."""
+    return "numpy" if nm_gym.missing_modules("fast") else "numba"
+
+
+def resolve_vec_env(config: TrainConfig) -> TrainConfig:
+    """``config`` with ``vec_env`` and ``accelerator`` ``auto`` written in (native where the benchmark has a vector env; numba where installed).
+
+    Raises:
+        NmGymError: ``vec_env`` native on a benchmark without a vector env, or ``accelerator``
+            numba without the ``fast`` extra.
+    """
+    changes: dict[str, str] = {}
+    if config.vec_env == "auto":
+        changes["vec_env"] = "native" if has_native_vector_env(config.env_id) else "dummy"
+    elif config.vec_env == "native" and not has_native_vector_env(config.env_id):
+        raise NmGymError(f"vec_env native: {config.env_id} has no native vector env here; use vec_env dummy (or auto)")
+    if config.accelerator == "auto":
+        changes["accelerator"] = default_accelerator()
+    elif config.accelerator == "numba" and nm_gym.missing_modules("fast"):
+        raise NmGymError(
+            f"accelerator numba needs the 'fast' extra: pip install 'nm-gym[fast]' (missing: {', '.join(nm_gym.missing_modules('fast'))})"
+        )
+    return config.replace(**changes) if changes else config
+
+
 def make_benchmark_env(env_id: str, **kwargs: Any) -> gym.Env:
     """``gym.make(env_id, **kwargs)`` of a benchmark id, without the warning that other settings are not the benchmark (training's are)."""
     with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=_NOT_THE_BENCHMARK)
+        warnings.filterwarnings("ignore", message=NOT_THE_BENCHMARK)
         return gym.make(env_id, **kwargs)
 
 
@@ -94,15 +122,16 @@ class AgentEnv(gym.Wrapper):
         return self.features.row(obs), reward, terminated, truncated, info
 
 
-def make_agent_env(config: TrainConfig, training: bool = False) -> AgentEnv:
+def make_agent_env(config: TrainConfig, training: bool = False, **env_kwargs: Any) -> AgentEnv:
     """One env of ``config`` as its agent sees it (a resolved config: :func:`~nm_gym.train.residual.resolve_base`).
 
     Args:
         config: the run's config.
         training: the training env (under a cost constraint: cost mode and :class:`PeakTorqueCost`
             at ``lagrangian_init`` or the fixed ``cost_penalty``); else the benchmark itself.
+        **env_kwargs: env settings on top (tests shorten episodes); none in training.
     """
-    env = make_benchmark_env(config.env_id, **(training_env_kwargs(config) if training else {}))
+    env = make_benchmark_env(config.env_id, **{**(training_env_kwargs(config) if training else {}), **env_kwargs})
     if training and config.uses_cost:
         multiplier = config.lagrangian_init if config.constraint == "lagrangian" else config.cost_penalty
         env = PeakTorqueCost(env, multiplier, config.cost_cap_fraction)
@@ -144,25 +173,64 @@ class RunVecNormalize(VecNormalize):
             super()._update_reward(reward)
 
 
-def make_env_fn(config: TrainConfig, monitor_file: str | None) -> Callable[[], gym.Env]:
-    """A thunk building one Monitor-wrapped training env (episode metrics, limit flags and, under a cost, the episode cost)."""
-    keywords = (*INFO_KEYWORDS, "episode_cost") if config.uses_cost else INFO_KEYWORDS
+def record_keywords(config: TrainConfig) -> tuple[str, ...]:
+    """The info keys a training episode's record keeps: the episode metrics, the limit flags and, under a cost, the episode cost."""
+    return (*INFO_KEYWORDS, "episode_cost") if config.uses_cost else INFO_KEYWORDS
+
+
+def make_env_fn(config: TrainConfig, monitor_file: str | None, **env_kwargs: Any) -> Callable[[], gym.Env]:
+    """A thunk building one Monitor-wrapped training env (the records' keywords, :func:`record_keywords`; ``env_kwargs`` on top)."""
+    keywords = record_keywords(config)
 
     def _init() -> gym.Env:
-        return Monitor(make_agent_env(config, training=True), filename=monitor_file, info_keywords=keywords)
+        env = make_agent_env(config, training=True, **env_kwargs)
+        return Monitor(env, filename=monitor_file, info_keywords=keywords)
 
     return _init
 
 
 def make_vec_env(config: TrainConfig, monitor_dir: Path | None) -> VecEnv:
-    """The config's training envs (``n_envs`` of them), Monitor-wrapped, not yet normalised."""
+    """The config's training envs (``n_training_envs`` of them; ``vec_env`` resolved here if ``auto``), recorded, not yet normalised."""
+    config = resolve_vec_env(config)
     if monitor_dir is not None:
         monitor_dir.mkdir(parents=True, exist_ok=True)
+    if config.vec_env == "native":
+        return make_agent_vec_env(config, monitor_dir)
     fns = [
         make_env_fn(config, None if monitor_dir is None else str(monitor_dir / str(i)))
         for i in range(config.n_training_envs)
     ]
     return ShallowInfoDummyVecEnv(fns)
+
+
+def make_agent_vec_env(config: TrainConfig, monitor_dir: Path | None, **env_kwargs: Any) -> AgentVecEnv:
+    """The training envs of a resolved config on the native vector env: :class:`~nm_gym.train.vec_env.AgentVecEnv`.
+
+    Row for row what :func:`make_env_fn`'s envs are in a ``DummyVecEnv``: the training env
+    kwargs (:func:`training_env_kwargs`, with ``env_kwargs`` on top: tests shorten episodes),
+    the cost at ``lagrangian_init`` or ``cost_penalty``, the law and the features of the config.
+    """
+    n = config.n_training_envs
+    vector_env = make_native_vector_env(
+        config.env_id, n, config.accelerator, **{**training_env_kwargs(config), **env_kwargs}
+    )
+    raw = vector_env.single_observation_space
+    if not isinstance(raw, spaces.Box) or raw.shape is None:
+        raise NmGymError(f"{config.env_id} has no Box observation")
+    features = ObservationFeatures(int(raw.shape[0]), config.drop_obs_fields, config.obs_phase_harmonics)
+    cost = None
+    if config.uses_cost:
+        multiplier = config.lagrangian_init if config.constraint == "lagrangian" else config.cost_penalty
+        cost = BatchPeakTorqueCost(n, multiplier, config.cost_cap_fraction)
+    return AgentVecEnv(
+        vector_env,
+        ResidualLaw.from_config(config),
+        features,
+        cost,
+        record_keywords(config),
+        monitor_dir,
+        config.env_id,
+    )
 
 
 def normalize(venv: VecEnv, config: TrainConfig) -> RunVecNormalize:
@@ -181,18 +249,29 @@ def normalize(venv: VecEnv, config: TrainConfig) -> RunVecNormalize:
     )
 
 
-def training_steps_per_second(config: TrainConfig | None = None, n_steps: int = 2400, seed: int = 0) -> float:
+def training_steps_per_second(
+    config: TrainConfig | None = None,
+    n_steps: int = 2400,
+    seed: int = 0,
+    *,
+    vec_env: str = "dummy",
+    accelerator: str = "auto",
+) -> float:
     """Env steps per second of wall time of a config's training env as training builds it (default: the shipped ARS recipe's).
 
-    The vec env with its Monitor and VecNormalize, stepped with the zero action (the
-    residual's base) from ``reset(seed)``; policy calls and updates are not included.
+    The vec env with its records and VecNormalize, stepped ``n_steps`` times with the zero
+    action (the residual's base) from ``reset(seed)``; policy calls and updates are not
+    included. ``vec_env`` ``"dummy"`` (the single envs, one after the other: the old path)
+    or ``"native"`` (the batched vector env with ``accelerator``; the ARS recipe's 16 rows).
+    :func:`nm_gym.train.core.ars_training_speed` times the ARS recipe's training itself.
 
     Raises:
-        NmGymError: ``n_steps`` not a positive integer.
+        NmGymError: ``n_steps`` not a positive integer, or a bad ``vec_env`` or ``accelerator``.
     """
     if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 1:
         raise NmGymError(f"n_steps must be a positive integer, got {n_steps!r}")
-    resolved = resolve_base(config if config is not None else ARSConfig())
+    base = config if config is not None else ARSConfig()
+    resolved = resolve_vec_env(resolve_base(base.replace(vec_env=vec_env, accelerator=accelerator)))
     venv = normalize(make_vec_env(resolved, None), resolved)
     try:
         venv.seed(seed)

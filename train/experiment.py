@@ -74,6 +74,7 @@ from nm_gym.train.config import (
     read_json_file,
 )
 from nm_gym.train.core import CHECKPOINTS_DIR, LEARNER_FILE, train
+from nm_gym.train.envs import resolve_vec_env
 from nm_gym.train.pool import run_pool
 from nm_gym.train.residual import resolve_base
 
@@ -164,7 +165,7 @@ class ExperimentSettings:
             check_output_dir("--ship", self.ship_root / self.ship)
             refuse_existing("--ship", self.ship_root / self.ship, self.force)
         config = config_from_dict({"algo": self.algo, **dict(self.config)}, "--config")
-        return resolve_base(config)
+        return resolve_vec_env(resolve_base(config))
 
 
 # -- one seed -----------------------------------------------------------------------------------------

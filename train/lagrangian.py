@@ -187,6 +187,79 @@ class PeakTorqueCost(gym.Wrapper):
         return obs, float(reward) - self.multiplier * cost, terminated, truncated, info
 
 
+class BatchPeakTorqueCost:
+    """:class:`PeakTorqueCost` for a batch of rows (the sub-envs of a vector env): the same numbers, row by row.
+
+    The training vector env (:class:`nm_gym.train.vec_env.AgentVecEnv`) calls :meth:`reset` for
+    the rows that start an episode, with each row's cap (its task's: a task family sets one
+    per sub-env and episode) and running peak at the reset, and :meth:`step` with the step's
+    running peaks and ``cost_speed``. The arithmetic is :class:`PeakTorqueCost`'s, element by
+    element (Python's ``max(a, b)`` as ``where(b > a, b, a)``), so each row's cost, episode
+    cost and reward are the single wrapper's to the bit.
+
+    Args:
+        num_envs: rows.
+        multiplier: the initial ``lambda`` of every row (>= 0).
+        cap_fraction: the cost charges the peak above this fraction of the cap (in (0, 1]).
+
+    Raises:
+        NmGymError: a bad argument.
+    """
+
+    def __init__(self, num_envs: int, multiplier: float, cap_fraction: float) -> None:
+        if not (isinstance(cap_fraction, (int, float)) and 0.0 < cap_fraction <= 1.0):
+            raise NmGymError(f"cap_fraction must lie in (0, 1], got {cap_fraction!r}")
+        self.cap_fraction = float(cap_fraction)
+        self.multiplier = np.zeros(num_envs)
+        self.set_multiplier(multiplier)
+        self.cap_nm = np.zeros(num_envs)
+        self.episode_cost = np.zeros(num_envs)
+        self._excess = np.zeros(num_envs)
+        self._speed_excess = np.zeros(num_envs)
+
+    def set_multiplier(self, value: float, rows: Sequence[int] | None = None) -> None:
+        """Use ``value`` as ``lambda`` of ``rows`` (``None``: every row) from the next step on."""
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
+            raise NmGymError(f"multiplier must be finite and >= 0, got {value!r}")
+        self.multiplier[slice(None) if rows is None else list(rows)] = float(value)
+
+    def reset(self, rows: np.ndarray, caps_nm: np.ndarray, peaks_nm: np.ndarray) -> None:
+        """Start the episodes of ``rows`` (indices) with their caps (N m, the smallest joint's) and running peaks at the reset (N m).
+
+        Raises:
+            NmGymError: a row without a finite cap.
+        """
+        caps = np.asarray(caps_nm, dtype=np.float64)[rows]
+        if not np.all(np.isfinite(caps)):
+            raise NmGymError(
+                f"BatchPeakTorqueCost needs a torque cap (joint_torque_limits) in every sub-env, got {caps}"
+            )
+        self.cap_nm[rows] = self.cap_fraction * caps
+        self._excess[rows] = _relative_excess(np.asarray(peaks_nm, dtype=np.float64)[rows], self.cap_nm[rows])
+        self._speed_excess[rows] = 0.0
+        self.episode_cost[rows] = 0.0
+
+    def step(self, peaks_nm: np.ndarray, cost_speed: np.ndarray) -> np.ndarray:
+        """This step's cost (n,) of every row from its running peak torque (N m) and ``cost_speed``; adds it to :attr:`episode_cost`."""
+        excess = _relative_excess(np.asarray(peaks_nm, dtype=np.float64), self.cap_nm)
+        speed = np.asarray(cost_speed, dtype=np.float64)
+        speed_excess = np.where(speed > self._speed_excess, speed, self._speed_excess)
+        cost = (excess - self._excess) + (speed_excess - self._speed_excess)  # running peaks never fall: cost >= 0
+        self._excess, self._speed_excess = excess, speed_excess
+        self.episode_cost = self.episode_cost + cost
+        return cost
+
+    def penalised(self, rewards: np.ndarray, cost: np.ndarray) -> np.ndarray:
+        """The rewards the learner sees, ``r - lambda c`` per row."""
+        return np.asarray(rewards, dtype=np.float64) - self.multiplier * cost
+
+
+def _relative_excess(peak: np.ndarray, cap: np.ndarray) -> np.ndarray:
+    """:func:`relative_excess` element by element (``max(x, 0)`` as Python's ``max``: NaN stays NaN)."""
+    x = peak / cap - 1.0
+    return np.where(0.0 > x, 0.0, x)
+
+
 class LagrangianCallback(BaseCallback):
     """Update the multiplier after each rollout from the training episodes that ended in it.
 

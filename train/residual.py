@@ -30,6 +30,7 @@ its task's cap, geometry and timing), so the policy needs nothing but observatio
 from __future__ import annotations
 
 import functools
+import itertools
 import json
 import math
 from collections.abc import Callable, Sequence
@@ -92,21 +93,23 @@ class ObservationFeatures:
         self.n_features = int(self.keep.size + 2 * self.powers.size)
 
     def __call__(self, observations: NDArray[np.float32]) -> NDArray[np.float32]:
-        """Features (n, n_features) of raw observations (n, n_raw), row by row (a row's features do not depend on the batch)."""
+        """Features (n, n_features) of raw observations (n, n_raw), all rows at once (a row's features do not depend on the batch)."""
         obs = np.asarray(observations, dtype=np.float32)
         if obs.ndim != 2 or obs.shape[1] != self.n_raw:
             raise NmGymError(f"observations must have shape (n, {self.n_raw}), got {obs.shape}")
         if not self.powers.size:
             return obs[:, self.keep]
-        return np.stack([self.row(row) for row in obs])
+        z = np.empty(obs.shape[0], dtype=np.complex128)
+        z.real, z.imag = obs[:, _COS], obs[:, _SIN]
+        # exp(i j q*) for j = 2..J: numpy's complex power, element by element (a row's numbers are its own).
+        zj = np.power(z[:, None], self.powers[None, :])
+        extra = np.empty((obs.shape[0], 2 * self.powers.size), dtype=np.float64)
+        extra[:, 0::2], extra[:, 1::2] = zj.real, zj.imag  # cos 2q*, sin 2q*, cos 3q*, ...
+        return np.concatenate([obs[:, self.keep], extra.astype(np.float32)], axis=1)
 
     def row(self, observation: NDArray[np.float32]) -> NDArray[np.float32]:
         """The features (n_features,) of one raw observation (n_raw,) float32."""
-        if not self.powers.size:
-            return observation[self.keep]
-        z = complex(float(observation[_COS]), float(observation[_SIN])) ** self.powers  # exp(i j q*), j = 2..J
-        extra = np.column_stack([z.real, z.imag]).ravel()  # cos 2q*, sin 2q*, cos 3q*, ...
-        return np.concatenate([observation[self.keep], extra.astype(np.float32)])
+        return self(np.asarray(observation, dtype=np.float32).reshape(1, -1))[0]
 
     def space(self, raw: spaces.Box) -> spaces.Box:
         """The features' Box from the raw observation's (the harmonics lie in [-1, 1])."""
@@ -299,9 +302,10 @@ class ResidualLaw:
         self.task_of_observation = task_of_observation
         self.max_path_rate_rad_s = float(max_path_rate_rad_s)
         self._scale, self._offset = rate_map(self.max_path_rate_rad_s, False)
-        self.log_gain: list[float] = []
-        self.gain: list[float] = []
-        self.command_rad_s: list[float] = []
+        # The state, one entry per row: l, the base's gain f k and the latest command (rad/s).
+        self.log_gain: NDArray[np.float64] = np.zeros(0)
+        self.gain: NDArray[np.float64] = np.zeros(0)
+        self.command_rad_s: NDArray[np.float64] = np.zeros(0)
 
     @classmethod
     def from_config(cls, config: TrainConfig) -> ResidualLaw:
@@ -346,13 +350,14 @@ class ResidualLaw:
         if n != self.n_rows:
             if not starts.all():
                 raise NmGymError(f"a batch of {n} observations after {self.n_rows}: every row must start an episode")
-            self.log_gain, self.gain, self.command_rad_s = [0.0] * n, [0.0] * n, [0.0] * n
-        for i in np.flatnonzero(starts):
-            self.log_gain[i] = 0.0
-            self.command_rad_s[i] = 0.0
-            if self.k is not None:
-                self.gain[i] = self.fraction * self.k
-            elif self.task_of_observation is not None:  # __init__ ensures one of the two
+            self.log_gain, self.gain, self.command_rad_s = np.zeros(n), np.zeros(n), np.zeros(n)
+        rows = np.flatnonzero(starts)
+        self.log_gain[rows] = 0.0
+        self.command_rad_s[rows] = 0.0
+        if self.k is not None:
+            self.gain[rows] = self.fraction * self.k
+        elif self.task_of_observation is not None:  # __init__ ensures one of the two
+            for i in rows:
                 self.gain[i] = self.fraction * task_nm_power_gain(self.task_of_observation(obs[i]), self.p)
 
     def target_log_gain(self, action: float) -> float:
@@ -366,27 +371,30 @@ class ResidualLaw:
             NmGymError: shapes that do not match the state, or a non-finite action.
         """
         obs = np.asarray(observations)
-        a = np.asarray(actions, dtype=np.float64).reshape(obs.shape[0], -1)
-        if obs.shape[0] != self.n_rows or a.shape[1] != 1:
+        n = obs.shape[0]
+        a = np.asarray(actions, dtype=np.float64)
+        if n != self.n_rows or a.size != n:
             raise NmGymError(
                 f"act needs one action per row of the {self.n_rows} reset rows, got actions {np.shape(actions)} for observations {obs.shape}"
             )
-        if not np.all(np.isfinite(a)):
+        a = a.reshape(n)
+        if not np.isfinite(a).all():
             raise NmGymError(f"actions must be finite, got {actions!r}")
-        out = np.empty((obs.shape[0], 1), dtype=np.float32)
-        for i in range(obs.shape[0]):
-            out[i, 0] = self._step_row(i, float(a[i, 0]), float(obs[i, _DET_J]))
-        return out
-
-    def _step_row(self, i: int, action: float, det_j_scaled: float) -> np.float32:
-        x = min(max(action, -1.0), 1.0)
-        change = self.smoothing * (self.target_log_gain(x) - self.log_gain[i])
-        x = min(max(change / self.log_gain_step, -1.0), 1.0)
-        log_gain = min(max(self.log_gain[i] + self.log_gain_step * x, self.log_gain_min), self.log_gain_max)
-        det_j = det_j_scaled * DET_J_SCALE_M3
-        base = det_j if self.p == 0.0 else math.copysign(abs(det_j) ** (1.0 - self.p), det_j)
-        self.log_gain[i] = log_gain
-        command = self.gain[i] * base * math.exp(log_gain)
-        self.command_rad_s[i] = command
-        # nm_gym.params.rates_to_actions, one row: (c - offset) / scale clipped to [-1, 1], then float32.
-        return np.float32(min(max((command - self._offset) / self._scale, -1.0), 1.0))
+        x = np.minimum(np.maximum(a, -1.0), 1.0)
+        target = x * np.where(x >= 0.0, self.log_gain_max, -self.log_gain_min)  # target_log_gain's numbers, per row
+        x = np.minimum(np.maximum(self.smoothing * (target - self.log_gain) / self.log_gain_step, -1.0), 1.0)
+        log_gain = np.minimum(np.maximum(self.log_gain + self.log_gain_step * x, self.log_gain_min), self.log_gain_max)
+        det_j = obs[:, _DET_J].astype(np.float64) * DET_J_SCALE_M3
+        # exp and the power by libm, row by row (Python's math, as the scalar law): numpy's SIMD
+        # loops may round them otherwise on some CPUs, and an agent must act as it trained.
+        exp_l = np.fromiter(map(math.exp, log_gain.tolist()), np.float64, n)
+        if self.p == 0.0:
+            base = det_j
+        else:
+            powers = map(math.pow, np.abs(det_j).tolist(), itertools.repeat(1.0 - self.p))
+            base = np.copysign(np.fromiter(powers, np.float64, n), det_j)
+        self.log_gain = log_gain
+        self.command_rad_s = self.gain * base * exp_l
+        # nm_gym.params.rates_to_actions: (c - offset) / scale clipped to [-1, 1], then float32.
+        u = np.minimum(np.maximum((self.command_rad_s - self._offset) / self._scale, -1.0), 1.0)
+        return u.astype(np.float32).reshape(-1, 1)
