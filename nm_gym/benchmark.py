@@ -32,6 +32,7 @@ first call (its compile, or its load from numba's on-disk cache).
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import importlib.util
 import json
 import math
@@ -102,6 +103,27 @@ def register_workload(name: str, factory: Callable[[], Workload], num_envs: int 
     if not callable(factory):
         raise NmGymError(f"a workload's factory must be callable, got {factory!r}")
     _WORKLOADS[name] = (int(num_envs), factory)
+
+
+# Installed packages add rows through this entry-point group: each entry is a function
+# taking register_workload (nm_gym.train adds its ARS recipe's training step on the old and
+# the new env: pyproject.toml). The core names no higher layer; a plugin whose extra is
+# missing is skipped with a note.
+PLUGIN_GROUP = "nm_gym.bench"
+
+
+def load_plugins() -> list[str]:
+    """Call every ``nm_gym.bench`` entry point with :func:`register_workload`; the names of those that loaded."""
+    loaded = []
+    for entry in importlib.metadata.entry_points(group=PLUGIN_GROUP):
+        try:
+            plugin = entry.load()
+        except ModuleNotFoundError as exc:  # its extra is not installed (MissingExtraError is one)
+            print(f"bench: skipping {entry.name} ({exc})", file=sys.stderr)
+            continue
+        plugin(register_workload)
+        loaded.append(entry.name)
+    return loaded
 
 
 @dataclass(frozen=True)
@@ -390,6 +412,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--json", default="", help="also write the figures to this JSON file")
     parser.add_argument("--force", action="store_true", help="replace an existing --json file")
+    parser.add_argument("--no-plugins", action="store_true", help=f"skip the rows installed packages add ({PLUGIN_GROUP} entry points: the training step)")
     return parser
 
 
@@ -410,6 +433,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except NmGymError as exc:
         parser.error(str(exc))
     configs = configurations(sizes, accelerators)
+    if not args.no_plugins:
+        load_plugins()
     for name, (n, factory) in _WORKLOADS.items():
         configs[name] = (n, factory)
     rows = measure(configs, steps=args.steps, rounds=args.rounds, progress=lambda text: print(text, file=sys.stderr))

@@ -10,6 +10,7 @@ import pytest
 
 pytest.importorskip("imageio")  # the bench extra (Gymnasium's MuJoCo envs)
 
+import nm_gym
 from nm_gym import benchmark, cli
 
 _ROW = re.compile(
@@ -107,3 +108,14 @@ def test_an_existing_json_file_is_refused_without_force(tmp_path: Path, capsys: 
     with pytest.raises(SystemExit) as exc:
         benchmark.main(["--json", str(out_file)])  # refused before anything is measured
     assert exc.value.code == 2 and "--force" in capsys.readouterr().err and out_file.read_text() == "{}"
+
+
+def test_the_training_rows_come_from_the_train_package_entry_point(monkeypatch: pytest.MonkeyPatch) -> None:
+    """nm_gym.train adds the ARS recipe's training step to nm-gym bench through an entry point (the core names no higher layer)."""
+    if nm_gym.missing_modules("train"):
+        pytest.skip("the train extra is not installed")
+    monkeypatch.setattr(benchmark, "_WORKLOADS", {})
+    assert "ars-training" in benchmark.load_plugins()
+    names = set(benchmark._WORKLOADS)
+    assert {"ARS training, old (one env)", "ARS training, vector (numpy)"} <= names
+    assert benchmark._WORKLOADS["ARS training, vector (numpy)"][0] == 16  # the recipe's 2 n_delta candidates

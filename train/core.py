@@ -33,7 +33,7 @@ import os
 import shutil
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -47,6 +47,7 @@ from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.utils import set_random_seed
 from stable_baselines3.common.vec_env import VecNormalize
 
+from nm_gym import missing_modules
 from nm_gym.envs.circle_tracking import EPISODE_METRICS, LIMIT_FLAGS
 from nm_gym.errors import NmGymError
 from nm_gym.outputs import atomic_write_text, check_output_dir
@@ -646,3 +647,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+def register_bench_workloads(register: Callable[..., None]) -> None:
+    """``nm-gym bench``'s training rows (the ``nm_gym.bench`` entry point): the shipped ARS recipe's update on the old path and the batched one.
+
+    ``register`` is :func:`nm_gym.benchmark.register_workload`. One workload call is one
+    ARS update (16 candidate episodes and the feasibility check); numba's row only where
+    the ``fast`` extra is installed.
+    """
+    register("ARS training, old (one env)", lambda: ARSTrainingWorkload("dummy"), 1)
+    register("ARS training, vector (numpy)", lambda: ARSTrainingWorkload("native", "numpy"), 16)
+    if not missing_modules("fast"):
+        register("ARS training, vector (numba)", lambda: ARSTrainingWorkload("native", "numba"), 16)
