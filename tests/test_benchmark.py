@@ -24,7 +24,7 @@ def _rows(out: str) -> dict[tuple[str, int], float]:
 
 def test_a_tiny_run_prints_every_row_and_the_targets_ratios(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     out_file = tmp_path / "bench.json"
-    argv = ["bench", "--steps", "8", "--rounds", "1", "--sizes", "1", "2", "--accelerators", "numpy", "--memory", "0"]
+    argv = ["bench", "--steps", "8", "--rounds", "1", "--sizes", "1", "2", "--accelerators", "numpy", "--memory", "0", "--no-plugins"]
     assert cli.main([*argv, "--json", str(out_file)]) == 0
     out = capsys.readouterr().out
     rows = _rows(out)
