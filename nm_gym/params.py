@@ -48,6 +48,40 @@ DEFAULT_MAX_NM_GAIN = 50.0
 
 KINDS: tuple[str, ...] = ("physics", "action", "reward", "limits", "score", "render")
 
+# How the arm moves (nm_gym.physics): exactly as the tracking loop integrates it (the study's
+# Table 1), or simulated by MuJoCo under velocity servos (the study's real-robot runs) or
+# computed-torque control (the study's next step).
+DYNAMICS_MODES: tuple[str, ...] = ("kinematic", "velocity_servo", "computed_torque")
+# MuJoCo's step in the physics modes (Seconds) when physics_dt is None. The servo's: 10 ms (Gymnasium's
+# MuJoCo envs' step), where CS-1's and NM-1's figures lie within 1 % of a 1 ms step and 0.3 % of 0.25 ms
+# (MuJoCo's implicitfast integrates the velocity loop implicitly; tests/test_physics.py). Computed torque's:
+# 1 ms, a digital controller's 1 kHz and the study's sample period (held over a 10 ms step, the torque's
+# lag would be most of the tracking error, and the model error would not show).
+DEFAULT_SERVO_PHYSICS_DT_S = 0.01
+DEFAULT_TORQUE_PHYSICS_DT_S = 0.001
+MIN_PHYSICS_DT_S, MAX_PHYSICS_DT_S = 1e-5, 0.01
+# Physics steps per control step at most (a control step of 1 s at 0.1 ms).
+MAX_PHYSICS_STEPS_PER_CONTROL_STEP = 10_000
+# The velocity servos' bandwidth (Hertz; nm_gym.model.velocity_servo_gains). No public value for
+# the PA-10's drives: an assumption, docs/model.md#drives.
+DEFAULT_SERVO_BANDWIDTH_HZ = 50.0
+# The computed-torque controller's error dynamics, critically damped: natural frequency (Hertz).
+DEFAULT_TORQUE_PD_FREQUENCY_HZ = 10.0
+MAX_DRIVE_FREQUENCY_HZ = 1000.0
+# Largest relative error of the computed-torque controller's link masses and inertias.
+MAX_MODEL_ERROR = 0.5
+MAX_MODEL_ERROR_SEED = 2**32 - 1
+# The servo's time constant 1 / (2 pi f) must span at least one physics step (2 pi f dt <= 1):
+# beyond, MuJoCo's implicit step still runs but smears the loop (its torques depend on dt).
+SERVO_STEP_RESOLUTION_LIMIT = 1.0
+# The servo's position correction kp, applied explicitly by MuJoCo at each step, is stable for
+# kp * physics_dt below 2 at every bandwidth (implicit velocity term; tests/test_physics.py).
+SERVO_POSITION_STABILITY_LIMIT = 2.0
+# The computed-torque loop applies its torque held over a step (explicitly) to a semi-implicit
+# Euler step; for the critically damped error dynamics that is stable for w dt < 2 (sqrt 2 - 1)
+# (w = 2 pi torque_pd_frequency_hz; the spectral radius of the step's matrix, tests/test_physics.py).
+TORQUE_PD_STABILITY_LIMIT = 2.0 * (math.sqrt(2.0) - 1.0)
+
 # For e' = -kp e the order-4 two-derivative RK step is the RK4 stability polynomial
 # 1 + z + z^2/2 + z^3/6 + z^4/24 (z = -kp h); |R| <= 1 on the real axis for kp h below this.
 RK4_REAL_STABILITY_LIMIT = 2.785
@@ -103,6 +137,13 @@ _BOUNDS: tuple[tuple[str, float, float, str], ...] = (
     ("dls_damping", 0.0, MAX_DLS_DAMPING, "m/rad"),
     ("max_tracking_error_m", 0.0, MAX_TRACKING_ERROR_BOUND_M, "m"),
     ("score_ceiling_m", 0.0, MAX_SCORE_CEILING_M, "m"),
+)
+# The same for the physics modes' fields (checked with them, after their types).
+_PHYSICS_BOUNDS: tuple[tuple[str, float, float, str], ...] = (
+    ("physics_dt", MIN_PHYSICS_DT_S, MAX_PHYSICS_DT_S, " s"),
+    ("servo_bandwidth_hz", 0.0, MAX_DRIVE_FREQUENCY_HZ, " Hz"),
+    ("torque_pd_frequency_hz", 0.0, MAX_DRIVE_FREQUENCY_HZ, " Hz"),
+    ("model_error", 0.0, MAX_MODEL_ERROR, " (a fraction)"),
 )
 
 
@@ -225,6 +266,12 @@ class EnvParams:
     render_mode: str | None = _kind("render", None)
     width: int = _kind("render", 640)
     height: int = _kind("render", 480)
+    dynamics: str = _kind("physics", "kinematic")
+    physics_dt: float | None = _kind("physics", None)
+    servo_bandwidth_hz: float = _kind("physics", DEFAULT_SERVO_BANDWIDTH_HZ)
+    torque_pd_frequency_hz: float = _kind("physics", DEFAULT_TORQUE_PD_FREQUENCY_HZ)
+    model_error: float = _kind("physics", 0.0)
+    model_error_seed: int = _kind("physics", 0)
 
     KINDS: ClassVar[tuple[str, ...]] = KINDS
 
@@ -317,6 +364,67 @@ class EnvParams:
                 f"is outside the integrator's stability interval (< {RK4_REAL_STABILITY_LIMIT}); "
                 f"use n_substeps >= {need}, a smaller kp or a smaller control_dt"
             )
+        self._check_dynamics()
+
+    def _check_dynamics(self) -> None:
+        """The physics modes' settings (nm_gym.physics): types, bounds, and steps MuJoCo can take."""
+        put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 (frozen)
+        if not isinstance(self.dynamics, str) or self.dynamics not in DYNAMICS_MODES:
+            raise NmGymError(f"dynamics must be one of {list(DYNAMICS_MODES)}, got {self.dynamics!r}")
+        for name in ("servo_bandwidth_hz", "torque_pd_frequency_hz"):
+            put(name, _positive(name, getattr(self, name)))
+        if self.physics_dt is not None:
+            put("physics_dt", _positive("physics_dt", self.physics_dt))
+        put("model_error", _non_negative("model_error", self.model_error))
+        put("model_error_seed", _int_in("model_error_seed", self.model_error_seed, 0, MAX_MODEL_ERROR_SEED))
+        for name, low, high, unit in _PHYSICS_BOUNDS:
+            value = getattr(self, name)
+            if value is not None and not low <= value <= high:
+                raise NmGymError(f"{name} must lie in [{low:g}, {high:g}]{unit}, got {value!r}")
+        if self.dynamics == "kinematic":
+            return
+        flags = [f for f in ("gravity", "viscous_friction", "armature") if getattr(self, f)]
+        if flags:
+            raise NmGymError(
+                f"{flags} are the kinematic mode's inverse-dynamics options; dynamics={self.dynamics!r} always "
+                "simulates gravity, motor inertia and viscous friction (leave them False)"
+            )
+        dt = self.physics_step_s
+        steps = self.control_dt / dt
+        n = round(steps)
+        if n < 1 or abs(steps - n) > 1e-9 * steps:
+            raise NmGymError(f"control_dt ({self.control_dt!r} s) must be a whole number of physics_dt ({dt!r} s)")
+        if n > MAX_PHYSICS_STEPS_PER_CONTROL_STEP:
+            raise NmGymError(
+                f"control_dt / physics_dt = {n} physics steps per control step exceeds {MAX_PHYSICS_STEPS_PER_CONTROL_STEP}"
+            )
+        if self.dynamics == "velocity_servo":
+            if self.kp * dt >= SERVO_POSITION_STABILITY_LIMIT:
+                raise NmGymError(
+                    f"kp * physics_dt = {self.kp!r} * {dt!r} = {self.kp * dt:.4g} makes the servo's position correction "
+                    f"unstable (< {SERVO_POSITION_STABILITY_LIMIT:g}); use physics_dt < {SERVO_POSITION_STABILITY_LIMIT / self.kp:.4g} s"
+                )
+        else:
+            z = 2.0 * math.pi * self.torque_pd_frequency_hz * dt
+            if z >= TORQUE_PD_STABILITY_LIMIT:
+                raise NmGymError(
+                    f"2 pi torque_pd_frequency_hz * physics_dt = {z:.4g} is outside the sampled loop's stability interval "
+                    f"(< {TORQUE_PD_STABILITY_LIMIT:.4g}); use physics_dt < "
+                    f"{TORQUE_PD_STABILITY_LIMIT / (2.0 * math.pi * self.torque_pd_frequency_hz):.4g} s or a lower torque_pd_frequency_hz"
+                )
+
+    @property
+    def physics_step_s(self) -> float:
+        """MuJoCo's step in the physics modes (Seconds): ``physics_dt``, or the mode's default when it is None
+        (:data:`DEFAULT_SERVO_PHYSICS_DT_S` for the servo, :data:`DEFAULT_TORQUE_PHYSICS_DT_S` otherwise)."""
+        if self.physics_dt is not None:
+            return self.physics_dt
+        return DEFAULT_SERVO_PHYSICS_DT_S if self.dynamics == "velocity_servo" else DEFAULT_TORQUE_PHYSICS_DT_S
+
+    @property
+    def physics_steps(self) -> int:
+        """MuJoCo steps per control step in the physics modes, ``control_dt / physics_step_s``."""
+        return round(self.control_dt / self.physics_step_s)
 
     # -- construction and copies ----------------------------------------------------------------
     @classmethod

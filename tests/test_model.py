@@ -16,16 +16,21 @@ import pytest
 
 from nm_gym.model import (
     ACTIVE_JOINT_NAMES,
+    ACTUATOR_NAMES,
     ASSETS_DIR,
     HOME_QPOS_DEG,
     JOINT_NAMES,
+    JOINT_TORQUE_LIMITS_NM,
     MODEL_XML,
     MOTOR_ARMATURE_KG_M2,
     SCENE_XML,
     VISCOUS_FRICTION_NM_S_RAD,
     active_index,
+    link_referred_inertia_kg_m2,
     load_model,
     model_joint_names,
+    set_velocity_servo,
+    velocity_servo_gains,
 )
 
 # Standard DH, set B (docs/model.md), written out again so the test does not
@@ -274,3 +279,89 @@ def test_s3_lock_equality_in_file_and_removed_by_load_model() -> None:
     assert load_model(lock_s3=True).neq == 0
     free = load_model(lock_s3=False)
     assert free.neq == 1 and not free.eq_active0[0]
+
+
+# -- drives and sensors ----------------------------------------------------------------------------
+# The PA-10's joint torque limits S1..W2 (N m; siconos HuMAnS modele.sci, tormax), written out again.
+_TORQUE_LIMIT_NM = np.array([158.0, 158.0, 68.0, 68.0, 17.0, 17.0, 17.0])
+
+
+@pytest.mark.parametrize("lock_s3", [False, True], ids=["7dof", "6R"])
+def test_every_joint_has_a_torque_drive_at_its_limit_and_its_sensors(lock_s3: bool) -> None:
+    model = load_model(lock_s3=lock_s3)
+    names = model_joint_names(model)
+    limits = _TORQUE_LIMIT_NM[[JOINT_NAMES.index(n) for n in names]]
+    assert model.nu == len(names)
+    assert tuple(model.actuator(i).name for i in range(model.nu)) == names
+    assert set(names) <= set(ACTUATOR_NAMES)
+    for i, name in enumerate(names):
+        assert model.actuator(name).id == i and model.actuator_trnid[i, 0] == model.joint(name).id
+    np.testing.assert_array_equal(model.actuator_forcerange, np.column_stack((-limits, limits)))
+    np.testing.assert_array_equal(model.actuator_ctrlrange, np.column_stack((-limits, limits)))
+    assert np.all(model.actuator_forcelimited) and np.all(model.actuator_ctrllimited)
+    np.testing.assert_array_equal(limits, JOINT_TORQUE_LIMITS_NM[[JOINT_NAMES.index(n) for n in names]])
+    expected_sensors = ("tip_pos", *(f"{n}_vel" for n in names), *(f"{n}_torque" for n in names))
+    assert tuple(model.sensor(i).name for i in range(model.nsensor)) == expected_sensors
+    # A torque command is the joint torque, saturated at the limit; the sensors read the state and the drives.
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, model.key("home").id)
+    data.qvel[:] = np.linspace(-0.5, 0.5, model.nv)
+    data.ctrl[:] = 2.0 * limits * np.linspace(-1.0, 1.0, model.nu)
+    mujoco.mj_forward(model, data)
+    np.testing.assert_array_equal(data.actuator_force, np.clip(data.ctrl, -limits, limits))
+    np.testing.assert_array_equal(data.qfrc_actuator, data.actuator_force)
+    np.testing.assert_allclose(data.sensordata[:3], data.site_xpos[model.site("tip").id], rtol=0, atol=0)
+    np.testing.assert_array_equal(data.sensordata[3 : 3 + model.nv], data.qvel)
+    np.testing.assert_array_equal(data.sensordata[3 + model.nv :], data.actuator_force)
+
+
+def test_readme_drive_limits_are_the_model_s() -> None:
+    text = (ASSETS_DIR / "README.md").read_text()
+    row = next(line for line in text.splitlines() if line.startswith("| drive `forcerange`"))
+    values = [float(v) for v in re.findall(r"\+-(\d+)", row)]
+    np.testing.assert_array_equal(values, _TORQUE_LIMIT_NM)
+    raw = mujoco.MjModel.from_xml_path(str(MODEL_XML))
+    np.testing.assert_array_equal(raw.actuator_forcerange[:, 1], _TORQUE_LIMIT_NM)
+
+
+def test_link_referred_inertia_is_the_mass_matrix_diagonal_and_the_servo_gains_follow() -> None:
+    model = load_model(armature=True, viscous_friction=True)
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, model.key("home").id)
+    mujoco.mj_forward(model, data)
+    # M's diagonal by inverse dynamics at rest without gravity: M e_i = qfrc_inverse(qacc = e_i).
+    flags = model.opt.disableflags
+    model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_GRAVITY
+    diagonal = []
+    for i, unit in enumerate(np.eye(model.nv)):
+        data.qacc[:] = unit
+        mujoco.mj_inverse(model, data)
+        diagonal.append(data.qfrc_inverse[i])
+    model.opt.disableflags = flags
+    np.testing.assert_allclose(link_referred_inertia_kg_m2(model), diagonal, rtol=1e-12)
+    # The README's numbers (4 significant figures) and gains at 50 Hz.
+    np.testing.assert_allclose(diagonal, [1.305, 4.388, 1.059, 0.01507, 0.00995, 0.00594], rtol=6e-4)
+    np.testing.assert_allclose(velocity_servo_gains(model, 50.0), 2 * np.pi * 50.0 * np.array(diagonal), rtol=1e-12)
+    np.testing.assert_allclose(velocity_servo_gains(model, 50.0), [410, 1379, 333, 4.73, 3.12, 1.87], rtol=2e-3)
+    # Away from home the diagonal moves; the gains are the home pose's (fixed, as a drive's are).
+    q = data.qpos + 0.3
+    assert not np.allclose(link_referred_inertia_kg_m2(model, q), diagonal, rtol=1e-3)
+
+
+def test_a_velocity_servo_is_mujocos_affine_actuator_saturated_at_the_drive_s_limit() -> None:
+    model = load_model(armature=True, viscous_friction=True)
+    kv = velocity_servo_gains(model, 30.0)
+    set_velocity_servo(model, kv, 15.0)
+    assert not np.any(model.actuator_ctrllimited) and np.all(model.actuator_forcelimited)
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, model.key("home").id)
+    data.qvel[:] = np.linspace(-0.4, 0.4, model.nv)
+    data.ctrl[:] = 15.0 * data.qpos + np.linspace(0.2, -0.2, model.nv)
+    mujoco.mj_forward(model, data)
+    limits = model.actuator_forcerange[:, 1]
+    expected = np.clip(kv * (data.ctrl - 15.0 * data.qpos - data.qvel), -limits, limits)
+    np.testing.assert_allclose(data.actuator_force, expected, rtol=1e-12, atol=1e-12)
+    # With no position gain it is MuJoCo's <velocity kv=...>.
+    set_velocity_servo(model, kv)
+    mujoco.mj_forward(model, data)
+    np.testing.assert_allclose(data.actuator_force, np.clip(kv * (data.ctrl - data.qvel), -limits, limits), rtol=1e-12)

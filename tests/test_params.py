@@ -14,6 +14,11 @@ from nm_gym.envs.circle_tracking import PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError
 from nm_gym.model import JOINT_SPEED_LIMITS_RAD_S, JOINT_TORQUE_LIMITS_NM, limits_of
 from nm_gym.params import (
+    DEFAULT_SERVO_BANDWIDTH_HZ,
+    DEFAULT_SERVO_PHYSICS_DT_S,
+    DEFAULT_TORQUE_PD_FREQUENCY_HZ,
+    DEFAULT_TORQUE_PHYSICS_DT_S,
+    DYNAMICS_MODES,
     KINDS,
     RK4_REAL_STABILITY_LIMIT,
     EnvParams,
@@ -250,3 +255,32 @@ def test_path_arguments_are_normalised() -> None:
     assert type(p.start_phase_rad) is float and p.start_phase_rad == -2.0 and type(p.ellipse_ratio) is float
     assert EnvParams(singular_distance_m=0).singular_distance_m == 0.0
     assert EnvParams().singular_distance_m is None and EnvParams(limit_mode="cost").limit_mode == "cost"
+
+
+# -- the physics modes' settings ----------------------------------------------------------------------
+def test_the_physics_fields_are_physics_settings_with_the_kinematic_mode_as_default() -> None:
+    physics = set(EnvParams.fields_of_kind("physics"))
+    new = {"dynamics", "physics_dt", "servo_bandwidth_hz", "torque_pd_frequency_hz", "model_error", "model_error_seed"}
+    assert new <= physics
+    default = EnvParams()
+    assert default.dynamics == "kinematic" and DYNAMICS_MODES == ("kinematic", "velocity_servo", "computed_torque")
+    assert default.physics_dt is None and default.model_error == 0.0
+    assert default.servo_bandwidth_hz == DEFAULT_SERVO_BANDWIDTH_HZ == 50.0
+    assert default.torque_pd_frequency_hz == DEFAULT_TORQUE_PD_FREQUENCY_HZ == 10.0
+    # A reference run of the same motion needs them (physics_kwargs), and the kinematic defaults change nothing else.
+    assert new <= set(default.physics_kwargs())
+    assert EnvParams(dynamics="kinematic", servo_bandwidth_hz=20.0).changed() == {"servo_bandwidth_hz": 20.0}
+
+
+def test_the_physics_step_defaults_per_mode_and_divides_the_control_step() -> None:
+    servo, torque = EnvParams(dynamics="velocity_servo"), EnvParams(dynamics="computed_torque")
+    assert servo.physics_step_s == DEFAULT_SERVO_PHYSICS_DT_S == 0.01 and servo.physics_steps == 5
+    assert torque.physics_step_s == DEFAULT_TORQUE_PHYSICS_DT_S == 0.001 and torque.physics_steps == 50
+    assert EnvParams(dynamics="velocity_servo", physics_dt=0.002).physics_steps == 25
+    assert EnvParams(dynamics="computed_torque", control_dt=0.02, duration=60.0).physics_steps == 20
+    # The kinematic mode ignores the physics settings (as the DLS settings are ignored by the exact loop).
+    EnvParams(physics_dt=0.003)
+    with pytest.raises(NmGymError, match=r"whole number of physics_dt \(0\.003 s\)"):
+        EnvParams(dynamics="velocity_servo", physics_dt=0.003)
+    with pytest.raises(NmGymError, match="exceeds 10000"):
+        EnvParams(dynamics="velocity_servo", physics_dt=1e-5, control_dt=0.2, n_substeps=2)

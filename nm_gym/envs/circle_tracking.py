@@ -35,6 +35,14 @@ from nm_gym.params import (  # noqa: F401 (DEFAULT_*: re-exported for baselines 
     rates_to_actions,
 )
 from nm_gym.path import EllipsePath, check_lap, make_path, move_tip
+from nm_gym.physics import (  # noqa: F401 (PHYSICS_INFO_KEYS: re-exported)
+    PHYSICS_INFO_KEYS,
+    PhysicsTracker,
+    PhysicsUnstableError,
+    ReferenceKinematics,
+    make_physics_tracker,
+    make_reference,
+)
 from nm_gym.ramp import quintic_ramp
 from nm_gym.score import normalized_score
 from nm_gym.tracking import PathTracker, SingularityError
@@ -151,7 +159,11 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     ``kp`` follows the path (:mod:`nm_gym.tracking`); joint torques come from MuJoCo
     inverse dynamics. The only decision is the path rate ``qdot*`` (rad/s of path
     angle). Near P a constant rate drives joint speeds and torques up; natural motion
-    (``qdot* = b det J``) slows down by itself.
+    (``qdot* = b det J``) slows down by itself. ``dynamics`` chooses how the arm moves:
+    exactly as the loop integrates it (``"kinematic"``, the default: the study's Table 1),
+    or simulated by MuJoCo under its drives, velocity servos (``"velocity_servo"``: the
+    study's real-robot runs) or computed-torque control (``"computed_torque"``); see
+    Physics modes.
 
     ## Action space
     ``Box(-1, 1, (1,), float32)``: the commanded path rate, ``c = (a + 1) / 2 *
@@ -188,7 +200,11 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     | 22 | work so far | J |
 
     CS (``c`` constant) and NM (``c = b det J``, det J from index 15) are both
-    functions of the observation alone.
+    functions of the observation alone. In the physics modes the fields keep their
+    meaning for the simulated arm: joint angles and rates are MuJoCo's, det J is at the
+    simulated pose, the peak torque and the work are the drives' torques, the tip error
+    is the simulated tip's distance to ``x_d(q*)`` (``q*`` advances with the commanded
+    rate whatever the arm does).
 
     ## Rewards
     Per step, with increments over the step (``d``) of the episode quantities:
@@ -256,7 +272,9 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     closest approach stays ``singular_distance_m``) and checked as the constructor checks
     the nominal ones (and det J of the nominal start's sign; the lap in 2 degree steps),
     redrawn at most :data:`MAX_START_DRAWS` (20) times; then ``reset`` raises ``NmGymError``.
-    The nominal start pose is :attr:`start_qpos_rad`.
+    The nominal start pose is :attr:`start_qpos_rad`. In the physics modes this pose is
+    the reference's; the simulated arm starts at rest where its drives hold it against
+    gravity (Physics modes).
 
     ## Episode end
     ``terminated`` when ``duration`` seconds have passed (the task ends; time is in the
@@ -269,6 +287,9 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     or, with ``inverse_kinematics="exact"``, det J changing sign; see
     :meth:`nm_gym.tracking.PathTracker.advance`). The step then stops at the last good
     sample instead of diverging: the observation and ``info`` describe that sample. ``truncated`` is never set by the env.
+    In the physics modes a MuJoCo warning (the simulation unstable), a non-finite state or
+    a simulated joint rate above ``singular_joint_speed`` ends the episode the same way,
+    with ``info["physics_unstable"]``.
 
     ``limit_mode="cost"`` makes the joint speed and torque limits a constraint instead of
     an end: crossing them does not terminate (and charges no ``violation_penalty``); it is
@@ -303,9 +324,9 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     | dls_damping | 0.02 | m/rad | physics | DLS damping lambda0 (> 0), alike on the rad/rad orientation rows |
     | dls_threshold_m3 | 0.005 | m^3 | physics | DLS acts where abs(det J) is below this, lambda^2 = lambda0^2 (1 - (det J / w0)^2)^2 (> 0); None: lambda0 everywhere |
     | max_nm_gain | 50 | (rad/s)/m^3 | action | adjugate mode: action +1 maps to this gain b |
-    | gravity | False | | physics | gravity in the inverse dynamics |
-    | viscous_friction | False | | physics | joint viscous friction 1 N m s/rad |
-    | armature | False | | physics | link-referred motor inertia |
+    | gravity | False | | physics | gravity in the inverse dynamics (kinematic mode; the physics modes always simulate it, and refuse True) |
+    | viscous_friction | False | | physics | joint viscous friction 1 N m s/rad (the same) |
+    | armature | False | | physics | link-referred motor inertia (the same) |
     | w_distance | 1 | 1/m | reward | reward per metre of path |
     | w_torque | 1 | 1/(N m) | reward | cost per N m of peak joint torque |
     | w_work | 0.1 | 1/J | reward | cost per joule of work |
@@ -321,6 +342,43 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     | render_mode | None | | render | None or "rgb_array" |
     | width | 640 | px | render | render width, 1 to 8192 |
     | height | 480 | px | render | render height, 1 to 8192 |
+    | dynamics | kinematic | | physics | "kinematic" (the arm moves as the loop integrates it), "velocity_servo" or "computed_torque" (MuJoCo simulates it under its drives; Physics modes) |
+    | physics_dt | None | s | physics | MuJoCo's step in the physics modes, 1e-5 to 0.01; control_dt must be a multiple; None: 0.01 for the servo (its figures within 1 % of 1 ms), 0.001 for computed torque (a digital controller's 1 kHz) |
+    | servo_bandwidth_hz | 50 | Hz | physics | velocity_servo: the drives' velocity-loop bandwidth f, kv = 2 pi f J_eff, up to 1000; ``kp * physics_dt`` must be below 2 |
+    | torque_pd_frequency_hz | 10 | Hz | physics | computed_torque: natural frequency w / (2 pi) of the critically damped error dynamics (Kp = w^2, Kd = 2 w), up to 1000; ``w * physics_dt`` must be below 0.8284 |
+    | model_error | 0 | | physics | computed_torque: the controller's link masses and inertias off by up to this fraction, 0 to 0.5 |
+    | model_error_seed | 0 | | physics | computed_torque: the seed of those errors, 0 to 2^32 - 1 |
+
+    ## Physics modes
+    With ``dynamics="velocity_servo"`` or ``"computed_torque"`` the tracking loop above is the
+    reference, and MuJoCo integrates the arm (gravity, the link-referred motor inertias,
+    viscous friction 1 N m s/rad; torque drives saturated at the PA-10's limits) every
+    ``physics_dt`` seconds under its drives (:mod:`nm_gym.physics`):
+
+    * ``"velocity_servo"``: the loop's joint rates are the drives' velocity commands,
+      ``u = qdot_ref + kp (q_ref - q)``, and each drive is a first-order velocity loop
+      ``tau = sat(kv (u - qdot))``, ``kv = 2 pi servo_bandwidth_hz J_eff``
+      (:func:`nm_gym.model.velocity_servo_gains`). Gravity leaves a static lag
+      ``g(q) / (kv kp)``: about 53 mm Hz / f of tip error at the study's start.
+    * ``"computed_torque"``: ``tau = sat(M^(qddot_ref + Kd e' + Kp e) + c^ + g^ + B^ qdot)``
+      from the controller's model, exact or perturbed by ``model_error``.
+
+    The arm starts at rest where its drives hold it against gravity. Peaks, work and the
+    cost read the drives' torques at every physics step; the tracking error and det J are
+    sampled at the control steps. A torque command past a drive's limit saturates (the
+    drive applies its limit) and sets ``torque_saturated``; it does not end the episode
+    (``joint_torque_limits`` below the drives' limits still does). Every ``reset`` and
+    ``step`` info adds (:data:`nm_gym.physics.PHYSICS_INFO_KEYS`):
+
+    | key | unit | meaning |
+    |---|---|---|
+    | physics_unstable | bool | the step ended because the simulation became unstable (Episode end) |
+    | torque_saturated | bool | a drive's torque command passed its limit during the step |
+    | saturated_time_s | s | running time with a drive at its limit |
+    | gravity_torque_nm | N m | (6,) the model's gravity term g(q) at the simulated pose |
+    | joint_torque_gravity_removed_nm | N m | (6,) joint_torque_nm - gravity_torque_nm: the study's measured quantity (Figs. 4-6) |
+    | tracking_error_m | m | the simulated tip's distance to x_d(q*) now |
+    | reference_q_rad | rad | (6,) the reference's joint angles now |
 
     ## Rendering
     ``rgb_array`` uses MuJoCo's offscreen renderer with the path drawn; headless
@@ -339,7 +397,11 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
       ``cost_speed``) and ``limit_mode``; ``path_shape``, ``ellipse_ratio``,
       ``singular_distance_m`` and ``start_phase_rad``; ``wrist_axis_distance_m`` and
       ``min_wrist_axis_distance_m`` in ``info``; ``score_ceiling_m`` and the last step's
-      ``info["score"]``; :meth:`configure` (new settings on the same physics).
+      ``info["score"]``; :meth:`configure` (new settings on the same physics); ``dynamics``
+      (the physics modes: velocity servos or computed-torque control simulated by MuJoCo),
+      ``physics_dt``, ``servo_bandwidth_hz``, ``torque_pd_frequency_hz``, ``model_error`` and
+      ``model_error_seed`` (the default, ``"kinematic"``, is the motion above to the last
+      digit; the model gained actuators and sensors, which the kinematic mode does not use).
     * v0: initial release.
     """
 
@@ -385,6 +447,12 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         render_mode: str | None = _D.render_mode,
         width: int = _D.width,
         height: int = _D.height,
+        dynamics: str = _D.dynamics,
+        physics_dt: float | None = _D.physics_dt,
+        servo_bandwidth_hz: float = _D.servo_bandwidth_hz,
+        torque_pd_frequency_hz: float = _D.torque_pd_frequency_hz,
+        model_error: float = _D.model_error,
+        model_error_seed: int = _D.model_error_seed,
     ) -> None:
         kwargs = {k: v for k, v in locals().items() if k in _PARAM_NAMES}
         self._init_from_params(EnvParams(**kwargs))
@@ -399,8 +467,19 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         return env
 
     def _init_from_params(self, params: EnvParams) -> None:
-        self.model = _compiled_model(params.gravity, params.viscous_friction, params.armature)
+        # The physics modes' env model keeps gravity: its data then gives the gravity term at the
+        # simulated pose (nm_gym.physics); nothing else there reads it (the reference's kinematics
+        # compute no dynamics, rendering draws).
+        gravity = params.gravity or params.dynamics != "kinematic"
+        self.model = _compiled_model(gravity, params.viscous_friction, params.armature)
         self.kin = PA10Kinematics(self.model)
+        # The physics modes: the simulated arm (built once, reused by every task) and the
+        # reference tracker's own kinematics (it keeps its pose between steps; self.kin then
+        # holds the simulated arm's).
+        self._physics: PhysicsTracker | None = None
+        if params.dynamics != "kinematic":
+            self._reference_kin = ReferenceKinematics(self.model)
+            self._physics = make_physics_tracker(self.kin, params)
         self.joint_range_rad = np.array([self.model.joint(n).range for n in ACTIVE_JOINT_NAMES])
         # Plain-float copies of the joint range for the per-step position check.
         self._joint_lows, self._joint_highs = (list(c) for c in zip(*self.joint_range_rad.tolist()))
@@ -425,7 +504,7 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             raise NmGymError(f"params must be an EnvParams, got {params!r}")
         current: EnvParams | None = getattr(self, "params", None)
         if current is not None:
-            flags = ("gravity", "viscous_friction", "armature")
+            flags = ("gravity", "viscous_friction", "armature", *PhysicsTracker.PLANT_FIELDS)
             changed = [f for f in flags if getattr(params, f) != getattr(current, f)]
             if changed:
                 raise NmGymError(f"configure() keeps the model; {changed} differ from this env's (build a new env instead)")
@@ -509,8 +588,10 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         return self._q_start_nominal.copy()
 
     # -- helpers ------------------------------------------------------------------------------
-    def _make_tracker(self, path: EllipsePath) -> PathTracker:
+    def _make_tracker(self, path: EllipsePath) -> PathTracker | PhysicsTracker:
         p = self.params
+        if self._physics is not None:  # a physics mode: the tracking loop is the reference the simulated arm follows
+            return self._physics.follow(make_reference(self._reference_kin, path, p), path, p)
         return make_tracker(
             self.kin,
             path,
@@ -698,6 +779,8 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         info = self._metrics_info()
         info.update({flag: False for flag in LIMIT_FLAGS})
         info.update(cost=0.0, cost_torque=0.0, cost_speed=0.0)
+        if self._physics is not None:
+            info.update(self._physics.info(unstable=False))
         return self._get_obs(), info
 
     def step(self, action: ArrayLike) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
@@ -719,12 +802,14 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             rho, rho_dot = quintic_ramp(t, duration, ramp_time)
             return rho * c, rho_dot * c + rho * dc
 
-        singular = False
+        singular = unstable = False
         tr.start_interval()
         try:
             tr.advance(rate, dt, p.n_substeps)
         except SingularityError:
             singular = True
+        except PhysicsUnstableError:  # the physics modes only
+            unstable = True
         self._command = command
         self._step += 1
 
@@ -732,7 +817,7 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         torque_limit = self._exceeds(m.peak_joint_torque_nm, m.joint_peak_torques_nm, self._torque_limits)
         position_limit = p.position_limits and self._outside_range(tr.q_rad.tolist())
         error_limit = p.max_tracking_error_m is not None and m.max_tracking_error_m > p.max_tracking_error_m
-        violated = singular or position_limit or error_limit
+        violated = singular or position_limit or error_limit or unstable
         if self._limits_terminate:
             violated = violated or speed_limit or torque_limit
         terminated = violated or self._step >= self._max_steps
@@ -751,8 +836,10 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         info["cost_torque"] = cost_torque
         info["cost_speed"] = cost_speed
         if terminated and p.score_ceiling_m is not None:
-            kept = not (singular or speed_limit or torque_limit or position_limit or error_limit)
+            kept = not (singular or speed_limit or torque_limit or position_limit or error_limit or unstable)
             info["score"] = normalized_score(info["distance_m"], p.score_ceiling_m, kept)
+        if self._physics is not None:
+            info.update(self._physics.info(unstable))
         return self._get_obs(), reward, terminated, False, info
 
     @staticmethod
@@ -851,4 +938,5 @@ def check_geometry(params: EnvParams) -> None:
     if not _checker:
         _checker.append(PA10CircleTrackingEnv())
     env = _checker[0]
-    env.configure(params.replace(gravity=env.params.gravity, viscous_friction=env.params.viscous_friction, armature=env.params.armature))
+    model_fields = ("gravity", "viscous_friction", "armature", *PhysicsTracker.PLANT_FIELDS)
+    env.configure(params.replace(**{name: getattr(env.params, name) for name in model_fields}))

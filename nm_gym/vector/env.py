@@ -201,6 +201,11 @@ class PA10CircleTrackingVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.floa
         n = check_int_in("num_envs", num_envs, 1, MAX_NUM_ENVS)
         if params.render_mode is not None:
             raise NmGymError(f"the vector env does not render; render_mode must be None, got {params.render_mode!r}")
+        if params.dynamics != "kinematic":
+            raise NmGymError(
+                f'the vector env moves the arm as the tracking loop integrates it (dynamics="kinematic"), got '
+                f"dynamics={params.dynamics!r}; step single envs (gymnasium.vector.SyncVectorEnv) for the physics modes"
+            )
         if solver not in SOLVERS:
             raise NmGymError(f"solver must be one of {list(SOLVERS)}, got {solver!r}")
         if accelerator not in ACCELERATORS:

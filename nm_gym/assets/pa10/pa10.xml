@@ -15,6 +15,11 @@
   Inertial data: masses and COM offsets from the manufacturer / NUS data set; inertia
   tensors derived (solid cylinders about the COM); every number is sourced in README.md.
   Visual geoms carry no mass and no collision.
+
+  Drives: one torque motor per joint, saturated at the PA-10's joint torque limits
+  (siconos HuMAnS modele.sci, tormax). Motor inertia and viscous friction are options of
+  nm_gym.model.load_model (off in the file, as in the study's inverse dynamics);
+  nm_gym.model.set_velocity_servo turns the motors into velocity servos.
 -->
 <mujoco model="pa10">
   <compiler angle="degree" autolimits="true"/>
@@ -78,6 +83,37 @@
     <!-- No joint2: S3 is held at polycoef[0] = 0 rad. -->
     <joint name="S3_lock" joint1="S3" polycoef="0 0 0 0 0"/>
   </equality>
+
+  <actuator>
+    <!-- Joint torque drives (N m): ctrl is the torque command, saturated at the drive's limit. -->
+    <motor name="S1" joint="S1" ctrlrange="-158 158" forcerange="-158 158"/>
+    <motor name="S2" joint="S2" ctrlrange="-158 158" forcerange="-158 158"/>
+    <motor name="S3" joint="S3" ctrlrange="-68 68" forcerange="-68 68"/>
+    <motor name="E1" joint="E1" ctrlrange="-68 68" forcerange="-68 68"/>
+    <motor name="E2" joint="E2" ctrlrange="-17 17" forcerange="-17 17"/>
+    <motor name="W1" joint="W1" ctrlrange="-17 17" forcerange="-17 17"/>
+    <motor name="W2" joint="W2" ctrlrange="-17 17" forcerange="-17 17"/>
+  </actuator>
+
+  <sensor>
+    <!-- What the physics modes measure: the tip (flange centre) in the world frame, the
+         joint rates and the torques the drives apply (after saturation). -->
+    <framepos name="tip_pos" objtype="site" objname="tip"/>
+    <jointvel name="S1_vel" joint="S1"/>
+    <jointvel name="S2_vel" joint="S2"/>
+    <jointvel name="S3_vel" joint="S3"/>
+    <jointvel name="E1_vel" joint="E1"/>
+    <jointvel name="E2_vel" joint="E2"/>
+    <jointvel name="W1_vel" joint="W1"/>
+    <jointvel name="W2_vel" joint="W2"/>
+    <actuatorfrc name="S1_torque" actuator="S1"/>
+    <actuatorfrc name="S2_torque" actuator="S2"/>
+    <actuatorfrc name="S3_torque" actuator="S3"/>
+    <actuatorfrc name="E1_torque" actuator="E1"/>
+    <actuatorfrc name="E2_torque" actuator="E2"/>
+    <actuatorfrc name="W1_torque" actuator="W1"/>
+    <actuatorfrc name="W2_torque" actuator="W2"/>
+  </sensor>
 
   <keyframe>
     <!-- The study's initial pose [15, -37, 0, 80, 15, -45, -15] deg, in radians. -->
