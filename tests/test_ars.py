@@ -171,12 +171,10 @@ def test_a_batched_update_equals_the_sequential_one_under_frozen_statistics() ->
     assert [m.num_timesteps for m in models] == [8 * 200, 8 * 200]
     sequential, batched = returns
     assert len(set(sequential.tolist())) == 8  # eight different candidates
-    np.testing.assert_allclose(
-        batched.numpy(),
-        sequential.numpy(),
-        rtol=0.0,
-        atol=2 * float(np.spacing(np.float32(sequential.abs().max().item()))),
-    )
+    # The candidates' actions are float32 matmuls, one row at a time or eight at once: BLAS may
+    # order the sums differently for a batch (by CPU and kernel), a last-bit change of an action
+    # that 200 steps of the tracking loop carry to about 1e-6 of a return (measured 1.3e-6).
+    np.testing.assert_allclose(batched.numpy(), sequential.numpy(), rtol=1e-5, atol=0.0)
     step, batched_step = models[0].weights - theta, models[1].weights - theta
     assert float((batched_step - step).norm()) <= 1e-5 * float(step.norm()) and float(step.norm()) > 0.0
     assert [len(m.ep_info_buffer) for m in models] == [8, 8]

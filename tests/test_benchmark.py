@@ -68,7 +68,7 @@ def test_a_registered_workload_is_timed_in_the_same_table(
     with pytest.raises(Exception, match="new non-empty name"):
         benchmark.register_workload("training step (test)", factory)
     assert (
-        benchmark.main(["--steps", "10", "--rounds", "2", "--sizes", "1", "--accelerators", "numpy", "--memory", "0"])
+        benchmark.main(["--steps", "10", "--rounds", "2", "--sizes", "1", "--accelerators", "numpy", "--memory", "0", "--no-plugins"])
         == 0
     )
     assert ("training step (test)", 5) in _rows(capsys.readouterr().out)

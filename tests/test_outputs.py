@@ -58,6 +58,19 @@ def test_atomic_write_leaves_the_old_file_when_interrupted(tmp_path: Path, monke
     assert target.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["a.json"]
 
 
+def test_an_atomic_write_has_the_mode_open_would_give(tmp_path: Path) -> None:
+    """mkstemp's private 0600 is not kept: a results file is readable as the umask allows."""
+    old = os.umask(0o022)
+    try:
+        atomic_write_text(tmp_path / "a.json", "{}")
+        os.umask(0o077)
+        atomic_write_text(tmp_path / "b.json", "{}")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "b.json").stat().st_mode & 0o777 == 0o600
+
+
 def test_round_floats_walks_containers_and_keeps_special_values() -> None:
     doc = {"a": 0.123456789123, "b": [1.0000000001, {"c": 2}], "d": float("inf"), "e": 0.0, "f": "text", "g": True}
     assert round_floats(doc, 6) == {"a": 0.123457, "b": [1.0, {"c": 2}], "d": float("inf"), "e": 0.0, "f": "text", "g": True}

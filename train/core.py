@@ -633,6 +633,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if "-h" in args or "--help" in args:
                     full.print_help()
                     return 0
+                if known.algo is not None:
+                    full.error(f"--algo must be one of {sorted(CONFIG_CLASSES)}, got {known.algo!r}")
                 full.error("--algo ppo|sac|ars is required (or --resume CHECKPOINT)")
             cls = CONFIG_CLASSES[known.algo]
             ns = vars(build_parser(cls).parse_args(args))
