@@ -14,15 +14,15 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import gymnasium as gym
 from scipy.optimize import brentq
 
-from nm_gym.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower
-from nm_gym.rollout import EpisodeMetrics, Policy, make_env, rollout
 from nm_gym.baselines.study import STUDY_CASE_MATCH, STUDY_CS_RATE_RAD_S
 from nm_gym.errors import NmGymError, check_finite
+from nm_gym.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower
+from nm_gym.rollout import EpisodeMetrics, Policy, make_env, rollout
 
 # --match name -> EpisodeMetrics field (the study's NM-1, NM-2, NM-3).
 MATCH_METRICS: dict[str, str] = {
@@ -39,6 +39,9 @@ DEFAULT_B_GUESS = 10.0
 # ~tol/10 in the metric.
 _B_RTOL_FRACTION = 0.05
 _MAX_REFINEMENTS = 3
+
+
+R = TypeVar("R")
 
 
 class CalibrationError(NmGymError):
@@ -343,3 +346,93 @@ def calibrate_nm_gain(
         return calibrate_nm(env, match, target, b_guess=initial_b_guess(env, cs_rate_rad_s), tolerance=tolerance).b
     finally:
         env.close()
+
+
+@dataclass(frozen=True)
+class GainSearch(Generic[R]):
+    """Result of :func:`largest_gain_within_limits`.
+
+    Attributes:
+        k: the largest gain found whose run keeps every limit.
+        result: that run's result.
+        k_limit: the smallest gain run that ends on a limit, ``k < k_limit <= k (1 + tolerance)``.
+        limit_result: that run's result.
+        n_runs: runs made by the search (the given failing run not counted).
+    """
+
+    k: float
+    result: R
+    k_limit: float
+    limit_result: R
+    n_runs: int
+
+
+def largest_gain_within_limits(
+    run: Callable[[float], R],
+    keeps: Callable[[R], bool],
+    k_fails: float,
+    fails_result: R,
+    k_guess: float,
+    tolerance: float = DEFAULT_TOLERANCE,
+    k_min: float | None = None,
+    max_runs: int = 60,
+) -> GainSearch[R]:
+    """The largest gain below ``k_fails`` whose ``run`` keeps every limit, to a relative ``tolerance``.
+
+    Assumes one crossing: runs keep the limits up to some gain and cross one above it (a
+    policy whose every rate scales with the gain goes faster and farther with it). The
+    first run is at ``k_guess`` (at most ``k_fails / (1 + tolerance)``); when it keeps the
+    limits, the next is ``(1 + tolerance)`` above it (a guess from a linear scaling of the
+    joint speeds is often that close), when it does not the gain falls by factors that
+    square at every failure until a run keeps them. Then geometric bisection until the
+    bracket's ratio is at most ``1 + tolerance``. Both ends of the result are runs made.
+
+    Args:
+        run: the run at a gain (> 0).
+        keeps: whether a run's result keeps every limit.
+        k_fails: a gain whose run ends on a limit (> 0).
+        fails_result: that run's result.
+        k_guess: the first gain to try (> 0).
+        tolerance: the bracket's relative width at the end (> 0).
+        k_min: give up below this gain (default ``k_fails * 1e-3``).
+        max_runs: give up after this many runs.
+
+    Returns:
+        The :class:`GainSearch`.
+
+    Raises:
+        NmGymError: a gain or the tolerance is not a positive number.
+        CalibrationError: no run down to ``k_min`` keeps the limits, or ``max_runs`` ran out.
+    """
+    for name, value in (("k_fails", k_fails), ("k_guess", k_guess), ("tolerance", tolerance)):
+        if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
+            raise NmGymError(f"{name} must be a finite number > 0, got {value!r}")
+    ratio = 1.0 + tolerance
+    k_min = k_fails * 1e-3 if k_min is None else k_min
+    lo: float | None = None
+    lo_result: R | None = None
+    hi, hi_result = float(k_fails), fails_result
+    k, step, first = min(float(k_guess), hi / ratio), ratio, True
+    for n in range(1, max_runs + 1):
+        result = run(k)
+        if keeps(result):
+            lo, lo_result = k, result
+        else:
+            hi, hi_result = k, result
+        if lo is not None and lo_result is not None and hi <= lo * ratio * (1.0 + 1e-12):
+            return GainSearch(lo, lo_result, hi, hi_result, n)
+        if lo is None:
+            if k <= k_min:
+                raise CalibrationError(
+                    f"no gain down to k_min = {k_min:.6g} keeps the limits (k_fails = {k_fails:.6g})"
+                )
+            step *= step
+            k = max(hi / step, k_min)
+        elif first:  # the guess kept the limits: try just above it
+            k = min(lo * ratio, math.sqrt(lo * hi))
+        else:
+            k = math.sqrt(lo * hi)
+        first = False
+    raise CalibrationError(
+        f"no bracket of ratio {ratio!r} in max_runs = {max_runs} runs (last [{lo!r}, {hi!r}], k_fails = {k_fails!r})"
+    )

@@ -8,7 +8,8 @@ Examples::
     python -m nm_gym.baselines.evaluate --policy nmp --k 4.04 --p 0.4
     python -m nm_gym.baselines.evaluate --policy nmp --match peak-torque --rate 0.279 --p 0.4
     python -m nm_gym.baselines.evaluate --policy cs --rate 0.2 --env-kwargs '{"kp": 10}' --json out.json
-    python -m nm_gym.baselines.evaluate --policy search --search-file results/search_warm_0.json --gain-fraction 0.95
+    python -m nm_gym.baselines.search --out /tmp/search.json   # then its schedule at 95 % of its gain:
+    python -m nm_gym.baselines.evaluate --policy search --search-file /tmp/search.json --gain-fraction 0.95
 
 ``--match`` calibrates b so that NM's distance, peak joint speed or peak joint torque
 equals that of the CS run at ``--rate`` (for ``--policy nmp``, NM-p's k at the given ``--p``:
@@ -21,7 +22,6 @@ scaled by ``--gain-fraction`` (1: the schedule as found).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from collections.abc import Callable, Sequence
@@ -40,11 +40,16 @@ from nm_gym.baselines.calibrate import (
     initial_b_guess,
     initial_k_guess,
 )
-from nm_gym.outputs import check_output_file
-from nm_gym.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower
-from nm_gym.rollout import EpisodeMetrics, make_env, parse_env_kwargs, rollout
+from nm_gym.baselines.search import best_schedule
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 from nm_gym.errors import NmGymError
+from nm_gym.outputs import check_output_file, refuse_existing, write_results
+from nm_gym.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower, PhaseModulatedNMPower
+from nm_gym.rollout import EpisodeMetrics, Policy, make_env, parse_env_kwargs, rollout
+
+# Significant digits of the --json file: a single run's figures move by ~1e-12 relative between
+# machines (a calibrated gain as much), so 10 digits hold everything the run determines.
+JSON_DIGITS = 10
 
 
 @dataclass
@@ -182,27 +187,31 @@ class EvaluateResult:
         return out
 
 
-def make_policy(
-    settings: EvaluateSettings, env: gym.Env
-) -> ConstantSpeed | NaturalMotion | NaturalMotionPower | None:
-    """The policy of ``settings`` with ``env``'s action mapping (``None`` when b is to be calibrated).
+def _given(name: str, value: float | None) -> float:
+    """A setting the checks of :class:`EvaluateSettings` guarantee is set here."""
+    if value is None:
+        raise NmGymError(f"{name} is needed here")
+    return float(value)
+
+
+def make_policy(settings: EvaluateSettings, env: gym.Env) -> Policy | None:
+    """The policy of ``settings`` with ``env``'s action mapping (``None`` when its gain is to be calibrated).
 
     Raises:
         NmGymError: the rate or b is outside what the env's action range can command.
     """
     if settings.policy == "cs":
-        return ConstantSpeed.from_env(env, settings.rate_rad_s)
+        return ConstantSpeed.from_env(env, _given("--rate", settings.rate_rad_s))
     if settings.policy == "search":
-        from nm_gym.policies import PhaseModulatedNMPower
-        from nm_gym.baselines.search import best_schedule
-
+        if settings.search_file is None:
+            raise NmGymError("--policy search needs --search-file")
         k, p, a, b = best_schedule(settings.search_file)
         return PhaseModulatedNMPower.from_env(env, settings.gain_fraction * k, p, a, b)
     if settings.match is None:
         if settings.policy == "nmp":
-            return NaturalMotionPower.from_env(env, settings.k, settings.p)
-        return NaturalMotion.from_env(env, settings.b)
-    ConstantSpeed.from_env(env, settings.rate_rad_s)  # check the reference rate
+            return NaturalMotionPower.from_env(env, _given("--k", settings.k), _given("--p", settings.p))
+        return NaturalMotion.from_env(env, _given("--b", settings.b))
+    ConstantSpeed.from_env(env, _given("--rate", settings.rate_rad_s))  # check the reference rate
     return None
 
 
@@ -213,31 +222,23 @@ def evaluate(settings: EvaluateSettings, env: gym.Env, log: Callable[[str], None
         NmGymError: a bad rate or b; ``CalibrationError`` if ``--match`` cannot be met.
     """
     policy = make_policy(settings, env)
-    if settings.policy == "search":
+    if isinstance(policy, PhaseModulatedNMPower):
         schedule = {"k": policy.k, "p": policy.p, "a": policy.a.tolist(), "b": policy.b.tolist()}
         return EvaluateResult(settings, rollout(env, policy).metrics, None, k=policy.k, schedule=schedule)
     if policy is not None:
         return EvaluateResult(settings, rollout(env, policy).metrics, settings.b, k=settings.k)
-    reference = rollout(env, ConstantSpeed.from_env(env, settings.rate_rad_s)).metrics
-    target = getattr(reference, MATCH_METRICS[settings.match])
+    rate = _given("--rate", settings.rate_rad_s)
+    match = settings.match or ""
+    reference = rollout(env, ConstantSpeed.from_env(env, rate)).metrics
+    target = getattr(reference, MATCH_METRICS[match])
     if settings.policy == "nmp":
+        p = _given("--p", settings.p)
         cal = calibrate_nm_power(
-            env,
-            settings.p,
-            settings.match,
-            target,
-            k_guess=initial_k_guess(env, settings.rate_rad_s, settings.p),
-            tolerance=settings.tolerance,
-            progress=log,
+            env, p, match, target, k_guess=initial_k_guess(env, rate, p), tolerance=settings.tolerance, progress=log
         )
         return EvaluateResult(settings, cal.metrics, None, reference, cal, k=cal.b)
     cal = calibrate_nm(
-        env,
-        settings.match,
-        target,
-        b_guess=initial_b_guess(env, settings.rate_rad_s),
-        tolerance=settings.tolerance,
-        progress=log,
+        env, match, target, b_guess=initial_b_guess(env, rate), tolerance=settings.tolerance, progress=log
     )
     return EvaluateResult(settings, cal.metrics, cal.b, reference, cal)
 
@@ -283,7 +284,7 @@ def format_result(result: EvaluateResult) -> str:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m nm_gym.baselines.evaluate",
-        description="Evaluate a constant-speed (cs), natural-motion (nm), power-law (nmp) or searched (search) speed profile on nm_gym/PA10CircleTracking-v0.",
+        description="Evaluate a constant-speed (cs), natural-motion (nm), power-law (nmp) or searched (search) speed profile on nm_gym/PA10CircleTracking-v1.",
     )
     parser.add_argument(
         "--policy",
@@ -312,6 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
         dest="json_path",
         help="write the metrics, rate and b to this JSON file (checked before the run)",
     )
+    parser.add_argument("--force", action="store_true", help="replace an existing --json file")
     return parser
 
 
@@ -332,6 +334,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             env_kwargs=parse_env_kwargs(args.env_kwargs),
             json_path=None if args.json_path is None else check_output_file("--json", args.json_path),
         )
+        if settings.json_path is not None:
+            refuse_existing("--json", settings.json_path, args.force)
         env = make_env(settings.env_kwargs)
     except NmGymError as exc:
         parser.error(str(exc))
@@ -344,8 +348,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(format_result(result))
     if settings.json_path is not None:
         try:
-            settings.json_path.parent.mkdir(parents=True, exist_ok=True)
-            settings.json_path.write_text(json.dumps(result.to_dict(), indent=2) + "\n")
+            write_results(settings.json_path, result.to_dict(), JSON_DIGITS)
         except OSError as exc:
             parser.error(f"cannot write --json {str(settings.json_path)!r}: {exc}")
         print(f"wrote {settings.json_path}")

@@ -19,29 +19,30 @@ by 90 degrees (the same tip pose: at P, S1 turns the wrist centre about itself).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from matplotlib.figure import Figure
 from numpy.typing import NDArray
 
 from nm_gym.baselines.calibrate import calibrate_nm_gain
-from nm_gym.outputs import check_output_dir
-from nm_gym.policies import ConstantSpeed, NaturalMotion
-from nm_gym.rollout import make_env, rollout
-from nm_gym.baselines.study import STUDY_CS_RATE_RAD_S
-from nm_gym.envs.circle_tracking import LIMIT_FLAGS
+from nm_gym.baselines.progress import progress_iter
+from nm_gym.baselines.results import ResultSet, round_keys
+from nm_gym.benchmarks import STUDY_CS_RATE_RAD_S
+from nm_gym.envs.circle_tracking import LIMIT_FLAGS, PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError, UnreachablePathError
 from nm_gym.ik import singular_point_kind
 from nm_gym.kinematics import PA10Kinematics, orientation_error, solve_ik
 from nm_gym.model import ACTIVE_JOINT_NAMES, HOME_QPOS_DEG, active_index, load_model
+from nm_gym.outputs import check_output_dir
 from nm_gym.params import DEFAULT_RADIUS_M, EnvParams
 from nm_gym.path import CirclePath, EllipsePath
+from nm_gym.policies import ConstantSpeed, NaturalMotion
+from nm_gym.rollout import Policy, TimeSeries, make_env, rollout
 
 # Path distances before P (Metres) at which adj(J) t* is reported.
 APPROACH_DISTANCES_M = (1e-2, 1e-3, 1e-4)
@@ -291,18 +292,17 @@ def run_episode(kwargs: Mapping[str, Any], policy_kind: str, value: float) -> tu
     env = make_env(kwargs)
     try:
         if policy_kind == "cs":
-            policy: Any = ConstantSpeed.from_env(env, value)
+            policy: Policy = ConstantSpeed.from_env(env, value)
         elif policy_kind == "nm":
             policy = NaturalMotion.from_env(env, value)
         else:
             policy = ConstantGain(env, value)
         episode = rollout(env, policy, record_series=True)
-        q_star_end = float(env.unwrapped.tracker.q_star_rad)
-        q_end, limits = env.unwrapped.tracker.q_rad, env.unwrapped.joint_range_rad
+        base = cast(PA10CircleTrackingEnv, env.unwrapped)
+        q_star_end = float(base.tracker.q_star_rad)
+        q_end, limits = base.tracker.q_rad, base.joint_range_rad
         outside = [ACTIVE_JOINT_NAMES[i] for i in range(len(q_end)) if not limits[i, 0] <= q_end[i] <= limits[i, 1]]
-        path_distance = (
-            float(env.unwrapped.path.distance_m(2.0 * math.pi)) if hasattr(env.unwrapped.path, "distance_m") else None
-        )
+        path_distance = float(base.path.distance_m(2.0 * math.pi)) if hasattr(base.path, "distance_m") else None
     finally:
         env.close()
     m = episode.metrics
@@ -427,11 +427,48 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--theory-only", action="store_true", help="only the approach analysis (no env runs, no figure)"
     )
+    parser.add_argument("--force", action="store_true", help="replace existing results in --out that this run changes")
     return parser
 
 
+# Precision of nm_at_p.json, measured by rerunning the runs with kp one ulp off and NM's b
+# 1e-13 relative off, and the approach analysis from a start pose 1e-13 relative off (as
+# another CPU or MuJoCo build moves them): distances, peaks and the turned pose's figures move
+# by <= 2.5e-11 relative, so 6 significant digits (about 100 of them: a flip somewhere with a
+# chance of ~3e-3, nm_gym.baselines.report); NOISY_KEYS' moved more (the tracking error
+# 1.4e-7, adj(J) t* and the alignment on the approach 1e-8, S1 at P 1e-10, the angle left to
+# P 1e-10, min |det J| 6e-11, the work 2e-11) and are kept at fewer; ZERO_KEYS are zero to
+# within their noise (adj(J) t* and the alignment at a critical point: 1e-13 to 1e-10) and are
+# kept at absolute decimals.
+NM_AT_P_DIGITS = 6
+NOISY_KEYS: dict[str, int] = {
+    "max_tracking_error_m": 3,
+    "adj_t_star_norm": 4,
+    "alignment": 4,
+    "s1_at_p_deg": 6,
+    "path_angle_to_p_rad": 5,
+    "min_abs_det_j": 3,
+    "work_j": 6,
+}
+ZERO_KEYS: dict[str, int] = {"adj_t_star_norm_at_p": 6, "alignment_at_p": 6}
+
+
+def near_p_figure(series: Mapping[str, TimeSeries], b: float) -> tuple[dict[str, Any], Callable[[Any, dict[str, str | None]], None]]:
+    """The figure of the runs through P: its data (for its digest) and the function that draws it."""
+    title = f"The path through P (d = 0), from the opposite side; NM's b = {b:.4g} (rad/s)/m$^3$"
+    data = {
+        "title": title,
+        "runs": {label: {"time_s": ts.time_s, "det_j_m3": ts.det_j_m3, "path_rate_rad_s": ts.path_rate_rad_s, "joint_speed_rad_s": ts.joint_speed_rad_s} for label, ts in series.items()},
+    }
+
+    def draw(path: Any, metadata: dict[str, str | None]) -> None:
+        plot_near_p(series, title).savefig(path, dpi=120, format="png", metadata=metadata)
+
+    return data, draw
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Command line entry point; returns the exit code (2 on bad arguments)."""
+    """Command line entry point; returns the exit code (2 on bad arguments or results that would change without ``--force``)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
@@ -443,44 +480,33 @@ def main(argv: Sequence[str] | None = None) -> int:
         if missing and not args.theory_only:
             raise NmGymError(f"the env lacks the arguments {missing}; use --theory-only")
         if not args.theory_only:
-            env_kwargs(
-                0.0, "adjugate", b=settings.b or 1.0, duration_s=settings.duration_s, ramp_time_s=settings.ramp_time_s
-            )
             EnvParams.from_kwargs(
-                env_kwargs(
-                    0.0,
-                    "adjugate",
-                    b=settings.b or 1.0,
-                    duration_s=settings.duration_s,
-                    ramp_time_s=settings.ramp_time_s,
-                )
+                env_kwargs(0.0, "adjugate", b=settings.b or 1.0, duration_s=settings.duration_s, ramp_time_s=settings.ramp_time_s)
             )
     except NmGymError as exc:
         parser.error(str(exc))
     theory = analyse_all()
     print(theory_table(theory))
     doc: dict[str, Any] = {"approaches": [asdict(r) for r in theory]}
+    results = ResultSet(out_dir)
     if not args.theory_only:
-        try:
-            from tqdm import tqdm
-
-            progress: Callable[[Any], Any] = lambda jobs: tqdm(jobs, desc="nm_at_p", unit="run")  # noqa: E731
-        except ImportError:
-            progress = lambda jobs: jobs  # noqa: E731
-        rows, series = run_all(settings, progress)
+        n_runs = len(settings.d_m) * len(RUNS)
+        rows, series = run_all(settings, lambda jobs: progress_iter(jobs, total=n_runs, desc="nm_at_p", unit="run"))
         print(runs_table(rows))
         doc["settings"] = asdict(settings)
         doc["runs"] = rows
+    written_doc = results.json(OUTPUT_NAMES[0], round_keys(doc, NOISY_KEYS, ZERO_KEYS), NM_AT_P_DIGITS)
+    if not args.theory_only:
         shown = {label: series[(label, 0.0)] for label, _, _ in RUNS if (label, 0.0) in series}
-        fig = plot_near_p(
-            shown, f"The path through P (d = 0), from the opposite side; NM's b = {settings.b:.4g} (rad/s)/m$^3$"
-        )
-        out_dir.mkdir(parents=True, exist_ok=True)
-        fig.savefig(out_dir / OUTPUT_NAMES[1], dpi=120)
-        print(f"wrote {out_dir / OUTPUT_NAMES[1]}")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / OUTPUT_NAMES[0]).write_text(json.dumps(doc, indent=1) + "\n")
-    print(f"wrote {out_dir / OUTPUT_NAMES[0]}")
+        data, draw = near_p_figure(shown, written_doc["settings"]["b"])
+        results.figure(OUTPUT_NAMES[1], data, draw)
+    try:
+        results.refuse_changes(args.force)
+        written = results.write()
+    except NmGymError as exc:
+        parser.error(str(exc))
+    for path in results.paths:
+        print(f"{'wrote' if path in written else 'unchanged'} {path}")
     return 0
 
 

@@ -2,10 +2,14 @@
 
 Figures are built on :class:`matplotlib.figure.Figure` directly (no pyplot), so they
 render with the Agg canvas whatever backend the caller has and leave no global state.
+Every ``plot_*`` takes the PNG ``metadata`` to write (:func:`nm_gym.baselines.results.png_metadata`:
+the data digest, no ``Software`` entry); its ``*_data`` twin returns the data it draws, whose
+digest decides whether a results figure is redrawn (:class:`nm_gym.baselines.results.ResultSet`).
 
 :func:`plot_pareto` takes any number of extra labelled points (styled by
-:data:`POINT_STYLES`), so a learned agent can be added to the same figure from the saved
-``results/pareto.json`` with :func:`plot_pareto_from_json`.
+:data:`POINT_STYLES`), so a learned agent can be drawn on the same figure from a saved
+``pareto.json`` with :func:`plot_pareto_from_json` (into a file of its own: the
+reproduction's ``pareto.png`` shows the scripted profiles only).
 """
 
 from __future__ import annotations
@@ -20,11 +24,11 @@ import numpy as np
 from matplotlib.figure import Figure
 from numpy.typing import NDArray
 
-from nm_gym.rollout import EpisodeMetrics, TimeSeries
 from nm_gym.baselines.sweep import Sweep
 from nm_gym.errors import NmGymError
 from nm_gym.model import ACTIVE_JOINT_NAMES
-from nm_gym.path import CirclePath
+from nm_gym.path import EllipsePath
+from nm_gym.rollout import EpisodeMetrics, TimeSeries
 
 _DPI = 150
 _FAMILY_STYLE = {"cs": ("CS family (swept rate)", "tab:blue"), "nm": ("NM family (swept b)", "tab:orange")}
@@ -99,13 +103,28 @@ class ParetoPoint:
         return asdict(self)
 
 
-def plot_time_series(series: TimeSeries, title: str, out_path: str | Path) -> Path:
+def time_series_data(series: TimeSeries, title: str) -> dict[str, Any]:
+    """What :func:`plot_time_series` draws (for its digest)."""
+    return {
+        "title": title,
+        "time_s": series.time_s,
+        "path_speed_m_s": series.path_speed_m_s,
+        "joint_speed_rad_s": series.joint_speed_rad_s,
+        "joint_torque_nm": series.joint_torque_nm,
+        "det_j_m3": series.det_j_m3,
+    }
+
+
+def plot_time_series(
+    series: TimeSeries, title: str, out_path: str | Path, metadata: Mapping[str, str | None] | None = None
+) -> Path:
     """The study's Fig. 2/3 layout: (a) tip speed, (b) joint speeds, (c) joint torques, (d) det J.
 
     Args:
         series: a recorded episode.
         title: figure title, e.g. ``"CS-1: qdot* = 0.279 rad/s"``.
         out_path: PNG file to write (parent directories are created).
+        metadata: the PNG's text entries (``None``: matplotlib's, with its ``Software``).
 
     Returns:
         The written path.
@@ -132,14 +151,34 @@ def plot_time_series(series: TimeSeries, title: str, out_path: str | Path) -> Pa
     for ax in axes[1]:
         ax.set_xlabel("time [s]")
     fig.suptitle(title)
-    return _save(fig, out_path)
+    return _save(fig, out_path, metadata)
+
+
+def _tip_label(label: str, max_tracking_error_m: Mapping[str, float] | None) -> str:
+    err = (max_tracking_error_m or {}).get(label)
+    return label if err is None else f"{label} tip (max error {err * 1e6:.2g} µm)"
+
+
+def path_data(
+    path: EllipsePath, tips_m: Mapping[str, NDArray[np.float64]], max_tracking_error_m: Mapping[str, float] | None = None
+) -> dict[str, Any]:
+    """What :func:`plot_path` draws (for its digest)."""
+    return {
+        "circle": path.sample(361),
+        "radius_m": path.radius_m,
+        "centre_m": path.centre_m,
+        "start_m": path.position(0.0),
+        "singular_point_m": path.singular_point_m,
+        "tips": {_tip_label(label, max_tracking_error_m): tip for label, tip in tips_m.items()},
+    }
 
 
 def plot_path(
-    path: CirclePath,
+    path: EllipsePath,
     tips_m: Mapping[str, NDArray[np.float64]],
     out_path: str | Path,
     max_tracking_error_m: Mapping[str, float] | None = None,
+    metadata: Mapping[str, str | None] | None = None,
 ) -> Path:
     """Top view (base x-y) of the desired circle, its centre, the singular point P and actual tip paths.
 
@@ -149,6 +188,7 @@ def plot_path(
         out_path: PNG file to write.
         max_tracking_error_m: label -> the run's largest tip error (Metres), shown in
             the legend (the paths are indistinguishable from the circle at this scale).
+        metadata: the PNG's text entries (as :func:`plot_time_series`).
 
     Returns:
         The written path.
@@ -161,9 +201,7 @@ def plot_path(
     )
     styles = iter(("--", ":", "-."))
     for label, tip in tips_m.items():
-        err = (max_tracking_error_m or {}).get(label)
-        text = label if err is None else f"{label} tip (max error {err * 1e6:.2g} µm)"
-        ax.plot(tip[:, 0], tip[:, 1], next(styles, "--"), linewidth=1.5, label=text)
+        ax.plot(tip[:, 0], tip[:, 1], next(styles, "--"), linewidth=1.5, label=_tip_label(label, max_tracking_error_m))
     start = path.position(0.0)
     p, c = path.singular_point_m, path.centre_m
     ax.plot(*c[:2], "k+", markersize=10, mew=2, label="centre")
@@ -177,7 +215,7 @@ def plot_path(
     ax.grid(True, alpha=0.3)
     # Below the axes: inside, it would hide the centre marker.
     fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncol=2, fontsize="small")
-    return _save(fig, out_path)
+    return _save(fig, out_path, metadata)
 
 
 def plot_pareto(
@@ -185,6 +223,7 @@ def plot_pareto(
     points: Sequence[ParetoPoint],
     out_path: str | Path,
     extra_points: Sequence[ParetoPoint] = (),
+    metadata: Mapping[str, str | None] | None = None,
 ) -> Path:
     """Distance against peak joint torque (left) and against peak joint speed (right).
 
@@ -193,6 +232,7 @@ def plot_pareto(
         points: labelled points, e.g. CS-1 and NM-1..3.
         out_path: PNG file to write.
         extra_points: more labelled points (learned agent, time-optimal, ...).
+        metadata: the PNG's text entries (as :func:`plot_time_series`).
 
     Returns:
         The written path.
@@ -203,11 +243,11 @@ def plot_pareto(
         done = sweep.completed()
         label, color = _FAMILY_STYLE.get(sweep.rule, (sweep.rule, None))
         dist = [m.distance_m for m in done.metrics]
-        for ax, x in (
+        for ax, xs in (
             (ax_tau, [m.peak_joint_torque_nm for m in done.metrics]),
             (ax_qd, [m.peak_joint_speed_rad_s for m in done.metrics]),
         ):
-            ax.plot(x, dist, ".-", color=color, label=label, alpha=0.8)
+            ax.plot(xs, dist, ".-", color=color, label=label, alpha=0.8)
     for pt in (*points, *extra_points):
         for ax, x in ((ax_tau, pt.peak_joint_torque_nm), (ax_qd, pt.peak_joint_speed_rad_s)):
             ax.plot(x, pt.distance_m, pt.marker, color=pt.color or "k", markersize=8, zorder=3)
@@ -219,12 +259,25 @@ def plot_pareto(
     for ax in (ax_tau, ax_qd):
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize="small", loc="lower right")
-    return _save(fig, out_path)
+    return _save(fig, out_path, metadata)
 
 
 def pareto_data(sweeps: Sequence[Sweep], points: Sequence[ParetoPoint]) -> dict[str, Any]:
     """JSON-ready data of a Pareto plot (read back by :func:`plot_pareto_from_json`)."""
     return {"sweeps": [s.to_dict() for s in sweeps], "points": [p.to_dict() for p in points]}
+
+
+def pareto_figure_data(sweeps: Sequence[Sweep], points: Sequence[ParetoPoint]) -> dict[str, Any]:
+    """What :func:`plot_pareto` draws (for its digest): the completed runs' figures and the points."""
+    lines = {}
+    for sweep in sweeps:
+        done = sweep.completed().metrics
+        lines[sweep.rule] = {
+            "distance_m": [m.distance_m for m in done],
+            "peak_joint_torque_nm": [m.peak_joint_torque_nm for m in done],
+            "peak_joint_speed_rad_s": [m.peak_joint_speed_rad_s for m in done],
+        }
+    return {"sweeps": lines, "points": [p.to_dict() for p in points]}
 
 
 def plot_pareto_from_json(
@@ -246,8 +299,8 @@ def plot_pareto_from_json(
     return plot_pareto(sweeps, points, out_path, extra_points)
 
 
-def _save(fig: Figure, out_path: str | Path) -> Path:
+def _save(fig: Figure, out_path: str | Path, metadata: Mapping[str, str | None] | None = None) -> Path:
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=_DPI)
+    fig.savefig(out, dpi=_DPI, format="png", metadata=None if metadata is None else dict(metadata))
     return out

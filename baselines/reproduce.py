@@ -1,4 +1,4 @@
-"""Reproduce the study's Table 1 and Fig. 2/3: ``python -m nm_gym.baselines.reproduce [--out DIR]``.
+"""Reproduce the study's Table 1 and Fig. 2/3: ``python -m nm_gym.baselines.reproduce [--out DIR] [--force]``.
 
 Runs CS-1 (``qdot* = 0.279 rad/s``) and calibrates NM-1 (same distance), NM-2 (same
 peak joint speed) and NM-3 (same peak joint torque) against it, at the env defaults
@@ -7,7 +7,10 @@ Pareto plot; adds, beyond the study, NM-p* (the best power-law schedule between 
 CS under CS-1's peak torque, :mod:`nm_gym.baselines.nm_power`), TO-3 (the time-optimal
 profile under that cap, ramps off) and TO-3r (the same under the env's ramps, the fair
 ceiling; :mod:`nm_gym.baselines.time_optimal`). :mod:`nm_gym.baselines.report` writes the
-tables and figures into ``--out`` (default ``results/``), which is checked before any run.
+tables and figures into ``--out`` (default ``results/``), which is checked before any run, at
+the precision each figure is deterministic to across machines: a rerun that reproduces them
+changes no file, and an existing file that would change is replaced only with ``--force``
+(:class:`nm_gym.baselines.results.ResultSet`).
 
 Torque and work depend on the arm's inertia data, which the study does not publish:
 they are reported as computed, never tuned.
@@ -22,11 +25,12 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
 
+from nm_gym.baselines import report
 from nm_gym.baselines.calibrate import (
     DEFAULT_TOLERANCE,
     MATCH_METRICS,
@@ -35,14 +39,22 @@ from nm_gym.baselines.calibrate import (
     calibrate_nm,
     initial_b_guess,
 )
-from nm_gym.outputs import check_output_dir
-from nm_gym.policies import ConstantSpeed, NaturalMotion
-from nm_gym.rollout import Episode, EpisodeMetrics, make_env, parse_env_kwargs, rollout
+from nm_gym.baselines.nm_power import best_nm_power
+from nm_gym.baselines.plots import ParetoPoint
 from nm_gym.baselines.study import STUDY_CASE_MATCH, STUDY_CASES, STUDY_CS_RATE_RAD_S, table1_ratios
 from nm_gym.baselines.sweep import Sweep, run_sweep
-from nm_gym.envs.circle_tracking import EPISODE_METRICS, LIMIT_FLAGS
+from nm_gym.baselines.time_optimal import Caps, TimeOptimal, run_plan
+from nm_gym.baselines.time_optimal.ramp import ramp_aware_ceiling
+from nm_gym.envs.circle_tracking import EPISODE_METRICS, LIMIT_FLAGS, PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError
-from nm_gym.path import CirclePath
+from nm_gym.outputs import check_output_dir
+from nm_gym.params import EnvParams
+from nm_gym.path import EllipsePath
+from nm_gym.policies import ConstantSpeed, NaturalMotion
+from nm_gym.rollout import Episode, EpisodeMetrics, make_env, parse_env_kwargs, rollout
+
+# --sweep-points' bounds: two runs make a line; 1000 per family is about 5 minutes.
+MAX_SWEEP_POINTS = 1000
 
 
 @dataclass
@@ -54,7 +66,8 @@ class ReproduceSettings:
         env_kwargs: env keyword arguments; empty = the env defaults = the study's settings.
         cs_rate_rad_s: CS-1's path rate (rad/s).
         tolerance: relative tolerance of each NM calibration on its matched metric.
-        sweep_points: runs per family for the Pareto plot (the four cases are added).
+        sweep_points: runs per family for the Pareto plot (the four cases are added), 2 to
+            :data:`MAX_SWEEP_POINTS`.
         cs_sweep_rate_factors: the CS sweep spans these multiples of ``cs_rate_rad_s``.
         nm_sweep_b_factors: the NM sweep spans (low x b(NM-1), high x b(NM-2)).
         figures: write the PNG figures.
@@ -82,8 +95,8 @@ class ReproduceSettings:
         self.out_dir = Path(self.out_dir)
         if not (math.isfinite(self.cs_rate_rad_s) and self.cs_rate_rad_s > 0.0):
             raise NmGymError(f"cs_rate_rad_s must be a positive number, got {self.cs_rate_rad_s!r}")
-        if not (isinstance(self.sweep_points, int) and self.sweep_points >= 2):
-            raise NmGymError(f"sweep_points must be an integer >= 2, got {self.sweep_points!r}")
+        if isinstance(self.sweep_points, bool) or not (isinstance(self.sweep_points, int) and 2 <= self.sweep_points <= MAX_SWEEP_POINTS):
+            raise NmGymError(f"sweep_points must be an integer in [2, {MAX_SWEEP_POINTS}], got {self.sweep_points!r}")
         for name in ("cs_sweep_rate_factors", "nm_sweep_b_factors"):
             lo, hi = getattr(self, name)
             if not 0.0 < lo < hi:
@@ -133,7 +146,7 @@ class Reproduction:
     cases: dict[str, CaseResult]
     sweeps: list[Sweep]
     episodes: dict[str, Episode]  # recorded runs (time series) for the figures
-    circle: CirclePath  # the env's path, for path.png
+    circle: EllipsePath  # the env's path, for path.png
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)  # TO-3: beyond the study
     written: list[Path] = field(default_factory=list)
 
@@ -142,6 +155,32 @@ class Reproduction:
         ours = table1_ratios({k: c.to_dict() for k, c in self.cases.items()}, work_key="work_j")
         study = table1_ratios(STUDY_CASES, work_key="power_study_unit")
         return {name: {"ours": ours[name], "study": study[name]} for name in ours}
+
+    def table1(self) -> dict[str, Any]:
+        """The content of ``table1.json`` (unrounded)."""
+        return {
+            "cases": {name: c.to_dict() for name, c in self.cases.items()},
+            "study": STUDY_CASES,
+            "ratios": self.ratios(),
+            "calibration": {
+                name: {
+                    "match": c.calibration.match,
+                    "target": c.calibration.target,
+                    "achieved": c.calibration.achieved,
+                    "relative_error": c.calibration.relative_error,
+                    "n_runs": c.calibration.n_runs,
+                }
+                for name, c in self.cases.items()
+                if c.calibration is not None
+            },
+            "env_kwargs": self.settings.env_kwargs,
+            "beyond_the_study": self.extra,
+        }
+
+    def pareto_points(self) -> list[ParetoPoint]:
+        """The Pareto plot's labelled points: the study's cases and the rows beyond it."""
+        points = [ParetoPoint.styled(name, c.metrics.to_dict()) for name, c in self.cases.items()]
+        return points + [ParetoPoint.styled(name, row) for name, row in self.extra.items()]
 
 
 class _Clock:
@@ -183,6 +222,7 @@ def run_reproduction(settings: ReproduceSettings, log: Callable[[str], None] = p
 
         # First guesses: NM starting at CS's rate, then power laws through the runs so far.
         b_guess = initial_b_guess(env, rate)
+        calibrated: dict[str, Calibration] = {}
         for name, match in STUDY_CASE_MATCH.items():
             field_name = MATCH_METRICS[match]
             target = getattr(m, field_name)
@@ -192,19 +232,20 @@ def run_reproduction(settings: ReproduceSettings, log: Callable[[str], None] = p
                 f"  b = {cal.b:.6g} (rad/s)/m^3: {field_name} = {cal.achieved:.6g} ({cal.relative_error:+.2e} relative, {cal.n_runs} runs)"
             )
             cases[name] = CaseResult(name, "nm", None, cal.b, cal.metrics, cal)
-            nm1 = cases["NM-1"]
+            calibrated[name] = cal
+            nm1 = calibrated["NM-1"]
             if name == "NM-1":
                 b_guess = nm1.b * m.peak_joint_speed_rad_s / nm1.metrics.peak_joint_speed_rad_s
             elif name == "NM-2":
                 # Peak torque ~ b^p with p from NM-1 and NM-2.
-                nm2 = cases["NM-2"]
+                nm2 = calibrated["NM-2"]
                 p = math.log(nm2.metrics.peak_joint_torque_nm / nm1.metrics.peak_joint_torque_nm) / math.log(
                     nm2.b / nm1.b
                 )
                 b_guess = nm1.b * (m.peak_joint_torque_nm / nm1.metrics.peak_joint_torque_nm) ** (1.0 / p)
 
         log("NM-1: recording the figure run")
-        nm1_run = rollout(env, NaturalMotion.from_env(env, cases["NM-1"].b), record_tip=True)
+        nm1_run = rollout(env, NaturalMotion.from_env(env, calibrated["NM-1"].b), record_tip=True)
         episodes = {"CS-1": cs1, "NM-1": nm1_run}
 
         n = settings.sweep_points
@@ -212,12 +253,12 @@ def run_reproduction(settings: ReproduceSettings, log: Callable[[str], None] = p
         log(f"CS family: {n} rates from {lo} to {hi} x {rate} rad/s")
         cs_sweep = run_sweep(env, "cs", np.geomspace(lo * rate, hi * rate, n), progress=log)
         lo, hi = settings.nm_sweep_b_factors
-        b_lo, b_hi = lo * cases["NM-1"].b, hi * cases["NM-2"].b
+        b_lo, b_hi = lo * calibrated["NM-1"].b, hi * calibrated["NM-2"].b
         log(f"NM family: {n} gains from {b_lo:.4g} to {b_hi:.4g} (rad/s)/m^3")
         nm_sweep = run_sweep(env, "nm", np.geomspace(b_lo, b_hi, n), progress=log)
         sweeps = [
             cs_sweep.merged({rate: m}),
-            nm_sweep.merged({c.b: c.metrics for c in cases.values() if c.rule == "nm"}),
+            nm_sweep.merged({c.b: c.metrics for c in calibrated.values()}),
         ]
         for sweep in sweeps:
             dropped = len(sweep.values) - len(sweep.completed().values)
@@ -226,11 +267,11 @@ def run_reproduction(settings: ReproduceSettings, log: Callable[[str], None] = p
         extra: dict[str, dict[str, Any]] = {}
         if settings.nm_power:
             # p = 0 is NM-3 and p = 1 is CS-1 itself, both already run under this cap.
-            known = {0.0: (cases["NM-3"].b, cases["NM-3"].metrics), 1.0: (rate, m)}
+            known = {0.0: (calibrated["NM-3"].b, calibrated["NM-3"].metrics), 1.0: (rate, m)}
             extra["NM-p*"] = nm_power_case(settings.env_kwargs, m.peak_joint_torque_nm, settings.tolerance, log, known)
         if settings.time_optimal:
             extra.update(time_optimal_cases(env, m.peak_joint_torque_nm, log))
-        return Reproduction(settings, cases, sweeps, episodes, env.unwrapped.path, extra)
+        return Reproduction(settings, cases, sweeps, episodes, cast(PA10CircleTrackingEnv, env.unwrapped).path, extra)
     finally:
         env.close()
 
@@ -248,8 +289,6 @@ def nm_power_case(
     one calibration of k; ``known``: calibrations already run, e.g. NM-3 and CS-1); returns
     its ``table1.json`` row with ``p``, ``k`` and the trials.
     """
-    from nm_gym.baselines.nm_power import best_nm_power
-
     log(f"NM-p*: best p in [0, 1] for qdot* = k |det J|^(1-p) under a {torque_cap_nm:.4f} N m torque cap")
     result = best_nm_power(env_kwargs, torque_cap_nm, tolerance=tolerance, known=known, progress=log)
     m = result.metrics
@@ -281,14 +320,12 @@ def time_optimal_cases(
     (:func:`~nm_gym.baselines.time_optimal.ramp.ramp_aware_ceiling`) and executed with them
     on, as every policy runs. Executed with the ramps, the plan overshoots the torque cap
     by a few per cent (the env's blend inside a ramped step); TO-3r's row is then the
-    execution of the plan re-planned under the cap scaled down until its execution keeps
-    it (``torque_scale``, ``planned_fitted``), with the first plan's figures as ``planned``
-    and its execution as ``executed_unfitted``. Returns the measured figures
-    (``table1.json`` keys) and the planned ones of each.
+    execution of the plan re-planned under the caps (torque and speed) scaled down until its
+    execution keeps them with no excess, as a benchmark's ceiling (``torque_scale``,
+    ``planned_fitted``), with the first plan's figures as ``planned`` and its execution as
+    ``executed_unfitted``. Returns the measured figures (``table1.json`` keys) and the
+    planned ones of each.
     """
-    from nm_gym.baselines.time_optimal import Caps, TimeOptimal, run_plan
-    from nm_gym.baselines.time_optimal.ramp import ramp_aware_ceiling
-
     params = env.unwrapped.params  # type: ignore[attr-defined]
     caps = Caps.from_params(params, joint_torque_nm=torque_cap_nm)
     log(f"TO-3: time-optimal profile under a {torque_cap_nm:.4f} N m torque cap (toppra, ramps off)")
@@ -300,29 +337,30 @@ def time_optimal_cases(
     out = {"TO-3": _executed_row(info, "time-optimal", False, plan.summary())}
     if params.ramp and params.ramp_time > 0.0:
         log("TO-3r: the same under the env's start/stop ramps (toppra, ramps on)")
-        ceiling = ramp_aware_ceiling(params, caps, execute_ramp_free=False, ramp_free=plan, fit_iterations=2)
+        ceiling = ramp_aware_ceiling(params, caps, execute_ramp_free=False, ramp_free=plan, keep_excess=0.0)
         planned, executed = ceiling.planned.plan, ceiling.executed
         log(
             f"  planned {planned.distance_m:.4f} m; measured {executed['distance_m']:.4f} m at "
-            f"{executed['peak_joint_torque_nm']:.4f} N m ({ceiling.torque_cap_excess:+.2%} vs the cap)"
+            f"{executed['peak_joint_torque_nm']:.4f} N m ({ceiling.excess_of(executed) or 0.0:+.2%} vs the caps)"
         )
         # The row is the execution that keeps the cap: re-planned under scaled caps if needed.
         fitted_plan, fitted_run = ceiling.fitted if ceiling.fitted is not None else (planned, executed)
         if ceiling.fitted is not None:
             log(
-                f"  re-planned under {ceiling.fitted_torque_scale:.4f} x the cap: planned {fitted_plan.distance_m:.4f} m; "
+                f"  re-planned under {ceiling.fitted_torque_scale:.4f} x the caps: planned {fitted_plan.distance_m:.4f} m; "
                 f"measured {fitted_run['distance_m']:.4f} m at {fitted_run['peak_joint_torque_nm']:.4f} N m"
             )
         row = _executed_row(fitted_run, "time-optimal-ramped", True, planned.summary())
-        row["torque_cap_excess"] = ceiling.excess_of(fitted_run)
+        row["cap_excess"] = ceiling.excess_of(fitted_run)
         row["completed"] = not any(bool(fitted_run.get(flag, False)) for flag in LIMIT_FLAGS)
-        row["ramp_bound_excess"] = ceiling.planned.ramp_bound_excess
+        row["keeps_caps"] = ceiling.fair_keeps_caps
         row["torque_scale"] = ceiling.fitted_torque_scale
+        row["fit_tries"] = ceiling.fit_tries
         row["planned_fitted"] = fitted_plan.summary()
         row["executed_unfitted"] = {
             "distance_m": executed["distance_m"],
             "peak_joint_torque_nm": executed["peak_joint_torque_nm"],
-            "torque_cap_excess": ceiling.torque_cap_excess,
+            "cap_excess": ceiling.excess_of(executed),
         }
         out["TO-3r"] = row
     return out
@@ -342,23 +380,46 @@ def _executed_row(info: dict[str, Any], rule: str, ramp: bool, planned: dict[str
     }
 
 
+def reproduction_results(rep: Reproduction) -> report.ReproductionResults:
+    """The reproduction's files (:func:`nm_gym.baselines.report.reproduction_results`), not yet written."""
+    series = {name: ep.series for name, ep in rep.episodes.items()}
+    errors = {name: ep.metrics.max_tracking_error_m for name, ep in rep.episodes.items()}
+    return report.reproduction_results(
+        rep.settings.out_dir,
+        table1=rep.table1(),
+        settings=rep.settings.to_dict(),
+        sweeps=rep.sweeps,
+        points=rep.pareto_points(),
+        series=series,
+        max_tracking_error_m=errors,
+        circle=rep.circle,
+        figures=rep.settings.figures,
+        b_nm1=rep.cases["NM-1"].b,
+        cs_rate_rad_s=rep.settings.cs_rate_rad_s,
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command's argument parser."""
     parser = argparse.ArgumentParser(
         prog="python -m nm_gym.baselines.reproduce", description=(__doc__ or "").split("\n\n")[0]
     )
     parser.add_argument("--out", default="results", help="output directory, checked before any run (default: results/)")
+    parser.add_argument("--force", action="store_true", help="replace existing results in --out that this run changes")
     parser.add_argument(
         "--env-kwargs", default=None, help="JSON object of env keyword arguments (default: the study's settings)"
     )
     parser.add_argument(
-        "--sweep-points", type=int, default=ReproduceSettings.sweep_points, help="runs per family for the Pareto plot"
+        "--sweep-points",
+        type=int,
+        default=ReproduceSettings.sweep_points,
+        help=f"runs per family for the Pareto plot (2 to {MAX_SWEEP_POINTS}, default %(default)s)",
     )
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     parser.add_argument(
         "--no-time-optimal",
         action="store_true",
-        help="skip TO-3 and TO-3r, the time-optimal ceilings without and with the ramps (toppra, about 20-30 s)",
+        help="skip TO-3 and TO-3r, the time-optimal ceilings without and with the ramps (toppra, about 30-60 s)",
     )
     parser.add_argument(
         "--no-nm-power", action="store_true", help="skip NM-p*, the best power-law schedule (about 15 s)"
@@ -367,9 +428,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Command line entry point; returns the exit code (2 on bad arguments, 1 on a failed calibration)."""
-    from nm_gym.baselines.report import format_table, write_results  # matplotlib only once the arguments are good
-
+    """Command line entry point; returns the exit code (2 on bad arguments or results that would change without
+    ``--force``, 1 on a failed calibration)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     clock = _Clock()
@@ -384,7 +444,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             time_optimal=not args.no_time_optimal,
             nm_power=not args.no_nm_power,
         )
-        make_env(env_kwargs).close()  # reject bad env kwargs before any work
+        EnvParams.from_kwargs(env_kwargs)  # reject bad env kwargs before any work
     except NmGymError as exc:
         parser.error(str(exc))
     try:
@@ -392,15 +452,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CalibrationError as exc:
         print(f"{parser.prog}: calibration failed: {exc}", file=sys.stderr)
         return 1
-    clock("writing results and figures")
+    results = reproduction_results(rep)
     try:
-        written = write_results(rep)
+        results.refuse_changes(args.force)
+        written = results.write()
+    except NmGymError as exc:
+        parser.error(str(exc))
     except OSError as exc:
         parser.error(f"cannot write the results into --out {str(out_dir)!r}: {exc}")
     print()
-    print(format_table(rep))
-    for path in written:
-        print(f"wrote {path}")
+    print(results.table1_markdown)
+    for path in results.paths:
+        print(f"{'wrote' if path in written else 'unchanged'} {path}")
     print(f"wall time: {clock.elapsed_s:.1f} s")
     return 0
 

@@ -40,11 +40,19 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nm_gym.baselines.calibrate import initial_k_guess
-from nm_gym.outputs import check_output_file
+from nm_gym.baselines.progress import progress_bar
+from nm_gym.benchmarks import STUDY_CS_RATE_RAD_S
+from nm_gym.errors import NmGymError
+from nm_gym.outputs import check_output_file, refuse_existing, write_results
 from nm_gym.policies import ConstantSpeed, PhaseModulatedNMPower
 from nm_gym.rollout import EpisodeMetrics, make_env, parse_env_kwargs, rollout
-from nm_gym.baselines.study import STUDY_CS_RATE_RAD_S
-from nm_gym.errors import NmGymError
+
+# Bounds of the sizes (a search of MAX_BUDGET episodes takes about 4 hours).
+MAX_BUDGET = 100_000
+MAX_POPULATION = 10_000
+MAX_FOURIER = 32
+# Significant digits of the output JSON: a run's figures move by ~1e-12 relative between machines.
+JSON_DIGITS = 10
 
 
 @dataclass
@@ -81,10 +89,10 @@ class SearchSettings:
     out: Path | None = None
 
     def __post_init__(self) -> None:
-        for name, low in (("budget", 1), ("population", 2), ("n_fourier", 0)):
+        for name, low, high in (("budget", 1, MAX_BUDGET), ("population", 2, MAX_POPULATION), ("n_fourier", 0, MAX_FOURIER)):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise NmGymError(f"{name} must be an integer >= {low}, got {value!r}")
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+                raise NmGymError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
         if self.budget < self.population:
             raise NmGymError(f"budget ({self.budget}) must be at least one generation (population {self.population})")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
@@ -192,35 +200,6 @@ class SearchResult:
         }
 
 
-class _NoBar:
-    """Stands in for tqdm when it is missing (it comes with the train extra) or the bar is off."""
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        pass
-
-    def __enter__(self) -> _NoBar:
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        return None
-
-    def update(self, n: int = 1) -> None:
-        pass
-
-    def set_postfix(self, **kwargs: Any) -> None:
-        pass
-
-
-def _progress_bar(enabled: bool) -> Any:
-    if not enabled:
-        return _NoBar
-    try:
-        from tqdm import tqdm
-    except ImportError:  # tqdm comes with the train extra
-        return _NoBar
-    return tqdm
-
-
 def run_search(settings: SearchSettings, *, progress: bool = True) -> SearchResult:
     """Run the CEM search of ``settings`` (deterministic given ``settings.seed``).
 
@@ -247,8 +226,7 @@ def run_search(settings: SearchSettings, *, progress: bool = True) -> SearchResu
         n_done = n_feasible = 0
         history: list[tuple[float, float]] = []
         generations = settings.budget // settings.population
-        bar_of = _progress_bar(progress)
-        with bar_of(total=generations * settings.population, desc="search", unit="ep") as bar:
+        with progress_bar(total=generations * settings.population, desc="search", unit="ep", enabled=progress) as bar:
             for _ in range(generations):
                 thetas = mean + std * rng.standard_normal((settings.population, settings.dim))
                 scores = np.empty(settings.population)
@@ -320,16 +298,17 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m nm_gym.baselines.search", description=(__doc__ or "").split("\n\n")[0]
     )
     d = SearchSettings()
-    parser.add_argument("--budget", type=int, default=d.budget, help="episodes in all (default %(default)s)")
+    parser.add_argument("--budget", type=int, default=d.budget, help=f"episodes in all (at most {MAX_BUDGET}, default %(default)s)")
     parser.add_argument("--seed", type=int, default=d.seed, help="random seed (default %(default)s)")
-    parser.add_argument("--fourier", type=int, default=d.n_fourier, help="Fourier terms J (default %(default)s)")
-    parser.add_argument("--population", type=int, default=d.population, help="episodes per generation")
+    parser.add_argument("--fourier", type=int, default=d.n_fourier, help=f"Fourier terms J (at most {MAX_FOURIER}, default %(default)s)")
+    parser.add_argument("--population", type=int, default=d.population, help=f"episodes per generation (2 to {MAX_POPULATION}, default %(default)s)")
     parser.add_argument("--initial-k", type=float, default=None, help="first generation's mean k (default: CS-1's start rate)")
     parser.add_argument("--initial-p", type=float, default=d.initial_p, help="first generation's mean p (default %(default)s)")
     parser.add_argument("--initial-std", type=float, default=d.initial_std, help="first generation's spread (default %(default)s)")
     parser.add_argument("--cap", type=float, default=None, help="peak torque cap (N m; default: CS-1's in this env)")
     parser.add_argument("--env-kwargs", default=None, help="JSON object of env keyword arguments")
     parser.add_argument("--out", default=None, help="write the result JSON here (checked before the run)")
+    parser.add_argument("--force", action="store_true", help="replace an existing --out file")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
@@ -352,6 +331,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             env_kwargs=dict(env_kwargs),
             out=None if args.out is None else check_output_file("--out", args.out),
         )
+        if settings.out is not None:
+            refuse_existing("--out", settings.out, args.force)
         make_env(settings.env_kwargs).close()  # reject bad env kwargs before any work
     except NmGymError as exc:
         parser.error(str(exc))
@@ -371,8 +352,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     if settings.out is not None:
         try:
-            settings.out.parent.mkdir(parents=True, exist_ok=True)
-            settings.out.write_text(json.dumps(result.to_dict(), indent=2) + "\n")
+            write_results(settings.out, result.to_dict(), JSON_DIGITS)
         except OSError as exc:
             parser.error(f"cannot write --out {str(settings.out)!r}: {exc}")
         print(f"wrote {settings.out}")

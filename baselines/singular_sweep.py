@@ -30,7 +30,6 @@ distance against ``d``, log axes, ``d = 0`` in its own marked column) into ``--o
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -38,14 +37,21 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from matplotlib.figure import Figure
+from matplotlib.ticker import NullLocator
+
 from nm_gym.baselines.calibrate import calibrate_nm_gain
-from nm_gym.outputs import check_output_dir
-from nm_gym.policies import ConstantSpeed, NaturalMotion
-from nm_gym.rollout import EpisodeMetrics, make_env, rollout
-from nm_gym.baselines.study import STUDY_CS_RATE_RAD_S
+from nm_gym.baselines.progress import progress_iter
+from nm_gym.baselines.results import ResultSet, round_keys
+from nm_gym.baselines.time_optimal import Caps
+from nm_gym.baselines.time_optimal.ramp import env_ramp_aware_ceiling
+from nm_gym.benchmarks import STUDY_CS_RATE_RAD_S, cs1_peak_torque_nm
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 from nm_gym.errors import NmGymError
+from nm_gym.outputs import check_output_dir
 from nm_gym.params import EnvParams
+from nm_gym.policies import ConstantSpeed, NaturalMotion
+from nm_gym.rollout import EpisodeMetrics, Policy, make_env
 
 # The study's closest approach (the wrist centre's distance to the S1 axis at its pose,
 # docs/reconstruction.md), then towards and onto P (Metres).
@@ -124,7 +130,7 @@ def end_of(metrics: dict[str, Any]) -> str:
 EXTRA_INFO_KEYS = ("min_wrist_axis_distance_m",)
 
 
-def _episode(kwargs: dict[str, Any], make_policy: Callable[[Any], Any]) -> dict[str, Any]:
+def _episode(kwargs: dict[str, Any], make_policy: Callable[[Any], Policy]) -> dict[str, Any]:
     """One episode's metrics (:class:`EpisodeMetrics`) and :data:`EXTRA_INFO_KEYS` from its last info."""
     env = make_env(kwargs)
     try:
@@ -143,13 +149,10 @@ def _episode(kwargs: dict[str, Any], make_policy: Callable[[Any], Any]) -> dict[
 
 
 def _ceiling_run(settings: SweepSettings, d_m: float) -> dict[str, Any]:
-    from nm_gym.baselines.time_optimal import Caps
-    from nm_gym.baselines.time_optimal.ramp import env_ramp_aware_ceiling
-
     params = EnvParams.from_kwargs(settings.env_kwargs(d_m))
     try:
         caps = Caps.from_params(params, joint_speed_rad_s=None, joint_torque_nm=settings.torque_cap_nm)
-        planner, result = env_ramp_aware_ceiling(params, caps)
+        planner, result = env_ramp_aware_ceiling(params, caps, keep_excess=0.0)
     except NmGymError as exc:
         return {"available": False, "reason": f"{type(exc).__name__}: {exc}"}
     plan, info = result.fair  # the run that keeps the cap (re-planned under a scaled cap if needed)
@@ -177,11 +180,7 @@ def resolve_settings(settings: SweepSettings, log: Callable[[str], None] = print
         settings.b_nm3 = calibrate_nm_gain("NM-3")
         log(f"NM-3's b = {settings.b_nm3:.6g} (rad/s)/m^3 (calibrated on the study's task)")
     if settings.torque_cap_nm is None and "TO-3r" in settings.cases:
-        env = make_env({})
-        try:
-            settings.torque_cap_nm = rollout(env, ConstantSpeed.from_env(env, settings.cs_rate_rad_s)).metrics.peak_joint_torque_nm
-        finally:
-            env.close()
+        settings.torque_cap_nm = cs1_peak_torque_nm()
         log(f"TO-3r's cap = CS-1's peak torque = {settings.torque_cap_nm:.6g} N m")
     if "CS-DLS" in settings.cases and "inverse_kinematics" not in EnvParams.field_names():
         settings.notes["CS-DLS"] = "the env has no inverse_kinematics argument yet"
@@ -199,6 +198,8 @@ def run_case(settings: SweepSettings, case: str, d_m: float) -> dict[str, Any]:
         out = _episode(settings.env_kwargs(d_m, inverse_kinematics="dls"), lambda env: ConstantSpeed.from_env(env, rate))
     elif case in ("NM-1", "NM-3"):
         b = settings.b_nm1 if case == "NM-1" else settings.b_nm3
+        if b is None:
+            raise NmGymError(f"{case}'s b is not set (resolve_settings calibrates it)")
         out = _episode(settings.env_kwargs(d_m), lambda env: NaturalMotion.from_env(env, b))
     else:
         out = _ceiling_run(settings, d_m)
@@ -243,17 +244,21 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def plot_sweep(rows: Sequence[dict[str, Any]], path: Path) -> None:
-    """Peak joint speed and distance against d (log axes); d = 0 in a separate, marked column."""
-    import matplotlib
+def sweep_figure_data(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """What :func:`plot_sweep` draws (for its digest): each run's d, case, peaks, distance and how it ended."""
+    keys = ("d_m", "case", "available", "end", "peak_joint_speed_rad_s", "distance_m")
+    return [{k: r.get(k) for k in keys} for r in rows]
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import NullLocator
 
+def plot_sweep(rows: Sequence[dict[str, Any]], path: Path, metadata: dict[str, str | None] | None = None) -> None:
+    """Peak joint speed and distance against d (log axes); d = 0 in a separate, marked column.
+
+    ``metadata``: the PNG's text entries (:func:`nm_gym.baselines.results.png_metadata`).
+    """
     cases = list(dict.fromkeys(r["case"] for r in rows if r.get("available")))  # cases not run stay out of the legend
     d_ticks = sorted({r["d_m"] for r in rows if r["d_m"] > 0.0}, reverse=True)
-    fig, axes = plt.subplots(2, 2, figsize=(8.0, 6.5), gridspec_kw={"width_ratios": [6, 1], "wspace": 0.05}, sharey="row")
+    fig = Figure(figsize=(8.0, 6.5))
+    axes = fig.subplots(2, 2, gridspec_kw={"width_ratios": [6, 1], "wspace": 0.05}, sharey="row")
     panels = (("peak_joint_speed_rad_s", "peak joint speed [rad/s]"), ("distance_m", "distance [m]"))
     for row_axes, (key, label) in zip(axes, panels, strict=True):
         log_ax, zero_ax = row_axes
@@ -292,8 +297,7 @@ def plot_sweep(rows: Sequence[dict[str, Any]], path: Path) -> None:
     axes[1][1].set_xlabel("d = 0\n(through P)")
     axes[0][0].legend(fontsize=8, loc="upper left")
     axes[0][0].set_title("o: ran its duration; x: ended on a limit flag", fontsize=9)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    fig.savefig(path, dpi=120, bbox_inches="tight", format="png", metadata=metadata)
 
 
 def _dls_defaults() -> dict[str, Any]:
@@ -304,9 +308,47 @@ def _dls_defaults() -> dict[str, Any]:
 
 def _floats(name: str, text: str) -> tuple[float, ...]:
     try:
-        return tuple(float(x) for x in text.split(",") if x.strip())
+        values = tuple(float(x) for x in text.split(",") if x.strip())
     except ValueError as exc:
         raise NmGymError(f"{name} must be comma-separated numbers, got {text!r}") from exc
+    if len(values) > MAX_DISTANCES:
+        raise NmGymError(f"{name} takes at most {MAX_DISTANCES} distances, got {len(values)}")
+    return values
+
+
+# Precision of singular_sweep.json (measured by rerunning with kp one ulp off and the gains and
+# the cap 1e-13 relative off, as nm_gym.baselines.report): the episodes move by ~1e-12
+# relative, so 6 significant digits; their tracking errors (integrator noise, ~1e-7 relative)
+# and smallest |det J| (near P a small difference of large terms) at NOISY_KEYS' digits; the
+# closest approach of the wrist centre to the S1 axis, ~1e-8 m on a path through P, to the
+# nanometre (ZERO_KEYS: absolute decimals). The ceilings (TO-3r) at CEILING_DIGITS: toppra's
+# plans move by ~3e-7, and near P (d <= 0.001 m) the re-plan loop's path to its caps' scale
+# changes with such a change (TO-3r at d = 0.001 m moved by 0.35 %, its loop having used all
+# its re-plans): those rows can differ on another machine.
+SWEEP_DIGITS = 6
+NOISY_KEYS: dict[str, int] = {"max_tracking_error_m": 3, "min_abs_det_j": 3}
+ZERO_KEYS: dict[str, int] = {"min_wrist_axis_distance_m": 9}
+CEILING_DIGITS = 3
+# --d's bound: each distance is a ceiling search and four episodes (about a minute).
+MAX_DISTANCES = 50
+
+
+def sweep_document(settings: SweepSettings, rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """``singular_sweep.json``'s content, its noisy values rounded first (:data:`NOISY_KEYS`, :data:`CEILING_DIGITS`)."""
+    runs = [round_keys(r, NOISY_KEYS, ZERO_KEYS) for r in rows]
+    runs = [round_keys(r, {k: CEILING_DIGITS for k in r}) if r["case"] == "TO-3r" else r for r in runs]
+    return {"settings": asdict(settings), "start_phase_rad": START_PHASE_RAD, "runs": runs}
+
+
+def sweep_markdown(doc: dict[str, Any]) -> str:
+    """``singular_sweep.md``, from the rounded document."""
+    s = doc["settings"]
+    return (
+        "# The singularity sweep\n\n`python -m nm_gym.baselines.singular_sweep` "
+        f"(start phase pi, {s['duration_s']:g} s, ramps {s['ramp_time_s']:g} s, joint speed and torque limits off; "
+        f"NM-1 b = {s['b_nm1']}, NM-3 b = {s['b_nm3']} (rad/s)/m^3, TO-3r cap {s['torque_cap_nm']} N m; "
+        f"CS-DLS with the env's DLS defaults {_dls_defaults()}).\n\n{format_table(doc['runs'])}\n"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -315,18 +357,21 @@ def build_parser() -> argparse.ArgumentParser:
         description="CS, CS with DLS, NM-1, NM-3 and the ramp-aware time-optimal profile as the path's closest approach to P shrinks to 0.",
     )
     parser.add_argument("--out-dir", default="results", help="directory for singular_sweep.{json,md,png} (default results)")
-    parser.add_argument("--d", default=",".join(f"{d:g}" for d in SWEEP_D_M), help="closest approaches to P (m), comma-separated")
+    parser.add_argument(
+        "--d", default=",".join(f"{d:g}" for d in SWEEP_D_M), help=f"closest approaches to P (m), comma-separated (at most {MAX_DISTANCES})"
+    )
     parser.add_argument("--cases", default=",".join(CASES), help=f"comma-separated subset of {','.join(CASES)}")
     parser.add_argument("--duration", type=float, default=EnvParams().duration, help="episode length (s)")
     parser.add_argument("--ramp-time", type=float, default=EnvParams().ramp_time, help="ramp at each end (s)")
     parser.add_argument("--b-nm1", type=float, default=None, help="NM-1's b ((rad/s)/m^3; default: calibrated)")
     parser.add_argument("--b-nm3", type=float, default=None, help="NM-3's b ((rad/s)/m^3; default: calibrated)")
     parser.add_argument("--cap", type=float, default=None, help="TO-3r's torque cap (N m; default: CS-1's peak)")
+    parser.add_argument("--force", action="store_true", help="replace existing results in --out-dir that this run changes")
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Command line entry point; returns the exit code (2 on bad arguments)."""
+    """Command line entry point; returns the exit code (2 on bad arguments or results that would change without ``--force``)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
@@ -346,28 +391,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(str(exc))
     start = time.perf_counter()
     resolve_settings(settings)
+    n_runs = len(settings.d_m) * len(settings.cases)
+    rows = run_sweep(settings, lambda pairs: progress_iter(pairs, total=n_runs, desc="sweep", unit="run"))
+    results = ResultSet(out_dir)
+    doc = results.json(OUTPUT_NAMES[0], sweep_document(settings, rows), SWEEP_DIGITS)
+    results.text(OUTPUT_NAMES[1], sweep_markdown(doc))
+    results.figure(OUTPUT_NAMES[2], sweep_figure_data(doc["runs"]), lambda path, meta: plot_sweep(doc["runs"], path, meta))
     try:
-        from tqdm import tqdm
-
-        progress: Callable[[Any], Any] = lambda pairs: tqdm(pairs, desc="sweep", unit="run")  # noqa: E731
-    except ImportError:
-        progress = lambda pairs: pairs  # noqa: E731
-    rows = run_sweep(settings, progress)
-    wall = time.perf_counter() - start
-    out_dir.mkdir(parents=True, exist_ok=True)
-    doc = {"settings": asdict(settings), "start_phase_rad": START_PHASE_RAD, "wall_time_s": wall, "runs": rows}
-    (out_dir / OUTPUT_NAMES[0]).write_text(json.dumps(doc, indent=1) + "\n")
-    table = format_table(rows)
-    (out_dir / OUTPUT_NAMES[1]).write_text(
-        "# The singularity sweep\n\n`python -m nm_gym.baselines.singular_sweep` "
-        f"(start phase pi, {settings.duration_s:g} s, ramps {settings.ramp_time_s:g} s, joint speed and torque limits off; "
-        f"NM-1 b = {settings.b_nm1}, NM-3 b = {settings.b_nm3} (rad/s)/m^3, TO-3r cap {settings.torque_cap_nm} N m; "
-        f"CS-DLS with the env's DLS defaults {_dls_defaults()}; "
-        f"wall time {wall:.0f} s).\n\n{table}\n"
-    )
-    plot_sweep(rows, out_dir / OUTPUT_NAMES[2])
-    print(table)
-    print(f"wrote {', '.join(str(out_dir / n) for n in OUTPUT_NAMES)} ({wall:.1f} s)")
+        results.refuse_changes(args.force)
+        written = results.write()
+    except NmGymError as exc:
+        parser.error(str(exc))
+    print(format_table(doc["runs"]))
+    for path in results.paths:
+        print(f"{'wrote' if path in written else 'unchanged'} {path}")
+    print(f"wall time {time.perf_counter() - start:.1f} s")
     return 0
 
 

@@ -12,8 +12,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-# CS-1's constant path rate (rad/s).
-STUDY_CS_RATE_RAD_S = 0.279
+from nm_gym.benchmarks import STUDY_CS_RATE_RAD_S  # CS-1's constant path rate (rad/s), one definition
 
 # The study's NM cases -> the CS-1 metric each matches (a key of calibrate.MATCH_METRICS).
 STUDY_CASE_MATCH: dict[str, str] = {"NM-1": "distance", "NM-2": "peak-speed", "NM-3": "peak-torque"}

@@ -8,9 +8,9 @@ from typing import Any
 
 import gymnasium as gym
 
+from nm_gym.errors import NmGymError
 from nm_gym.policies import ConstantSpeed, NaturalMotion
 from nm_gym.rollout import EpisodeMetrics, rollout
-from nm_gym.errors import NmGymError
 
 # rule -> (name of the swept parameter with its unit, policy factory from env and value).
 FAMILIES: dict[str, tuple[str, Callable[[gym.Env, float], Any]]] = {

@@ -16,27 +16,29 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from nm_gym import baselines
 from nm_gym.baselines import (
     CalibrationError,
     ConstantSpeed,
     EpisodeMetrics,
     NaturalMotion,
-    ParetoPoint,
     calibrate_nm,
     calibrate_nm_gain,
     evaluate,
     make_env,
     parse_env_kwargs,
-    plot_pareto_from_json,
     report,
     reproduce,
     rollout,
 )
 from nm_gym.baselines.calibrate import MATCH_METRICS
+from nm_gym.baselines.plots import ParetoPoint, plot_pareto_from_json
+from nm_gym.baselines.results import DIGEST_KEY, png_text
 from nm_gym.baselines.study import STUDY_CASES
 from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, EPISODE_METRICS, LIMIT_FLAGS, OBS_INDEX, OBSERVATION_FIELDS
 from nm_gym.errors import NmGymError
 from nm_gym.params import EnvParams
+from nm_gym.policies import PhaseModulatedNMPower
 
 REPO = Path(__file__).resolve().parents[1]
 # A 20 s episode (400 steps) keeps unit tests quick; the physics is the same.
@@ -48,7 +50,8 @@ FIGURES = ("fig2_cs1.png", "fig3_nm1.png", "path.png", "pareto.png")
 @pytest.fixture(scope="module")
 def reproduction(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("results")
-    assert reproduce.main(["--out", str(out)]) == 0
+    # 4 runs per family (not 10) for the Pareto lines: the cases checked here are the same; about 55 s of CPU.
+    assert reproduce.main(["--out", str(out), "--sweep-points", "4"]) == 0
     return out, json.loads((out / "table1.json").read_text())
 
 
@@ -81,8 +84,8 @@ def test_nm_policy_is_b_det_j_from_the_observation(signed_rate: bool) -> None:
     expected = np.array([base.rate_to_action(b * d) for d in det_j])
     np.testing.assert_allclose(actions, expected, atol=1e-6)
     # Inside the commandable range the env maps the action back to b det J.
-    lo = -base.max_path_rate if signed_rate else 0.0
-    inside = (b * det_j > lo) & (b * det_j < base.max_path_rate)
+    lo = -base.params.max_path_rate if signed_rate else 0.0
+    inside = (b * det_j > lo) & (b * det_j < base.params.max_path_rate)
     assert inside.sum() >= 8
     rates = np.array([base.action_to_rate(a) for a in actions])
     np.testing.assert_allclose(rates[inside], b * det_j[inside], rtol=1e-5, atol=1e-6)
@@ -210,11 +213,9 @@ def test_calibrate_nm_gain_for_a_study_case(short_env) -> None:
 
 
 def test_package_exports_resolve() -> None:
-    from nm_gym import baselines
-
     for name in baselines.__all__:
         assert getattr(baselines, name) is not None, name
-    assert callable(baselines.rollout) and callable(baselines.plot_pareto)
+    assert callable(baselines.rollout) and callable(baselines.run_sweep)
 
 
 # -- the reproduction ---------------------------------------------------------------------------
@@ -290,25 +291,28 @@ def test_nm_power_row_beats_nm3_under_the_cap(reproduction) -> None:
 @pytest.mark.slow
 def test_ramp_aware_ceiling_row_is_between_nm_power_and_to3(reproduction) -> None:
     data = reproduction[1]
-    extra, cap = data["beyond_the_study"], data["cases"]["CS-1"]["peak_joint_torque_nm"]
+    extra = data["beyond_the_study"]
     row = extra["TO-3r"]
     assert set(report.CASE_KEYS) <= set(row) and row["ramp"] is True
     assert extra["NM-p*"]["distance_m"] < row["distance_m"] < extra["TO-3"]["distance_m"]
     assert row["planned"]["distance_m"] < extra["TO-3"]["planned"]["distance_m"]
-    # The row's run keeps the cap (re-planned under scaled caps when the first run did not).
-    assert row["completed"] and row["peak_joint_torque_nm"] <= cap * 1.002
-    assert row["torque_cap_excess"] <= 0.002
+    # The row's run keeps every cap with no excess (re-planned under scaled caps when the first run did not).
+    assert row["completed"] and row["keeps_caps"] and row["cap_excess"] <= 0.0
+    assert row["executed_unfitted"]["cap_excess"] > 0.0 and 0.9 < row["torque_scale"] < 1.0
     assert row["distance_m"] == pytest.approx(row["planned_fitted"]["distance_m"], rel=0.005)
     md = (reproduction[0] / "table1.md").read_text()
     assert "| TO-3r |" in md and "| NM-p* |" in md
 
 
-@pytest.mark.slow  # the reproduction fixture (about 40 s: NM-p* and TO-3r included)
+@pytest.mark.slow  # the reproduction fixture (about 55 s of CPU: NM-p* and TO-3r included)
 def test_figures_are_written(reproduction, tmp_path: Path) -> None:
     out, _ = reproduction
     for name in FIGURES:
         data = (out / name).read_bytes()
         assert len(data) > 10_000 and data.startswith(b"\x89PNG\r\n\x1a\n"), name
+        # No matplotlib version in the file; the digest of the data it shows instead.
+        text = png_text(out / name)
+        assert "Software" not in text and len(text[DIGEST_KEY]) == 64, name
     # Callers (nm_gym.train.evaluate) add labelled points to the Pareto plot from the saved data.
     extra = ParetoPoint("agent", 3.0, 0.5, 0.6, marker="*", color="tab:green")
     redrawn = plot_pareto_from_json(out / "pareto.json", tmp_path / "pareto_extra.png", [extra])
@@ -344,11 +348,13 @@ def _evaluate(*args: str) -> subprocess.CompletedProcess[str]:
         (["--policy", "nm", "--b", "3", "--gain-fraction", "0.9"], "--gain-fraction"),
     ],
 )
-def test_evaluate_rejects_bad_arguments(args: list[str], needle: str) -> None:
-    proc = _evaluate(*args)
-    assert proc.returncode == 2, proc.stderr
-    assert "error:" in proc.stderr and needle in proc.stderr
-    assert "Traceback" not in proc.stderr
+def test_evaluate_rejects_bad_arguments(args: list[str], needle: str, capsys) -> None:
+    # In-process (the module's main): any exception other than argparse's exit fails the test.
+    with pytest.raises(SystemExit) as exc:
+        evaluate.main(args)
+    err = capsys.readouterr().err
+    assert exc.value.code == 2, err
+    assert "error:" in err and needle in err
 
 
 def test_evaluate_match_writes_json(tmp_path: Path) -> None:
@@ -374,8 +380,6 @@ def test_evaluate_match_writes_json(tmp_path: Path) -> None:
 
 
 def test_evaluate_runs_a_search_schedule_scaled_by_the_gain_fraction(tmp_path: Path) -> None:
-    from nm_gym.policies import PhaseModulatedNMPower
-
     schedule = {"k": 2.0, "p": 0.4, "a": [0.1, -0.05], "b": [0.02, 0.0]}
     search_file = tmp_path / "search.json"
     search_file.write_text(json.dumps({"best": {**schedule, "distance_m": 99.0}}))
@@ -401,3 +405,33 @@ def test_evaluate_names_every_limit_flag_that_ended_the_episode(flag: str) -> No
         evaluate.EvaluateResult(evaluate.EvaluateSettings("cs", rate_rad_s=0.2), metrics, None)
     )
     assert f"ended on: {flag}" in text
+
+
+# -- a rerun changes nothing ----------------------------------------------------------------------
+QUICK_REPRODUCTION = ["--no-time-optimal", "--no-nm-power", "--sweep-points", "2"]
+
+
+@pytest.mark.slow  # four quick reproductions (about 30 s)
+def test_a_rerun_of_the_reproduction_changes_no_file_and_a_change_needs_force(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "results"
+    assert reproduce.main(["--out", str(out), *QUICK_REPRODUCTION]) == 0
+    files = sorted(out.iterdir())
+    assert {p.name for p in files} == {"table1.json", "table1.md", "reproduce_settings.json", "pareto.json", *FIGURES}
+    before = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in files}
+    capsys.readouterr()
+    assert reproduce.main(["--out", str(out), *QUICK_REPRODUCTION]) == 0
+    assert all(line.startswith("unchanged ") for line in capsys.readouterr().out.splitlines() if line.startswith(("wrote", "unchanged")))
+    assert {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(out.iterdir())} == before
+    # The results would change (another sweep): refused without --force, nothing written; replaced with it.
+    with pytest.raises(SystemExit) as exc:
+        reproduce.main(["--out", str(out), *QUICK_REPRODUCTION[:-1], "3"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "pareto.json" in err and "--force" in err and "table1.json" not in err
+    assert {p.name: p.read_bytes() for p in sorted(out.iterdir())} == {k: v[0] for k, v in before.items()}
+    assert reproduce.main(["--out", str(out), *QUICK_REPRODUCTION[:-1], "3", "--force"]) == 0
+    assert (out / "pareto.json").read_bytes() != before["pareto.json"][0]
+    assert (out / "fig2_cs1.png").read_bytes() == before["fig2_cs1.png"][0]  # its data did not change: not redrawn
+    table = json.loads((out / "table1.json").read_text())
+    assert table["precision_significant_digits"] == report.TABLE1_DIGITS and "provenance" in table
+    assert (out / "table1.md").read_text() == report.format_table(table)  # the Markdown is the rounded document's

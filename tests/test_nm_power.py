@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -11,11 +12,11 @@ import pytest
 
 from nm_gym.baselines import evaluate
 from nm_gym.baselines.calibrate import calibrate_gain, calibrate_nm, calibrate_nm_power, initial_k_guess
-from nm_gym.baselines.nm_power import NmPowerResult, best_nm_power
-from nm_gym.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower, PhaseModulatedNMPower
-from nm_gym.rollout import make_env, rollout
+from nm_gym.baselines.nm_power import NmPowerResult, PowerLawPoint, best_nm_power, best_power_law
 from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, OBS_INDEX, OBSERVATION_FIELDS
 from nm_gym.errors import NmGymError
+from nm_gym.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower, PhaseModulatedNMPower
+from nm_gym.rollout import EpisodeMetrics, make_env, rollout
 
 # A 20 s episode keeps these quick; the physics is the same.
 SHORT_ENV = {"duration": 20.0, "ramp_time": 5.0}
@@ -205,3 +206,53 @@ def test_best_nm_power_uses_known_calibrations_instead_of_running_them() -> None
     assert 0.5 in r.tried and r.n_episodes > 0
     with pytest.raises(NmGymError, match="known must map"):
         best_nm_power(TEN_S_ENV, 0.2, known={2.0: (1.0, fake)})
+
+
+# -- the search over p, on a model of D(p) --------------------------------------------------------
+def _distance_point(distance_m: float, n_episodes: int = 7) -> PowerLawPoint:
+    fields = dict.fromkeys(("peak_joint_speed_rad_s", "peak_joint_torque_nm", "work_j", "max_tracking_error_m", "min_abs_det_j"), 1.0)
+    metrics = EpisodeMetrics(
+        distance_m=distance_m, peak_joint_speed_joint="S1", peak_joint_torque_joint="S2", duration_s=60.0, n_steps=1200,
+        terminated=True, truncated=False, singular=False, joint_speed_limit=False, joint_torque_limit=False,
+        joint_position_limit=False, **fields,
+    )
+    return PowerLawPoint(1.0, metrics, n_episodes)
+
+
+def test_best_power_law_takes_the_grid_then_brent_to_the_peak() -> None:
+    calls: list[float] = []
+
+    def evaluate(p: float) -> PowerLawPoint:
+        calls.append(p)
+        return _distance_point(5.0 - (p - 0.37) ** 2)
+
+    r = best_power_law(evaluate, grid_points=5, xatol=0.01)
+    assert calls[:5] == [0.0, 0.25, 0.5, 0.75, 1.0]
+    assert all(0.0 <= p <= 0.5 for p in calls[5:])  # Brent between the best grid point's (0.25) neighbours
+    assert r.p == pytest.approx(0.37, abs=0.01) and not r.budget_spent
+    assert r.n_episodes == 7 * len(calls) and set(r.tried) == set(calls)
+
+
+def test_best_power_law_stops_at_its_budget_and_keeps_the_known_points() -> None:
+    calls: list[float] = []
+
+    def evaluate(p: float) -> PowerLawPoint:
+        calls.append(p)
+        return _distance_point(1.0 + p)
+
+    # 7 episodes per p: after 3 p (21 episodes) the budget of 20 is spent.
+    r = best_power_law(evaluate, grid_points=5, max_episodes=20, known={0.25: _distance_point(9.0, 100)})
+    assert calls == [0.0, 0.5, 0.75] and r.budget_spent and r.n_episodes == 21
+    assert r.p == 0.25 and r.best.distance_m == 9.0  # the known point is never re-run and can win
+
+
+def test_a_p_without_a_gain_never_wins_and_all_without_one_give_none() -> None:
+    def evaluate(p: float) -> PowerLawPoint:
+        return _distance_point(2.0) if p == 0.5 else PowerLawPoint(None, None, 3)
+
+    assert best_power_law(evaluate, grid_points=3, xatol=0.1).p == 0.5
+    none = best_power_law(lambda p: PowerLawPoint(None, None, 3), grid_points=3, xatol=0.1)
+    assert math.isnan(none.p) and none.best.metrics is None
+    for bad in ({"grid_points": 2}, {"xatol": 0.0}, {"max_episodes": 0}):
+        with pytest.raises(NmGymError):
+            best_power_law(evaluate, **bad)  # type: ignore[arg-type]

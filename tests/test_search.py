@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from nm_gym.baselines import search
-from nm_gym.policies import PhaseModulatedNMPower
-from nm_gym.rollout import EpisodeMetrics, make_env, rollout
 from nm_gym.baselines.search import SearchSettings, policy_of, run_search, score
 from nm_gym.errors import NmGymError
+from nm_gym.policies import PhaseModulatedNMPower
+from nm_gym.rollout import EpisodeMetrics, make_env, rollout
 
 # A 10 s episode and a handful of episodes: the search's plumbing, not its result.
 TINY_ENV = {"duration": 10.0, "ramp_time": 2.5}
@@ -104,7 +104,7 @@ def test_search_command_writes_its_result(tmp_path: Path, capsys) -> None:
     ("argv", "needle"),
     [
         (["--budget", "1", "--population", "2"], "budget (1) must be at least one generation"),
-        (["--population", "1"], "population must be an integer >= 2"),
+        (["--population", "1"], "population must be an integer in [2, 10000], got 1"),
         (["--seed", "-1"], "seed must be a non-negative integer"),
         (["--cap", "-0.5"], "cap_nm must be None or a positive"),
         (["--env-kwargs", '{"radiuss": 1}'], "unknown env arguments"),

@@ -94,6 +94,15 @@ def test_tiny_sweep_end_to_end(tmp_path) -> None:
     assert runs[(0.0, "CS")]["end"] != "completed" or runs[(0.0, "CS")]["peak_joint_speed_rad_s"] > runs[(0.03, "CS")]["peak_joint_speed_rad_s"]
     assert (tmp_path / "singular_sweep.md").read_text().count("\n| 0") == 4
     assert (tmp_path / "singular_sweep.png").stat().st_size > 10_000
+    # A rerun reproduces its files to their precision: nothing is written (no wall time in them).
+    before = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in tmp_path.iterdir()}
+    assert sweep.main(argv) == 0
+    assert {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in tmp_path.iterdir()} == before
+    assert "wall" not in (tmp_path / "singular_sweep.md").read_text() and "wall_time_s" not in doc
+    # Other results need --force.
+    with pytest.raises(SystemExit) as exc:
+        sweep.main([*argv[:-2], "--ramp-time", "3"])
+    assert exc.value.code == 2
 
 
 @needs_path_args

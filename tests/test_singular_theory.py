@@ -23,6 +23,7 @@ from nm_gym.baselines.nm_at_p import (
     pose_at_p_with_s1,
     study_setup,
 )
+from nm_gym.baselines.results import png_text
 from nm_gym.envs.circle_tracking import PA10CircleTrackingEnv
 from nm_gym.ik import adjugate_rates, singular_point_kind
 from nm_gym.kinematics import orientation_error, solve_ik
@@ -180,7 +181,7 @@ def _env_run(**kwargs):  # type: ignore[no-untyped-def]
     )
     env.reset()
     rows, done = [], False
-    action = env.rate_to_action(_B) if env.inverse_kinematics == "adjugate" else None
+    action = env.rate_to_action(_B) if env.params.inverse_kinematics == "adjugate" else None
     while not done:
         a = action if action is not None else env.rate_to_action(_B * env.tracker.det_j)
         _, _, done, _, info = env.step(a)
@@ -260,6 +261,14 @@ def test_nm_at_p_command_writes_its_files(tmp_path, capsys) -> None:  # type: ig
     assert (out / "nm_at_p.png").stat().st_size > 10_000
     printed = capsys.readouterr().out
     assert "| circle |" in printed and "| NM (adjugate) | 0 |" in printed
+    assert doc["precision_significant_digits"] == nm_at_p.NM_AT_P_DIGITS and "Software" not in png_text(out / "nm_at_p.png")
+    # A rerun reproduces both files: nothing is written; other results need --force.
+    stamps = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+    assert nm_at_p.main(["--out", str(out), "--b", "20", "--duration", "4", "--ramp-time", "1"]) == 0
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == stamps
+    with pytest.raises(SystemExit) as exc:
+        nm_at_p.main(["--out", str(out), "--b", "21", "--duration", "4", "--ramp-time", "1"])
+    assert exc.value.code == 2 and {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == stamps
 
 
 def test_nm_at_p_command_refuses_bad_arguments(tmp_path) -> None:  # type: ignore[no-untyped-def]

@@ -8,6 +8,7 @@ import pytest
 
 import nm_gym
 from nm_gym.baselines.time_optimal import Caps, TimeOptimal, TimeOptimalPolicy, run_plan
+from nm_gym.baselines.time_optimal.planner import planner_follows_env
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS, OBSERVATION_FIELDS
 from nm_gym.errors import NmGymError
 from nm_gym.kinematics import PA10Kinematics
@@ -274,3 +275,27 @@ def test_a_path_through_p_is_planned_up_to_p_and_no_further() -> None:
     # The tip arrives at P's side: the last sample is within 1e-5 m (+ spline error) of the point nearest P.
     end_tip = _tip_along(planner, np.array([planner.max_end_rad]))[0]
     assert np.linalg.norm(end_tip - planner.path.position(2.0 * np.pi)) == pytest.approx(1e-5, abs=2e-6)
+
+
+def test_planner_follows_env_holds_the_start_phase_and_pose() -> None:
+    params = EnvParams(singular_distance_m=0.05, start_phase_rad=2.0)
+    planner = TimeOptimal.from_params(params)
+    env = gym.make(nm_gym.ENV_ID, **params.changed())
+    try:
+        env.reset()
+        assert planner_follows_env(planner, env.unwrapped)
+        # A planner from phase 0 on the same path is not the env's start.
+        other = TimeOptimal(path=planner.path, start_qpos_rad=planner.spline(-2.0), start_phase_rad=0.0)
+        assert not planner_follows_env(other, env.unwrapped)
+    finally:
+        env.close()
+    assert planner.start_phase_rad == pytest.approx(2.0, abs=1e-15)
+
+
+def test_planner_arguments_are_checked() -> None:
+    with pytest.raises(NmGymError, match="start_qpos_rad"):
+        TimeOptimal(path=TimeOptimal().path)
+    with pytest.raises(NmGymError, match="need the path"):
+        TimeOptimal(start_phase_rad=1.0)
+    with pytest.raises(NmGymError, match="TipPath"):
+        TimeOptimal(path="circle", start_qpos_rad=[0.0] * 6)  # type: ignore[arg-type]

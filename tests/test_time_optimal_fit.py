@@ -7,13 +7,13 @@ with short ramps): the loop must still find the largest scale whose run keeps th
 
 from __future__ import annotations
 
+import math
 import types
 from typing import Any
 
 import pytest
 
 import nm_gym.baselines.time_optimal.planner as planner_module
-import nm_gym.baselines.time_optimal.policy as policy_module
 import nm_gym.baselines.time_optimal.ramp as ramp_module
 from nm_gym.baselines.time_optimal import Caps
 from nm_gym.baselines.time_optimal.ramp import RampAwarePlan, ramp_aware_ceiling
@@ -23,8 +23,9 @@ CAP_NM = 0.3
 SHORT = EnvParams(duration=20.0, ramp_time=5.0)
 
 
-def _model(monkeypatch: pytest.MonkeyPatch, executed_peak: Any) -> list[float]:
-    """Replace planning and execution: a plan remembers its torque scale; a run's peak is ``executed_peak(scale)``."""
+def _model(monkeypatch: pytest.MonkeyPatch, executed_peak: Any, executed_speed: Any = None) -> list[float]:
+    """Replace planning and execution: a plan remembers its caps' scale; a run's peak torque is
+    ``executed_peak(scale)`` (and its peak joint speed ``executed_speed(scale)``, if given)."""
     scales: list[float] = []
 
     def fake_plan(planner: Any, caps: Caps, *args: Any, **kwargs: Any) -> RampAwarePlan:
@@ -35,17 +36,19 @@ def _model(monkeypatch: pytest.MonkeyPatch, executed_peak: Any) -> list[float]:
     def fake_run(plan: Any, params: Any, **kwargs: Any) -> dict[str, Any]:
         scales.append(plan.scale)
         peak = executed_peak(plan.scale)
+        speed = 1.0 if executed_speed is None else executed_speed(plan.scale)
         return {
             "distance_m": plan.distance_m,
             "joint_peak_torques_nm": [peak] * 6,
+            "joint_peak_speeds_rad_s": [speed] * 6,
             "peak_joint_torque_nm": peak,
-            "peak_joint_speed_rad_s": 1.0,
+            "peak_joint_speed_rad_s": speed,
             "work_j": 1.0,
         }
 
     monkeypatch.setattr(planner_module.TimeOptimal, "from_params", classmethod(lambda cls, params: None))
     monkeypatch.setattr(ramp_module, "ramp_aware_ceiling_plan", fake_plan)
-    monkeypatch.setattr(policy_module, "run_ramped_plan", fake_run)
+    monkeypatch.setattr(ramp_module, "run_ramped_plan", fake_run)
     return scales
 
 
@@ -88,3 +91,37 @@ def test_no_fit_when_the_run_keeps_the_cap(monkeypatch: pytest.MonkeyPatch) -> N
     result = ramp_aware_ceiling(SHORT, CAPS, execute_ramp_free=False)
     assert result.fitted is None and result.fit_tries == 0 and scales == [1.0]
     assert result.fair_keeps_caps
+
+
+SPEED_CAP = 1.0
+CAPS_WITH_SPEED = Caps(joint_speed_rad_s=SPEED_CAP, joint_torque_nm=CAP_NM, max_path_rate_rad_s=4.0)
+
+
+def test_the_fit_holds_the_speed_caps_too(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The torque keeps its cap at once; the joint speeds pass theirs by 0.5 % (as near P in execution).
+    _model(monkeypatch, lambda s: CAP_NM * 0.9 * s, lambda s: SPEED_CAP * 1.005 * s)
+    result = ramp_aware_ceiling(SHORT, CAPS_WITH_SPEED, execute_ramp_free=False, keep_excess=0.0)
+    assert result.fitted is not None and result.fair_keeps_caps
+    _, run = result.fair
+    assert max(run["joint_peak_speeds_rad_s"]) <= SPEED_CAP and result.excess_of(run) <= 0.0
+    assert result.fitted_torque_scale <= 1.0 / 1.005
+
+
+def test_keep_excess_zero_keeps_every_cap_and_the_default_allows_fit_rtol(monkeypatch: pytest.MonkeyPatch) -> None:
+    _model(monkeypatch, lambda s: CAP_NM * 1.03 * s)
+    strict = ramp_aware_ceiling(SHORT, CAPS, execute_ramp_free=False, keep_excess=0.0)
+    assert strict.fair_keeps_caps and strict.excess_of(strict.fair[1]) <= 0.0
+    # The study's TO-3r default accepts up to fit_rtol over the cap.
+    assert ramp_aware_ceiling(SHORT, CAPS, execute_ramp_free=False).keep_excess == strict.fit_rtol
+
+
+def test_the_scales_lie_on_a_lattice_so_a_tiny_change_of_the_runs_picks_the_same_plan(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Another CPU moves a run's peaks by ~1e-13 (toppra's plans by ~3e-7): the fitted scale must not move.
+    chosen = []
+    for wobble in (0.0, 3e-7, -3e-7):
+        _model(monkeypatch, lambda s, w=wobble: CAP_NM * (0.5 + 1.3 * s) * (1.0 + w))
+        result = ramp_aware_ceiling(SHORT, CAPS, execute_ramp_free=False, keep_excess=0.0)
+        j = -math.log(result.fitted_torque_scale) / math.log1p(result.fit_rtol)
+        assert j == pytest.approx(round(j), abs=1e-9)  # (1 + fit_rtol)^-j, j an integer
+        chosen.append((result.fitted_torque_scale, result.fit_tries))
+    assert chosen[1] == chosen[0] and chosen[2] == chosen[0]

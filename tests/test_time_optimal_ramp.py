@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nm_gym.rollout import make_env
 from nm_gym.baselines.time_optimal import Caps, TimeOptimal, TimeOptimalPolicy
 from nm_gym.baselines.time_optimal.constraints import IntervalPathRateConstraint, PathRateConstraint
 from nm_gym.baselines.time_optimal.policy import RampedTimeOptimalPolicy, run_ramped_plan
@@ -22,6 +21,7 @@ from nm_gym.envs.circle_tracking import OBS_INDEX, OBSERVATION_FIELDS
 from nm_gym.errors import NmGymError
 from nm_gym.params import EnvParams
 from nm_gym.ramp import quintic_ramp
+from nm_gym.rollout import make_env
 
 RAMP_S, RATE = 5.0, 4.0
 SHORT = EnvParams(duration=20.0, ramp_time=RAMP_S)

@@ -60,7 +60,6 @@ from nm_gym.baselines.time_optimal.policy import (
     LOOKAHEADS,
     RampedTimeOptimalPolicy,
     TimeOptimalPolicy,
-    cs1_peak_torque_nm,
     run_plan,
     run_ramped_plan,
 )
@@ -87,7 +86,6 @@ __all__ = [
     "TimeOptimal",
     "TimeOptimalPlan",
     "TimeOptimalPolicy",
-    "cs1_peak_torque_nm",
     "main",
     "ramp_aware_ceiling",
     "ramp_aware_ceiling_plan",

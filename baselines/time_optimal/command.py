@@ -12,12 +12,13 @@ import argparse
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from nm_gym.rollout import make_env, parse_env_kwargs
-from nm_gym.baselines.study import STUDY_CS_RATE_RAD_S
 from nm_gym.baselines.time_optimal.caps import Caps
 from nm_gym.baselines.time_optimal.planner import TimeOptimal
-from nm_gym.baselines.time_optimal.policy import cs1_peak_torque_nm, run_plan
+from nm_gym.baselines.time_optimal.policy import run_plan
+from nm_gym.benchmarks import STUDY_CS_RATE_RAD_S, cs1_peak_torque_nm
 from nm_gym.errors import NmGymError
+from nm_gym.params import EnvParams
+from nm_gym.rollout import parse_env_kwargs
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,16 +36,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def report(env_kwargs: Mapping[str, Any]) -> None:
     """Print the planned and executed ceilings for the env built from ``env_kwargs``."""
-    cs1 = cs1_peak_torque_nm(env_kwargs)
+    cs1 = cs1_peak_torque_nm(dict(env_kwargs))
     print(f"CS-1 peak joint torque in the env (qdot* = {STUDY_CS_RATE_RAD_S} rad/s): {cs1:.4f} N m")
-    env = make_env(env_kwargs)
-    try:
-        base = env.unwrapped
-        planners = {"continuous": TimeOptimal.from_env(env, control_dt_s=None)}
-        planners[f"aligned to {base.control_dt} s"] = TimeOptimal.from_env(env)
-        duration_s, max_rate = base.duration, base.max_path_rate
-    finally:
-        env.close()
+    params = EnvParams.from_kwargs(env_kwargs)
+    planners = {"continuous": TimeOptimal.from_params(params, control_dt_s=None)}
+    planners[f"aligned to {params.control_dt} s"] = TimeOptimal.from_params(params)
+    duration_s, max_rate = params.duration, params.max_path_rate
     # Without the env's limits, to see by how much the execution meets or misses the caps.
     no_limits = {**env_kwargs, "joint_speed_limits": None, "joint_torque_limits": None}
     for label, caps in (
@@ -76,7 +73,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         env_kwargs = parse_env_kwargs(args.env_kwargs)
-        make_env(env_kwargs).close()  # reject bad env kwargs before any work
+        EnvParams.from_kwargs(env_kwargs)  # reject bad env kwargs before any work
     except NmGymError as exc:
         parser.error(str(exc))
     try:

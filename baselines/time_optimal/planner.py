@@ -44,6 +44,7 @@ from nm_gym.baselines.time_optimal.constraints import (
     RateBound,
 )
 from nm_gym.baselines.time_optimal.joint_path import PeriodicJointPath
+from nm_gym.envs.circle_tracking import PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError
 from nm_gym.kinematics import PA10Kinematics
 from nm_gym.model import ACTIVE_JOINT_NAMES, JOINT_NAMES, limits_of, load_model
@@ -384,8 +385,6 @@ class TimeOptimal:
             raise NmGymError(
                 "TimeOptimal cannot model viscous friction (torque linear in qdot*); use viscous_friction=False"
             )
-        from nm_gym.envs.circle_tracking import PA10CircleTrackingEnv
-
         kwargs.setdefault("control_dt_s", params.control_dt)
         # The env itself builds its path and start pose (one source for both).
         env = PA10CircleTrackingEnv.from_params(params.replace(render_mode=None))

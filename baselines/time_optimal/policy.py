@@ -4,20 +4,18 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from nm_gym.policies import ConstantSpeed
-from nm_gym.rollout import make_env, rollout
-from nm_gym.baselines.study import STUDY_CS_RATE_RAD_S
 from nm_gym.baselines.time_optimal.planner import TimeOptimalPlan
-from nm_gym.envs.circle_tracking import OBS_INDEX, OBSERVATION_FIELDS
+from nm_gym.envs.circle_tracking import OBS_INDEX, OBSERVATION_FIELDS, PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError
 from nm_gym.params import EnvParams, rates_to_actions
 from nm_gym.ramp import quintic_ramp
+from nm_gym.rollout import make_env
 
 # Bisection tolerance of the policy's path rate (rad/s).
 _RATE_TOL_RAD_S = 1e-9
@@ -305,7 +303,7 @@ def _run(
             obs, _, terminated, truncated, info = env.step(action)
             n_steps += 1
             done = terminated or truncated
-        metrics = env.unwrapped.tracker.metrics
+        metrics = cast(PA10CircleTrackingEnv, env.unwrapped).tracker.metrics
         joints = {
             "joint_peak_speeds_rad_s": list(metrics.joint_peak_speeds_rad_s),
             "joint_peak_torques_nm": list(metrics.joint_peak_torques_nm),
@@ -313,16 +311,3 @@ def _run(
     finally:
         env.close()
     return {**info, **joints, "n_steps": n_steps}
-
-
-def cs1_peak_torque_nm(env_kwargs: Mapping[str, Any] | None = None) -> float:
-    """The study's CS-1 peak joint torque (N m) in the env: constant ``qdot*`` of CS-1.
-
-    Args:
-        env_kwargs: env kwargs to change (default: none, the study's set-up with its ramps).
-    """
-    env = make_env(env_kwargs)
-    try:
-        return rollout(env, ConstantSpeed.from_env(env, STUDY_CS_RATE_RAD_S)).metrics.peak_joint_torque_nm
-    finally:
-        env.close()

@@ -46,22 +46,21 @@ from numpy.typing import ArrayLike, NDArray
 
 from nm_gym.baselines.time_optimal.caps import Caps
 from nm_gym.baselines.time_optimal.constraints import RateBound
-from nm_gym.baselines.time_optimal.planner import TimeOptimal, TimeOptimalPlan
+from nm_gym.baselines.time_optimal.planner import TimeOptimal, TimeOptimalPlan, planner_follows_env
+from nm_gym.baselines.time_optimal.policy import run_plan, run_ramped_plan
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 from nm_gym.errors import NmGymError
 from nm_gym.params import EnvParams
 from nm_gym.ramp import quintic_ramp
+from nm_gym.rollout import make_env
 
 # Table of the ramp's travel P(t) for its inverse (samples over one ramp).
 _TABLE_SAMPLES = 4001
 # The bound's floor, as a fraction of max_path_rate (0: none). A floor lets the plan run
 # ahead of the ramp from the start, and everything after is early: keep it at 0.
 _FLOOR_FRACTION = 0.0
-# The re-plan loop of ramp_aware_ceiling stops at a run this many fit_rtol below the cap (or
-# within fit_rtol above it): 1 % of torque below the cap costs about 0.5 % of distance.
-_FIT_BELOW_FACTOR = 5.0
-# ... aiming at this many fit_rtol (the middle of the band).
-_FIT_TARGET_FACTOR = -1.5
+# The re-plan loop's resolution (relative): 0.2 % of torque costs about 0.1 % of distance.
+DEFAULT_FIT_RTOL = 0.002
 
 
 def rho_up(time_s: ArrayLike, ramp_time_s: float) -> NDArray[np.float64]:
@@ -196,6 +195,17 @@ def ramp_aware_ceiling_plan(
     return RampAwarePlan(plan, base, ramp_violation(plan, duration_s, ramp_time_s, rate))
 
 
+def _excess(peaks: Any, caps: Any) -> float | None:
+    """``max_i peak_i / cap_i - 1`` (None when there is no cap or no peaks)."""
+    if caps is None or peaks is None:
+        return None
+    return float(np.max(np.asarray(peaks, dtype=np.float64) / np.asarray(caps, dtype=np.float64)) - 1.0)
+
+
+def _completed(run: dict[str, Any]) -> bool:
+    return not any(bool(run.get(flag, False)) for flag in LIMIT_FLAGS)
+
+
 @dataclass(frozen=True)
 class RampAwareCeiling:
     """Both ceilings under one set of caps: ramp-free (TO-3) and ramp-aware (TO-3r), planned and executed.
@@ -205,22 +215,26 @@ class RampAwareCeiling:
         planned: the ramp-aware plan and its iterations.
         executed: the env's last ``info`` of the ramp-aware plan run with the env's ramps
             (:func:`~nm_gym.baselines.time_optimal.policy.run_ramped_plan`), plus
-            ``n_steps`` and per-joint peaks. Run without the torque-limit termination: in
-            a ramped step the env's rate ``rho(t) c(t)`` (``c`` blended linearly) is not
+            ``n_steps`` and per-joint peaks. Run with the joint speed and torque limits off
+            (the whole run's peaks are measured against the caps, :meth:`excess_of`): in a
+            ramped step the env's rate ``rho(t) c(t)`` (``c`` blended linearly) is not
             linear in time, so its ``qddot*`` changes across the step by about ``(rho'' c +
             2 rho' c') dt``, while toppra's model holds it constant over the step; the env
             samples the torque at both ends of every step, so the peak torque moves
             (``torque_cap_excess``) where the command changes fast: +2.7 % at the
             study's settings (15 s ramps), far more with short ramps (+80 % with 5 s ramps
-            in a 20 s episode), which the re-planning of ``fitted`` removes (bounded tries:
+            in a 20 s episode); joint speeds pass their caps by up to about 0.5 % near the
+            singularity. The re-planning of ``fitted`` removes both (bounded tries:
             :attr:`fair_keeps_caps` says whether it did).
         executed_ramp_free: the same for the ramp-free plan, run with the ramps off
             (:func:`~nm_gym.baselines.time_optimal.policy.run_plan`), or ``None`` if not run.
-        fitted: when asked (``fit_iterations``), the ramp-aware plan re-planned under torque
-            caps scaled by ``fitted_torque_scale`` < 1 so that its *execution* keeps the
-            original caps: ``(plan, executed info)``; ``None`` otherwise.
-        fitted_torque_scale: the factor the torque caps were planned with for ``fitted``.
-        fit_rtol: relative excess over the torque cap accepted in execution.
+        fitted: when asked (``fit_iterations``), the ramp-aware plan re-planned under caps
+            (torque and speed) scaled by ``fitted_torque_scale`` < 1 so that its
+            *execution* keeps the original caps: ``(plan, executed info)``; ``None`` otherwise.
+        fitted_torque_scale: the factor the torque and speed caps were planned with for ``fitted``.
+        fit_rtol: the re-plan loop's resolution (relative): its scales are ``(1 + fit_rtol)^-j``.
+        keep_excess: the largest excess over the caps (relative, :meth:`excess_of`) a kept
+            run may have: ``fit_rtol`` (the study's TO-3r, 0.2 % over accepted) unless given.
         fit_tries: re-plans made (each a ceiling search and an episode).
     """
 
@@ -230,20 +244,32 @@ class RampAwareCeiling:
     executed_ramp_free: dict[str, Any] | None = None
     fitted: tuple[TimeOptimalPlan, dict[str, Any]] | None = None
     fitted_torque_scale: float = 1.0
-    fit_rtol: float = 0.002
+    fit_rtol: float = DEFAULT_FIT_RTOL
+    keep_excess: float = DEFAULT_FIT_RTOL
     fit_tries: int = 0
 
     def excess_of(self, executed: dict[str, Any]) -> float | None:
+        """An execution's largest peak over its cap, relative, over the torque and speed caps (None: no joint cap)."""
+        parts = [
+            _excess(executed.get("joint_peak_torques_nm"), self.caps.joint_torque_nm),
+            _excess(executed.get("joint_peak_speeds_rad_s"), self.caps.joint_speed_rad_s),
+        ]
+        known = [x for x in parts if x is not None]
+        return max(known) if known else None
+
+    def torque_excess_of(self, executed: dict[str, Any]) -> float | None:
         """An execution's peak torque over the cap, relative, at the tightest joint (None: no torque cap)."""
-        if self.caps.joint_torque_nm is None:
-            return None
-        peaks = np.asarray(executed["joint_peak_torques_nm"])
-        return float(np.max(peaks / np.asarray(self.caps.joint_torque_nm)) - 1.0)
+        return _excess(executed.get("joint_peak_torques_nm"), self.caps.joint_torque_nm)
+
+    def keeps(self, executed: dict[str, Any]) -> bool:
+        """The execution completed and its excess over the caps is at most :attr:`keep_excess`."""
+        excess = self.excess_of(executed)
+        return _completed(executed) and (excess is None or excess <= self.keep_excess)
 
     @property
     def torque_cap_excess(self) -> float | None:
         """Executed peak torque over the cap, relative (``peak / cap - 1`` at the tightest joint), or None."""
-        return self.excess_of(self.executed)
+        return self.torque_excess_of(self.executed)
 
     @property
     def fair(self) -> tuple[TimeOptimalPlan, dict[str, Any]]:
@@ -252,16 +278,13 @@ class RampAwareCeiling:
 
     @property
     def fair_keeps_caps(self) -> bool:
-        """The fair run completed and kept the torque cap within ``fit_rtol`` (see :func:`ramp_aware_ceiling`)."""
-        _, executed = self.fair
-        excess = self.excess_of(executed)
-        done = not any(bool(executed.get(flag, False)) for flag in LIMIT_FLAGS)
-        return done and (excess is None or excess <= self.fit_rtol)
+        """The fair run completed and kept the caps within :attr:`keep_excess` (see :func:`ramp_aware_ceiling`)."""
+        return self.keeps(self.fair[1])
 
     @property
     def executed_completed(self) -> bool:
         """The executed ramp-aware episode ran its whole duration without crossing a limit."""
-        return not any(bool(self.executed.get(flag, False)) for flag in LIMIT_FLAGS)
+        return _completed(self.executed)
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready figures: planned and executed distance, peaks, iterations."""
@@ -272,6 +295,7 @@ class RampAwareCeiling:
                 "executed": {k: float(self.executed[k]) for k in keys},
                 "completed": self.executed_completed,
                 "torque_cap_excess": self.torque_cap_excess,
+                "cap_excess": self.excess_of(self.executed),
                 "ramp_bound_excess": self.planned.ramp_bound_excess,
             },
             "ramp_free": {"planned": self.planned.ramp_free.summary()},
@@ -282,8 +306,9 @@ class RampAwareCeiling:
         out["fair"] = {
             "planned_distance_m": plan.distance_m,
             **{k: float(executed[k]) for k in keys},
-            "torque_cap_excess": self.excess_of(executed),
-            "completed": not any(bool(executed.get(flag, False)) for flag in LIMIT_FLAGS),
+            "torque_cap_excess": self.torque_excess_of(executed),
+            "cap_excess": self.excess_of(executed),
+            "completed": _completed(executed),
             "keeps_caps": self.fair_keeps_caps,
             "fit_tries": self.fit_tries,
         }
@@ -293,9 +318,21 @@ class RampAwareCeiling:
                 "torque_scale": self.fitted_torque_scale,
                 "planned": plan.summary(),
                 "executed": {k: float(executed[k]) for k in keys},
-                "torque_cap_excess": self.excess_of(executed),
+                "cap_excess": self.excess_of(executed),
             }
         return out
+
+
+def _lattice_index(scale: float, step: float) -> int:
+    """The index ``j`` of the lattice scale ``(1 + step)^-j`` nearest to ``scale`` (in log)."""
+    return round(-math.log(scale) / math.log1p(step))
+
+
+def _scaled(caps: Caps, scale: float) -> Caps:
+    """``caps`` with its torque and speed caps times ``scale`` (the path-rate cap as it is)."""
+    torque = None if caps.joint_torque_nm is None else tuple(scale * np.asarray(caps.joint_torque_nm))
+    speed = None if caps.joint_speed_rad_s is None else tuple(scale * np.asarray(caps.joint_speed_rad_s))
+    return dataclasses.replace(caps, joint_torque_nm=torque, joint_speed_rad_s=speed)
 
 
 def ramp_aware_ceiling(
@@ -305,7 +342,8 @@ def ramp_aware_ceiling(
     execute_ramp_free: bool = True,
     ramp_free: TimeOptimalPlan | None = None,
     fit_iterations: int = 6,
-    fit_rtol: float = 0.002,
+    fit_rtol: float = DEFAULT_FIT_RTOL,
+    keep_excess: float | None = None,
 ) -> RampAwareCeiling:
     """The fair ceiling for the env ``params`` describe: planned under its ramp, then run in it.
 
@@ -316,29 +354,35 @@ def ramp_aware_ceiling(
             ``Caps.from_params(params, joint_torque_nm=cs1_peak_torque)`` for TO-3r.
         execute_ramp_free: also run the ramp-free plan (ramps off), for TO-3's executed figures.
         ramp_free: the ramp-free ceiling plan under ``caps``, if already computed.
-        fit_iterations: re-plans at most when the execution overshoots the torque cap by
-            more than ``fit_rtol``; 0: none. Each plans under the torque caps scaled: first
-            by ``1 / (1 + excess)``, then by secant steps on the executed excess against
-            the scale (kept inside the bracket of the largest scale that kept the cap and
-            the smallest that did not, else its geometric midpoint), until an execution is
-            within ``fit_rtol`` above the cap or 5 ``fit_rtol`` below it (or the bracket
-            is that narrow). :attr:`RampAwareCeiling.fitted` is the
-            kept run of the largest scale (or the last run, if none kept the cap:
-            :attr:`RampAwareCeiling.fair_keeps_caps` is then False);
-            :attr:`RampAwareCeiling.fair` is that run.
-        fit_rtol: relative excess over the torque cap accepted in execution.
+        fit_iterations: re-plans at most when the execution passes the caps (torque or
+            speed) by more than ``keep_excess``; 0: none. Each plans under the torque and
+            speed caps scaled by a factor on the lattice ``(1 + fit_rtol)^-j``: first the
+            one nearest ``(1 + aim) / (1 + excess)`` (the excess taken as proportional to
+            the scale), then the nearest to a secant step on the
+            executed excess against the scale (aiming at ``aim``, 2.5 ``fit_rtol`` below
+            ``keep_excess``), kept inside the bracket of the largest scale that kept the caps
+            and the smallest that did not (else the bracket's lattice midpoint), until an
+            execution keeps the caps within 6 ``fit_rtol`` below ``keep_excess`` or the
+            bracket holds no untried lattice scale. The lattice makes the result the same
+            plan where a tiny change of the runs (another CPU or MuJoCo build, ~1e-13
+            relative; toppra's aligned plans move by ~3e-7 with it) moves the secant's
+            proposal: only a proposal at a lattice midpoint can change. :attr:`RampAwareCeiling.fitted`
+            is the kept run of the largest scale (or the last run, if none kept the caps:
+            :attr:`RampAwareCeiling.fair_keeps_caps` is then False); :attr:`RampAwareCeiling.fair`
+            is that run.
+        fit_rtol: the lattice's step (relative).
+        keep_excess: the largest relative excess over the caps a kept run may have (default
+            ``fit_rtol``; 0: none, as a benchmark's ceiling needs).
 
     Returns:
         Both ceilings, planned and executed. The ramp-free plan runs under
         ``caps.env_limits()`` (an episode over a cap by 2 % ends), as TO-3 does; the
-        ramp-aware one under the speed caps alone, its torque against the cap reported by
-        :attr:`RampAwareCeiling.torque_cap_excess` (see there).
+        ramp-aware one with the joint speed and torque limits off, its peaks against the
+        caps reported by :meth:`RampAwareCeiling.excess_of` (see there).
 
     Raises:
-        NmGymError: bad params (no ramp) or caps.
+        NmGymError: bad params (no ramp), caps or fit settings.
     """
-    from nm_gym.baselines.time_optimal.policy import run_plan, run_ramped_plan
-
     params = EnvParams() if params is None else params
     if not isinstance(params, EnvParams):
         raise NmGymError(f"params must be an EnvParams, got {params!r}")
@@ -350,71 +394,83 @@ def ramp_aware_ceiling(
     caps = Caps.from_params(params) if caps is None else caps
     if not isinstance(caps, Caps):
         raise NmGymError(f"caps must be a Caps, got {caps!r}")
-    planner = TimeOptimal.from_params(params)
-    planned = ramp_aware_ceiling_plan(planner, caps, params.duration, params.ramp_time, ramp_free=ramp_free)
-    env_params = params.replace(**caps.env_limits())
-    executed = run_ramped_plan(planned.plan, env_params.replace(joint_torque_limits=None))
-    free_run = run_plan(planned.ramp_free, env_params) if execute_ramp_free else None
-    out = RampAwareCeiling(caps, planned, executed, free_run, fit_rtol=fit_rtol)
     if isinstance(fit_iterations, bool) or not isinstance(fit_iterations, int) or fit_iterations < 0:
         raise NmGymError(f"fit_iterations must be a non-negative integer, got {fit_iterations!r}")
-    excess = out.torque_cap_excess
-    if fit_iterations == 0 or excess is None or excess <= fit_rtol:
+    if not (isinstance(fit_rtol, (int, float)) and math.isfinite(fit_rtol) and 0.0 < fit_rtol < 0.5):
+        raise NmGymError(f"fit_rtol must be a number in (0, 0.5), got {fit_rtol!r}")
+    keep = float(fit_rtol if keep_excess is None else keep_excess)
+    if not (math.isfinite(keep) and abs(keep) < 0.5):
+        raise NmGymError(f"keep_excess must be a finite number in (-0.5, 0.5), got {keep_excess!r}")
+    planner = TimeOptimal.from_params(params)
+    planned = ramp_aware_ceiling_plan(planner, caps, params.duration, params.ramp_time, ramp_free=ramp_free)
+    # The ramp-aware runs measure their whole run's peaks: no joint speed or torque limit ends them.
+    run_params = params.replace(joint_speed_limits=None, joint_torque_limits=None)
+    executed = run_ramped_plan(planned.plan, run_params)
+    free_run = run_plan(planned.ramp_free, params.replace(**caps.env_limits())) if execute_ramp_free else None
+    out = RampAwareCeiling(caps, planned, executed, free_run, fit_rtol=float(fit_rtol), keep_excess=keep)
+    excess = out.excess_of(executed)
+    if fit_iterations == 0 or excess is None or excess <= keep:
         return out
 
-    def keeps(run: dict[str, Any]) -> bool:
-        ex = out.excess_of(run)
-        return not any(bool(run.get(flag, False)) for flag in LIMIT_FLAGS) and (ex is None or ex <= fit_rtol)
-
-    # The largest torque scale whose execution keeps the cap: secant steps on the executed
-    # excess against the scale (aiming at _FIT_TARGET_FACTOR fit_rtol, inside the accepted
-    # band), kept inside the bracket of the largest scale that kept the cap (``kept``) and
-    # the smallest that did not (``bad``), else a geometric bisection of it. The excess is not
-    # proportional to the scale (with short ramps much of it is the ramps' own deceleration,
-    # which a slower plan lessens less than in proportion), so the 1 / (1 + excess) step alone
-    # creeps towards the cap from above and may never reach it.
-    target = _FIT_TARGET_FACTOR * fit_rtol
+    # Lattice indices j (scale (1 + fit_rtol)^-j): ``kept_j`` the smallest whose run kept the caps,
+    # ``bad_j`` the largest whose run did not (0: the unfitted plan).
+    target, lowest = keep - 2.5 * fit_rtol, keep - 6.0 * fit_rtol
     history: list[tuple[float, float]] = [(1.0, excess)]
-    bad = 1.0
-    kept: tuple[float, TimeOptimalPlan, dict[str, Any]] | None = None
+    runs: dict[int, tuple[TimeOptimalPlan, dict[str, Any]]] = {}
+    bad_j, kept_j = 0, None
     plan, run, tries = planned.plan, executed, 0
     for _ in range(fit_iterations):
         if len(history) == 1:
-            # First: the caps scaled by 1 / (1 + excess) (the study's TO-3r: one such re-plan).
-            scale = 1.0 / (1.0 + max(excess, fit_rtol))
+            # First: as if the excess were proportional to the scale (the study's TO-3r: one such re-plan).
+            proposal = (1.0 + target) / (1.0 + excess)
         else:
             (s_a, e_a), (s_b, e_b) = history[-2], history[-1]
-            scale = s_b + (target - e_b) * (s_b - s_a) / (e_b - e_a) if e_b != e_a else math.nan
-        lo = kept[0] if kept is not None else 0.0
-        if not lo < scale < bad:
-            scale = math.sqrt(lo * bad) if kept is not None else bad / (1.0 + max(history[-1][1], fit_rtol))
-        tight = dataclasses.replace(caps, joint_torque_nm=tuple(scale * np.asarray(caps.joint_torque_nm)))
+            proposal = s_b + (target - e_b) * (s_b - s_a) / (e_b - e_a) if e_b != e_a else math.nan
+        top = math.inf if kept_j is None else kept_j
+        j = _lattice_index(proposal, fit_rtol) if math.isfinite(proposal) and proposal > 0.0 else -1
+        if not bad_j < j < top or j in runs:
+            if kept_j is None:
+                j = bad_j + max(1, _lattice_index((1.0 + target) / (1.0 + history[-1][1]), fit_rtol))
+            else:
+                j = (bad_j + kept_j) // 2
+        if not bad_j < j < top or j in runs:
+            break  # the bracket holds no untried lattice scale
+        scale = (1.0 + fit_rtol) ** (-j)
         # After the first re-plan (bracketed as the first plan was, as the study's TO-3r is),
         # the last re-plan's distance is a close guess: the bracket then takes a solve or two.
         guess = None if tries == 0 else plan.distance_m
         plan = ramp_aware_ceiling_plan(
-            planner, tight, params.duration, params.ramp_time, ramp_free=planned.ramp_free, distance_guess_m=guess
+            planner, _scaled(caps, scale), params.duration, params.ramp_time, ramp_free=planned.ramp_free, distance_guess_m=guess
         ).plan
-        run = run_ramped_plan(plan, env_params.replace(joint_torque_limits=None))
+        run = run_ramped_plan(plan, run_params)
         tries += 1
+        runs[j] = (plan, run)
         excess = out.excess_of(run)
         if excess is None:
             break
         history.append((scale, excess))
-        if keeps(run):
-            if kept is None or scale > kept[0]:
-                kept = (scale, plan, run)
-            # Within the band [-_FIT_BELOW_FACTOR fit_rtol, fit_rtol] of the cap, or the bracket is that narrow: done.
-            if excess >= -_FIT_BELOW_FACTOR * fit_rtol or bad / scale - 1.0 <= fit_rtol:
+        if out.keeps(run):
+            kept_j = j if kept_j is None else min(kept_j, j)
+            if excess >= lowest or kept_j - bad_j <= 1:
                 break
         else:
-            bad = min(bad, scale)
-    if kept is not None:
-        scale, plan, run = kept
-    return dataclasses.replace(out, fitted=(plan, run), fitted_torque_scale=scale, fit_tries=tries)
+            bad_j = max(bad_j, j)
+            if kept_j is not None and kept_j - bad_j <= 1:
+                break
+    if kept_j is not None:
+        j = kept_j
+        plan, run = runs[j]
+    return dataclasses.replace(out, fitted=(plan, run), fitted_torque_scale=(1.0 + fit_rtol) ** (-j), fit_tries=tries)
 
 
-def env_ramp_aware_ceiling(params: EnvParams, caps: Caps | None = None) -> tuple[TimeOptimal, RampAwareCeiling]:
+def env_ramp_aware_ceiling(
+    params: EnvParams,
+    caps: Caps | None = None,
+    *,
+    fit_iterations: int = 6,
+    fit_rtol: float = DEFAULT_FIT_RTOL,
+    keep_excess: float | None = None,
+) -> tuple[TimeOptimal, RampAwareCeiling]:
     """The planner of the env ``params`` describe and its fair ceiling (:func:`ramp_aware_ceiling`).
 
     The planner is checked to follow the env's own path from the env's start
@@ -424,13 +480,11 @@ def env_ramp_aware_ceiling(params: EnvParams, caps: Caps | None = None) -> tuple
     Args:
         params: the env's settings (with its ramps).
         caps: the caps (default :meth:`Caps.from_params`: the env's own limits).
+        fit_iterations, fit_rtol, keep_excess: the re-plan loop's, as :func:`ramp_aware_ceiling`'s.
 
     Raises:
         NmGymError: the planner's path or start differs from the env's, or no plan is feasible.
     """
-    from nm_gym.rollout import make_env
-    from nm_gym.baselines.time_optimal.planner import planner_follows_env
-
     planner = TimeOptimal.from_params(params)
     env = make_env(params)
     try:
@@ -440,5 +494,7 @@ def env_ramp_aware_ceiling(params: EnvParams, caps: Caps | None = None) -> tuple
         env.close()
     if not same:
         raise NmGymError("the planner's path or start differs from the env's")
-    return planner, ramp_aware_ceiling(params, caps, execute_ramp_free=False)
-
+    ceiling = ramp_aware_ceiling(
+        params, caps, execute_ramp_free=False, fit_iterations=fit_iterations, fit_rtol=fit_rtol, keep_excess=keep_excess
+    )
+    return planner, ceiling
