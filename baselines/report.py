@@ -33,6 +33,7 @@ The Markdown table is rendered from the rounded document, so it changes only wit
 
 from __future__ import annotations
 
+import functools
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -246,7 +247,7 @@ def reproduction_results(
         "fig3_nm1.png": (nm1, f"NM-1: qdot* = b det J, b = {b_nm1:.4g} (rad/s)/m$^3$ (same distance as CS-1)"),
     }
     for name, (ts, title) in titles.items():
-        out.figure(name, time_series_data(ts, title), lambda path, meta, ts=ts, title=title: _drawn(plot_time_series(ts, title, path, meta)))
+        out.figure(name, time_series_data(ts, title), functools.partial(_draw_time_series, ts, title))
     tips = {label: ts.tip_position_m for label, ts in (("CS-1", cs1), ("NM-1", nm1)) if ts.tip_position_m is not None}
     errors = dict(max_tracking_error_m)
     out.figure("path.png", path_data(circle, tips, errors), lambda path, meta: _drawn(plot_path(circle, tips, path, errors, meta)))
@@ -256,6 +257,11 @@ def reproduction_results(
         lambda path, meta: _drawn(plot_pareto(sweeps, shown_points, path, metadata=meta)),
     )
     return out
+
+
+def _draw_time_series(ts: TimeSeries, title: str, path: Path, meta: Mapping[str, str]) -> None:
+    """Draw Fig. 2 or 3 (:func:`plot_time_series`) into ``path`` with the PNG metadata ``meta``."""
+    plot_time_series(ts, title, path, meta)
 
 
 def _drawn(path: Path) -> None:

@@ -12,6 +12,8 @@ import argparse
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
+
 from nm_gym.baselines.time_optimal.caps import Caps
 from nm_gym.baselines.time_optimal.planner import TimeOptimal
 from nm_gym.baselines.time_optimal.policy import run_plan
@@ -58,7 +60,8 @@ def report(env_kwargs: Mapping[str, Any]) -> None:
                 ("torque", caps.joint_torque_nm, info["joint_peak_torques_nm"]),
             ):
                 if cap is not None:
-                    ratios.append(f"max {name}/cap {max(p / c for p, c in zip(peaks, cap, strict=True)):.4f}")
+                    caps_of_joints = np.asarray(cap, dtype=float).tolist()
+                    ratios.append(f"max {name}/cap {max(p / c for p, c in zip(peaks, caps_of_joints, strict=True)):.4f}")
             print(
                 f"    executed: distance_m {info['distance_m']:.4g}, peak_joint_speed_rad_s "
                 f"{info['peak_joint_speed_rad_s']:.4g} ({info['peak_joint_speed_joint']}), peak_joint_torque_nm "
