@@ -3,7 +3,7 @@
 # local virtual environment .venv, installs the project into it, then runs a job.
 #
 #   bash dev.sh main        # the study reproduced: python -m nm_gym.baselines.reproduce
-#   bash dev.sh test        # the test suite: python -m pytest (all of it, slow tests included)
+#   bash dev.sh test        # the test suite: python -m pytest -n auto (all of it, slow tests included)
 #   bash dev.sh test -m "not slow"   # the quick run
 #   bash dev.sh bench       # speed figure: python -m nm_gym.benchmark
 #   bash dev.sh typecheck   # mypy over nm_gym, nm_gym.baselines and nm_gym.train (.ci/typecheck)
@@ -27,7 +27,12 @@ fi
 stamp=.venv/.nm-gym-installed
 pins=()
 if [ -z "${NM_GYM_UNPINNED:-}" ] && [ -f constraints.txt ]; then
-  pins=(-c constraints.txt)
+  # The pins were frozen under Python 3.11 (numpy 2.4 needs 3.11+); older Pythons take the ranges.
+  if .venv/bin/python -c 'import sys; sys.exit(sys.version_info < (3, 11))'; then
+    pins=(-c constraints.txt)
+  else
+    echo "dev.sh: Python < 3.11: installing the newest releases pyproject.toml allows, not constraints.txt's pins" >&2
+  fi
 fi
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ dev.sh -nt "$stamp" ] || [ constraints.txt -nt "$stamp" ]; then
   .venv/bin/python -m pip install --quiet --upgrade pip
@@ -41,7 +46,9 @@ job="${1:-main}"
 case "$job" in
   main) exec .venv/bin/python -m nm_gym.baselines.reproduce "$@" ;;
   # tests/conftest.py picks an OpenGL backend that renders here (or none: rendering tests skip).
-  test) exec .venv/bin/python -m pytest "$@" ;;
+  # One worker per core (pytest-xdist), each test file on one worker (its module fixtures run once).
+  # NM_GYM_TEST_WORKERS=0 runs everything in this process.
+  test) exec .venv/bin/python -m pytest -n "${NM_GYM_TEST_WORKERS:-auto}" --dist loadfile "$@" ;;
   bench) exec .venv/bin/python -m nm_gym.benchmark "$@" ;;
   soak) exec .venv/bin/python -m nm_gym.soak "$@" ;;
   typecheck) exec bash .ci/typecheck "$@" ;;
