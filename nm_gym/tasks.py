@@ -1,6 +1,6 @@
 """Tasks: one tip path, start, timing and torque cap of the PA-10 env; a distribution of them; the held-out sets.
 
-A :class:`Task` fixes what varies between episodes of ``nm_gym/PA10PathTracking-v0``:
+A :class:`Task` fixes what varies between episodes of ``nm_gym/PA10PathFamily-v1``:
 the path's shape and size (``path_shape``, ``radius_m`` along ``x_a``, ``ellipse_ratio``
 of the semi-axis along ``y_a`` to ``radius_m``), its closest approach ``d`` to the shoulder
 singularity P (``singular_distance_m``; ``None``: the study's geometry, 0.0702 m), where
@@ -206,7 +206,7 @@ def _range(name: str, value: object, *, low: float = -math.inf) -> tuple[float, 
 class TaskDistribution:
     """The ranges tasks are drawn from (each field a ``(low, high)`` pair, uniform unless stated).
 
-    Defaults (the distribution of ``nm_gym/PA10PathTracking-v0`` and of the held-out sets):
+    Defaults (the distribution of ``nm_gym/PA10PathFamily-v1`` and of the held-out sets):
 
     | field | default | unit | how drawn |
     |---|---|---|---|
