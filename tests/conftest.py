@@ -18,6 +18,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import pytest
+from hide_libraries import write_sitecustomize
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
@@ -92,45 +93,6 @@ def gl_backend() -> str:
 
 
 # -- subprocesses with modules or shared libraries hidden -----------------------------------------------
-_SITECUSTOMIZE = '''\
-"""Hide modules and shared libraries from this interpreter, as if they were not installed."""
-import ctypes
-import ctypes.util
-import importlib.machinery
-import sys
-
-_MODULES = frozenset({modules!r})
-_LIBRARIES = tuple({libraries!r})  # lower-case substrings of library names
-
-
-class _HidingPathFinder(importlib.machinery.PathFinder):
-    @classmethod
-    def find_spec(cls, fullname, path=None, target=None):
-        if fullname.partition(".")[0] in _MODULES:
-            return None  # as for a module that is not installed: the import raises ModuleNotFoundError
-        return super().find_spec(fullname, path, target)
-
-
-sys.meta_path[:] = [_HidingPathFinder if f is importlib.machinery.PathFinder else f for f in sys.meta_path]
-
-
-def _hidden(name):
-    return name is not None and any(lib in str(name).lower() for lib in _LIBRARIES)
-
-
-_cdll_init = ctypes.CDLL.__init__
-
-
-def _cdll_init_hiding(self, name, *args, **kwargs):
-    if _hidden(name):
-        raise OSError(f"{{name}}: cannot open shared object file: No such file or directory")
-    _cdll_init(self, name, *args, **kwargs)
-
-
-ctypes.CDLL.__init__ = _cdll_init_hiding
-_find_library = ctypes.util.find_library
-ctypes.util.find_library = lambda name: None if _hidden(name) else _find_library(name)
-'''
 
 RunHidden = Callable[..., subprocess.CompletedProcess]
 # The child chooses its GL backend afresh and is not bound by CI's rendering requirement.
@@ -159,8 +121,7 @@ def run_hidden(tmp_path: Path) -> RunHidden:
     ) -> subprocess.CompletedProcess:
         site_dir = tmp_path / "hide"
         site_dir.mkdir(exist_ok=True)
-        code = _SITECUSTOMIZE.format(modules=sorted(modules), libraries=[lib.lower() for lib in libraries])
-        (site_dir / "sitecustomize.py").write_text(code)
+        write_sitecustomize(site_dir, modules=modules, libraries=libraries)
         child_env = {k: v for k, v in os.environ.items() if k not in _NOT_INHERITED}
         child_env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(site_dir), os.environ.get("PYTHONPATH")]))
         child_env.update(env or {})
