@@ -40,6 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import brentq
 
+from nm_gym.benchmark import single_env_workload
 from nm_gym.envs.circle_tracking import PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError
 from nm_gym.outputs import check_output_file, refuse_existing, write_results
@@ -373,20 +374,6 @@ def smooth_actions(steps: int = _ACTION_STEPS, seed: int = 0) -> NDArray[np.floa
     return np.clip(walk, -1.0, 1.0).astype(np.float32)
 
 
-def _workload(env: gym.Env, actions: NDArray[Any]) -> Callable[[], int]:
-    env.reset(seed=0)
-    k = [0]
-
-    def step() -> int:
-        _, _, terminated, truncated, _ = env.step(actions[k[0] % len(actions)])
-        k[0] += 1
-        if terminated or truncated:
-            env.reset()
-        return 1
-
-    return step
-
-
 def servo_workload(**env_kwargs: Any) -> Callable[[], int]:
     """One step of the servo env per call (``gym.make`` of the configurable id, ``dynamics="velocity_servo"``).
 
@@ -398,7 +385,7 @@ def servo_workload(**env_kwargs: Any) -> Callable[[], int]:
             sys.exit(benchmark.main(['--sizes', '1', '--memory', '0', '--no-plugins']))"
     """
     env = gym.make("nm_gym/PA10CircleTracking-v1", **{"dynamics": "velocity_servo", **env_kwargs})
-    return _workload(env, smooth_actions())
+    return single_env_workload(env, smooth_actions())
 
 
 def bench(steps: int = 2000, rounds: int = 7, env_kwargs: Mapping[str, Any] | None = None) -> dict[str, float]:
@@ -416,8 +403,8 @@ def bench(steps: int = 2000, rounds: int = 7, env_kwargs: Mapping[str, Any] | No
         raise NmGymError(f"the speed check steps {PUSHER_ID}: pip install 'nm-gym[bench]' ({exc})") from exc
     workloads = {
         "velocity_servo": servo_workload(**dict(env_kwargs or {})),
-        "kinematic": _workload(gym.make("nm_gym/PA10CircleTracking-v1"), smooth_actions()),
-        "pusher": _workload(
+        "kinematic": single_env_workload(gym.make("nm_gym/PA10CircleTracking-v1"), smooth_actions()),
+        "pusher": single_env_workload(
             pusher, np.random.default_rng(0).uniform(-2.0, 2.0, size=(_ACTION_STEPS, 7)).astype(np.float32)
         ),
     }

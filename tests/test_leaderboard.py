@@ -79,13 +79,17 @@ def test_a_learned_row_is_its_results_statistics_and_a_ratio_to_the_strongest_ro
     assert "not measured yet" in board.resolution(MATCHED_TORQUE_ID, tmp_path / "missing.json")
 
 
+def test_a_learned_rows_command_is_shown_without_its_run_directory() -> None:
+    recorded = "nm-gym experiment --algo ars --seeds 32-39 --out /some/machine/runs --ship matched_torque"
+    assert board.shown_command(recorded) == "nm-gym experiment --algo ars --seeds 32-39 --ship matched_torque"
+    assert board.shown_command("nm-gym experiment --algo ppo --out=/x/y --seeds 0-1") == "nm-gym experiment --algo ppo --seeds 0-1"
+    assert board.shown_command("nm-gym experiment --algo ppo --seeds 0-1") == "nm-gym experiment --algo ppo --seeds 0-1"
+
+
 def test_the_readme_leaderboard_is_the_commands_output() -> None:
     """The README's section is pasted from ``nm-gym leaderboard``; both come from the same shipped JSON, so they agree to the character."""
     text = README.read_text()
-    if START not in text or END not in text:
-        pytest.skip(
-            f"README.md has no leaderboard section yet: paste `nm-gym leaderboard` between {START!r} and {END!r}"
-        )
+    assert START in text and END in text, f"README.md's leaderboard goes between {START!r} and {END!r}"
     section = text.split(START, 1)[1].split(END, 1)[0]
     section = re.sub(r"^```[a-z]*\n|```\n?$", "", section.strip() + "\n", flags=re.MULTILINE)
     assert section.strip() == board.leaderboard().strip()

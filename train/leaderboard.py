@@ -18,6 +18,7 @@ every machine: the same JSON, the same formatting.
 from __future__ import annotations
 
 import argparse
+import re
 import statistics
 import sys
 from collections.abc import Mapping, Sequence
@@ -126,6 +127,15 @@ def _ci(stat: Mapping[str, Any], key: str = "iqm", scale: float = 1.0) -> str:
     return f"{stat[key] / scale:.3f} [{stat['ci'][0] / scale:.3f}, {stat['ci'][1] / scale:.3f}]"
 
 
+def shown_command(command: str) -> str:
+    """A shipped set's recorded command as the table shows it: without ``--out DIR``.
+
+    Where the runs were written does not change them, and the directory is a path of the
+    machine that ran them; every other argument stays.
+    """
+    return re.sub(r" --out(?:=| )\S+", "", command)
+
+
 def learned_rows(env_id: str, best: float | None, agents_dir: Path) -> tuple[list[Row], list[str]]:
     """The learned rows of a benchmark from the shipped results, and a note for each expected set that is missing."""
     rows, notes = [], []
@@ -143,7 +153,7 @@ def learned_rows(env_id: str, best: float | None, agents_dir: Path) -> tuple[lis
                 f"{kept}/{n_seeds * n_tasks}",
                 str(n_seeds),
                 ratio,
-                doc["command"],
+                shown_command(doc["command"]),
                 float(stats["score"]["iqm"]),
             )
         )
