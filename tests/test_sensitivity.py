@@ -70,13 +70,11 @@ def test_every_shipped_seed_reruns_to_its_row_within_its_measured_sensitivity(en
     machine and versions: exact. The family reruns its default seed only (24 tasks).
     """
     sets = _shipped(env_id)
-    if not sets:
-        pytest.skip(f"no shipped agent set of {env_id} yet (nm-gym experiment --ship creates it)")
+    assert sets, f"no shipped agent set of {env_id} (nm-gym experiment --ship creates it)"
     measured = load_sensitivity()
-    if measured is None or env_id not in measured["summary"]:
-        pytest.skip(
-            f"no measured sensitivity of {env_id} in {sensitivity.SENSITIVITY_FILE} (nm-gym sensitivity --out it)"
-        )
+    assert measured is not None and env_id in measured["summary"], (
+        f"no measured sensitivity of {env_id} in {sensitivity.SENSITIVITY_FILE} (nm-gym sensitivity --out it)"
+    )
     for name, doc in sets:
         group = measured["summary"][env_id].get(f"agents:{name}")
         assert group is not None, f"the sensitivity file has not measured train/agents/{name}: rerun nm-gym sensitivity"

@@ -181,7 +181,9 @@ def resolution(env_id: str, path: Path) -> str:
         f"Resolution: under start perturbations of {doc['noise_deg']:g} deg ({doc['k']} per run and task: a change the size of a "
         f"cross-machine rounding difference, amplified by the episode's clips, rate limits and end conditions) "
         + "; ".join(parts)
-        + f"; {changed} perturbed episode(s) changed their end. Rows closer than that are ties (`{doc['command']}`)."
+        + f"; {changed} perturbed episode(s) changed their end. Rows closer than that are ties "
+        # The command that writes the shipped file (the file records the command as it ran, paths and all).
+        + f"(`nm-gym sensitivity --out {SHIPPED_SENSITIVITY}`)."
     )
 
 
