@@ -53,6 +53,7 @@ import nm_gym
 from nm_gym.benchmarks import CONFIGURABLE_ENV_ID
 from nm_gym.errors import NmGymError
 from nm_gym.outputs import check_output_file, refuse_existing, write_results
+from nm_gym.rollout import single_env_workload
 
 nm_gym.require_extra("bench", __name__)  # Gymnasium's Pusher-v5 and Reacher-v5 need imageio
 
@@ -151,21 +152,6 @@ def smooth_actions(num_envs: int, steps: int = _ACTION_STEPS, seed: int = 0) -> 
     rng = np.random.default_rng(seed)
     walk = _ACTION_START + np.cumsum(rng.normal(0.0, _ACTION_WALK, size=(steps, num_envs, 1)), axis=0)
     return np.clip(walk, -1.0, 1.0).astype(np.float32)
-
-
-def single_env_workload(env: gym.Env, actions: NDArray[Any]) -> Workload:
-    """One step of a single env per call, from a cycle of pre-drawn ``actions`` (steps, ...); resets at an episode's end."""
-    env.reset(seed=0)
-    k = [0]
-
-    def step() -> int:
-        _, _, terminated, truncated, _ = env.step(actions[k[0] % len(actions)])
-        k[0] += 1
-        if terminated or truncated:
-            env.reset()
-        return 1
-
-    return step
 
 
 def vector_env_workload(envs: gym.vector.VectorEnv, actions: NDArray[Any]) -> Workload:

@@ -40,14 +40,13 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import brentq
 
-from nm_gym.benchmark import single_env_workload
 from nm_gym.envs.circle_tracking import PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError
 from nm_gym.outputs import check_output_file, refuse_existing, write_results
 from nm_gym.params import DYNAMICS_MODES, EnvParams
 from nm_gym.physics import PhysicsTracker
 from nm_gym.policies import ConstantSpeed, NaturalMotion
-from nm_gym.rollout import Policy, parse_env_kwargs
+from nm_gym.rollout import Policy, parse_env_kwargs, single_env_workload
 
 # CS-1's constant path rate (rad/s), the study's Table 1 (nm_gym.benchmarks.STUDY_CS_RATE_RAD_S).
 CS1_RATE_RAD_S = 0.279

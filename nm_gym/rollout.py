@@ -8,7 +8,7 @@ come from ``info`` at reset and after every step, which is what the figures plot
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
@@ -269,3 +269,18 @@ def rollout(
             recorder.add(info)
     metrics = EpisodeMetrics.from_info(info, n_steps, terminated, truncated)
     return Episode(metrics, recorder.series() if recorder is not None else None)
+
+
+def single_env_workload(env: gym.Env, actions: NDArray[Any]) -> Callable[[], int]:
+    """A timing workload (``nm-gym bench``, ``nm_gym.physics_study``): one step of a single env per call, from a cycle of pre-drawn ``actions`` (steps, ...); resets at an episode's end."""
+    env.reset(seed=0)
+    k = [0]
+
+    def step() -> int:
+        _, _, terminated, truncated, _ = env.step(actions[k[0] % len(actions)])
+        k[0] += 1
+        if terminated or truncated:
+            env.reset()
+        return 1
+
+    return step

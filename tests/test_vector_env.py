@@ -38,7 +38,7 @@ import numpy as np
 import pytest
 from gymnasium.envs.registration import registry
 from gymnasium.utils.env_checker import data_equivalence
-from gymnasium.vector import AutoresetMode, SyncVectorEnv
+from gymnasium.vector import SyncVectorEnv
 from gymnasium.vector.utils import batch_space
 
 from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, LIMIT_FLAGS, OBSERVATION_FIELDS, PA10CircleTrackingEnv
@@ -46,6 +46,11 @@ from nm_gym.envs.path_tracking import OBSERVATION_FIELDS as FAMILY_OBSERVATION_F
 from nm_gym.errors import NmGymError
 from nm_gym.params import EnvParams
 from nm_gym.vector import PA10CircleTrackingVectorEnv, SubEnvTask, make_vector_env, sub_env_info
+
+try:  # Gymnasium >= 1.1 names the autoreset mode in the vector env's metadata
+    from gymnasium.vector import AutoresetMode
+except ImportError:  # Gymnasium 1.0
+    AutoresetMode = None
 
 RTOL = 1e-9
 # Absolute floors (module docstring), by the quantity's unit.
@@ -356,7 +361,10 @@ def test_autoreset_across_episode_ends_with_perturbed_starts_matches(accelerator
     resets = np.array([~info["_reward_distance"] if "reward_distance" in info else np.ones(3, bool) for info in infos])
     assert (resets.sum(0) >= 2).all()  # every sub-env ran at least three episodes
     assert any(0 < r.sum() < 3 for r in resets)  # and some resets came while other sub-envs stepped on
-    assert vec.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+    if AutoresetMode is None:  # Gymnasium 1.0 (.ci/lowest) has this mode only, and no name for it
+        assert "autoreset_mode" not in vec.metadata
+    else:
+        assert vec.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
 
 
 @pytest.mark.parametrize(("mode", "command"), [("dls", 0.3), ("adjugate", 30.0)])
