@@ -548,6 +548,7 @@ def test_returned_data_is_not_reused() -> None:
     assert obs2[0, 0] != 0.0 and vec.sub_env_snapshot(0)["tracker"]["time_s"] == pytest.approx(0.1)
 
 
+@pytest.mark.skipif(AutoresetMode is None, reason="Gymnasium 1.0's SyncVectorEnv (the reference) has no reset_mask: it resets every sub-env")
 def test_reset_mask_resets_only_those_sub_envs() -> None:
     vec, ref = PA10CircleTrackingVectorEnv(3, **SHORT), sync_env(3, **SHORT)
     compare(-1, vec.reset(seed=0), ref.reset(seed=0))
