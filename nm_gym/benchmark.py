@@ -36,10 +36,8 @@ import importlib.metadata
 import importlib.util
 import json
 import math
-import statistics
 import subprocess
 import sys
-import time
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -53,12 +51,9 @@ import nm_gym
 from nm_gym.benchmarks import CONFIGURABLE_ENV_ID
 from nm_gym.errors import NmGymError
 from nm_gym.outputs import check_output_file, refuse_existing, write_results
-from nm_gym.rollout import single_env_workload
+from nm_gym.timing import ACTION_STEPS, Workload, median_rates, single_env_workload, smooth_actions
 
 nm_gym.require_extra("bench", __name__)  # Gymnasium's Pusher-v5 and Reacher-v5 need imageio
-
-# One unit of a configuration's work (a step call, a training step); returns the sub-env steps it took.
-Workload = Callable[[], int]
 
 DEFAULT_SIZES: tuple[int, ...] = (1, 8, 64, 256)
 GYM_MUJOCO_IDS: tuple[str, ...] = ("Pusher-v5", "Reacher-v5")
@@ -74,10 +69,6 @@ MAX_NUM_ENVS = 4096
 MAX_SIZES = 8
 # Significant digits of the --json file's floats (timings: three are already more than they hold).
 BENCH_FILE_DIGITS = 4
-# The random walk of our envs' actions: its step in the normalised action, and its start.
-_ACTION_WALK = 0.025
-_ACTION_START = -0.8
-_ACTION_STEPS = 512  # pre-drawn steps, reused cyclically
 
 _WORKLOADS: dict[str, tuple[int, Callable[[], Workload]]] = {}
 
@@ -147,13 +138,6 @@ class Row:
 
 
 # -- the configurations ---------------------------------------------------------------------------
-def smooth_actions(num_envs: int, steps: int = _ACTION_STEPS, seed: int = 0) -> NDArray[np.float32]:
-    """(steps, num_envs, 1) actions: independent random walks in [-1, 1] from -0.8 (float32)."""
-    rng = np.random.default_rng(seed)
-    walk = _ACTION_START + np.cumsum(rng.normal(0.0, _ACTION_WALK, size=(steps, num_envs, 1)), axis=0)
-    return np.clip(walk, -1.0, 1.0).astype(np.float32)
-
-
 def vector_env_workload(envs: gym.vector.VectorEnv, actions: NDArray[Any]) -> Workload:
     """One step of a vector env per call (``num_envs`` sub-env steps; it autoresets by itself)."""
     envs.reset(seed=0)
@@ -167,7 +151,7 @@ def vector_env_workload(envs: gym.vector.VectorEnv, actions: NDArray[Any]) -> Wo
     return step
 
 
-def _random_actions(space: gym.Space, steps: int = _ACTION_STEPS) -> NDArray[Any]:
+def _random_actions(space: gym.Space, steps: int = ACTION_STEPS) -> NDArray[Any]:
     space.seed(0)
     return np.stack([space.sample() for _ in range(steps)])
 
@@ -214,16 +198,6 @@ def _gym_sync_factory(env_id: str, n: int) -> Callable[[], Workload]:
 
 
 # -- timing -------------------------------------------------------------------------------------------
-def _cpu_rate(work: Workload, steps: int) -> float:
-    """Sub-env steps per CPU second over at least ``steps`` steps of ``work`` (at least one call)."""
-    done = 0
-    start = time.process_time()
-    while done < steps:
-        done += work()
-    elapsed = time.process_time() - start
-    return done / max(elapsed, 1e-9)
-
-
 def measure(
     configs: dict[str, tuple[int, Callable[[], Workload]]],
     *,
@@ -242,13 +216,7 @@ def measure(
         for name, (_, factory) in configs.items():
             works[name] = factory()
             works[name]()
-    rates: dict[str, list[float]] = {name: [] for name in works}
-    for r in range(rounds):
-        for name, work in works.items():
-            rates[name].append(_cpu_rate(work, steps))
-        if progress is not None:
-            progress(f"round {r + 1}/{rounds} done")
-    medians = {name: statistics.median(values) for name, values in rates.items()}
+    medians = median_rates(works, steps=steps, rounds=rounds, progress=progress)
     reference = next(iter(medians.values()))
     return [
         Row(name.split("|")[0], configs[name][0], rate, 1e6 / rate, rate / reference) for name, rate in medians.items()

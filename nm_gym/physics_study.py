@@ -28,9 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import statistics
 import sys
-import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -40,13 +38,14 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import brentq
 
-from nm_gym.envs.circle_tracking import PA10CircleTrackingEnv
+from nm_gym.envs.circle_tracking import LIMIT_FLAGS, PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError
 from nm_gym.outputs import check_output_file, refuse_existing, write_results
 from nm_gym.params import DYNAMICS_MODES, EnvParams
 from nm_gym.physics import PhysicsTracker
 from nm_gym.policies import ConstantSpeed, NaturalMotion
-from nm_gym.rollout import Policy, parse_env_kwargs, single_env_workload
+from nm_gym.rollout import Policy, parse_env_kwargs, rollout
+from nm_gym.timing import ACTION_STEPS, median_rates, single_env_workload, smooth_actions
 
 # CS-1's constant path rate (rad/s), the study's Table 1 (nm_gym.benchmarks.STUDY_CS_RATE_RAD_S).
 CS1_RATE_RAD_S = 0.279
@@ -59,8 +58,6 @@ NM_GAIN_XTOL = 1e-9
 NEAR_P_WRIST_DISTANCE_M = 0.12
 # Significant digits of the --json file's floats.
 STUDY_FILE_DIGITS = 6
-# The speed check: smooth random-walk actions as nm-gym bench gives our envs (its step and start).
-_ACTION_WALK, _ACTION_START, _ACTION_STEPS = 0.025, -0.8, 512
 PUSHER_ID = "Pusher-v5"
 
 
@@ -157,31 +154,22 @@ def run_case(
     """
     params = env_kwargs if isinstance(env_kwargs, EnvParams) else EnvParams.from_kwargs(dict(env_kwargs or {}))
     env = PA10CircleTrackingEnv.from_params(params)
-    obs, info = env.reset(seed=seed)
-    rows = [info]
+    rows: list[dict[str, Any]] = []
     chunks: list[tuple[NDArray[np.float64], ...]] = []
-    tracker = env.tracker
-    physics = isinstance(tracker, PhysicsTracker)
-    terminated = truncated = False
-    steps = 0
-    while not (terminated or truncated):
-        action, _ = policy.predict(obs, None, np.array([steps == 0]), deterministic=True)
-        obs, _, terminated, truncated, info = env.step(action)
-        steps += 1
+    physics = params.dynamics != "kinematic"
+
+    def record(info: dict[str, Any]) -> None:
         rows.append(info)
-        if dense and physics:
-            samples = tracker.interval_samples()  # type: ignore[union-attr]
-            if samples is not None:
-                gravity = np.array([tracker.gravity_torque_nm(q) for q in samples.q_rad[1:]])  # type: ignore[union-attr]
-                chunks.append(
-                    (
-                        samples.time_s[1:],
-                        samples.qdot_rad_s[1:],
-                        samples.tau_nm[1:],
-                        gravity,
-                        samples.tracking_error_m[1:],
-                    )
-                )
+        tracker = env.tracker  # the reset's (a physics mode's PhysicsTracker)
+        samples = tracker.interval_samples() if dense and isinstance(tracker, PhysicsTracker) and len(rows) > 1 else None
+        if samples is not None:
+            gravity = np.array([tracker.gravity_torque_nm(q) for q in samples.q_rad[1:]])
+            chunks.append(
+                (samples.time_s[1:], samples.qdot_rad_s[1:], samples.tau_nm[1:], gravity, samples.tracking_error_m[1:])
+            )
+
+    episode = rollout(env, policy, seed=seed, on_info=record)
+    info, steps, terminated = rows[-1], episode.metrics.n_steps, episode.metrics.terminated
     env.close()
     series = CaseSeries(
         time_s=np.array([r["time_s"] for r in rows]),
@@ -218,14 +206,8 @@ def run_case(
     return CaseResult(params.dynamics, figures, series, dense_series)
 
 
-_END_FLAGS = (
-    "singular",
-    "joint_speed_limit",
-    "joint_torque_limit",
-    "joint_position_limit",
-    "tracking_error_limit",
-    "physics_unstable",
-)
+# The ends of an episode before its duration: the env's limit flags and the physics modes' instability.
+_END_FLAGS = (*LIMIT_FLAGS, "physics_unstable")
 
 
 def study_env_kwargs(dynamics: str, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
@@ -366,13 +348,6 @@ def format_report(report: Mapping[str, Any]) -> str:
 
 
 # -- the speed check -------------------------------------------------------------------------------
-def smooth_actions(steps: int = _ACTION_STEPS, seed: int = 0) -> NDArray[np.float32]:
-    """(steps, 1) actions: a random walk in [-1, 1] from -0.8, as ``nm-gym bench`` gives the single env (float32)."""
-    rng = np.random.default_rng(seed)
-    walk = _ACTION_START + np.cumsum(rng.normal(0.0, _ACTION_WALK, size=(steps, 1)), axis=0)
-    return np.clip(walk, -1.0, 1.0).astype(np.float32)
-
-
 def servo_workload(**env_kwargs: Any) -> Callable[[], int]:
     """One step of the servo env per call (``gym.make`` of the configurable id, ``dynamics="velocity_servo"``).
 
@@ -384,7 +359,7 @@ def servo_workload(**env_kwargs: Any) -> Callable[[], int]:
             sys.exit(benchmark.main(['--sizes', '1', '--memory', '0', '--no-plugins']))"
     """
     env = gym.make("nm_gym/PA10CircleTracking-v1", **{"dynamics": "velocity_servo", **env_kwargs})
-    return single_env_workload(env, smooth_actions())
+    return single_env_workload(env, smooth_actions(1)[:, 0])
 
 
 def bench(steps: int = 2000, rounds: int = 7, env_kwargs: Mapping[str, Any] | None = None) -> dict[str, float]:
@@ -402,21 +377,14 @@ def bench(steps: int = 2000, rounds: int = 7, env_kwargs: Mapping[str, Any] | No
         raise NmGymError(f"the speed check steps {PUSHER_ID}: pip install 'nm-gym[bench]' ({exc})") from exc
     workloads = {
         "velocity_servo": servo_workload(**dict(env_kwargs or {})),
-        "kinematic": single_env_workload(gym.make("nm_gym/PA10CircleTracking-v1"), smooth_actions()),
+        "kinematic": single_env_workload(gym.make("nm_gym/PA10CircleTracking-v1"), smooth_actions(1)[:, 0]),
         "pusher": single_env_workload(
-            pusher, np.random.default_rng(0).uniform(-2.0, 2.0, size=(_ACTION_STEPS, 7)).astype(np.float32)
+            pusher, np.random.default_rng(0).uniform(-2.0, 2.0, size=(ACTION_STEPS, 7)).astype(np.float32)
         ),
     }
-    rates: dict[str, list[float]] = {name: [] for name in workloads}
     for work in workloads.values():
         work()  # warm up
-    for _ in range(rounds):
-        for name, work in workloads.items():
-            start = time.process_time()
-            for _ in range(steps):
-                work()
-            rates[name].append(steps / max(time.process_time() - start, 1e-9))
-    out = {name: statistics.median(values) for name, values in rates.items()}
+    out = median_rates(workloads, steps=steps, rounds=rounds)
     out["servo_over_pusher"] = out["velocity_servo"] / out["pusher"]
     return out
 

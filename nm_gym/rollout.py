@@ -234,6 +234,7 @@ def rollout(
     record_tip: bool = False,
     seed: int | None = None,
     options: dict[str, Any] | None = None,
+    on_info: Callable[[dict[str, Any]], None] | None = None,
 ) -> Episode:
     """Run one episode of ``policy`` (deterministic actions) from ``env.reset(seed=seed, options=options)``.
 
@@ -250,6 +251,8 @@ def rollout(
             path figure; implies ``record_series``.
         seed: passed to ``env.reset``.
         options: passed to ``env.reset`` (e.g. ``{"task_index": i}`` of the task family).
+        on_info: called with the reset's info and every step's, in order (what a caller
+            records beyond the time series; the env's state is that info's moment).
 
     Returns:
         The episode's metrics and, if asked, its time series.
@@ -259,6 +262,8 @@ def rollout(
     obs, info = env.reset(seed=seed, options=options)
     if recorder is not None:
         recorder.add(info)
+    if on_info is not None:
+        on_info(info)
     n_steps, terminated, truncated = 0, False, False
     state: Any = None
     while not (terminated or truncated):
@@ -267,20 +272,8 @@ def rollout(
         n_steps += 1
         if recorder is not None:
             recorder.add(info)
+        if on_info is not None:
+            on_info(info)
     metrics = EpisodeMetrics.from_info(info, n_steps, terminated, truncated)
     return Episode(metrics, recorder.series() if recorder is not None else None)
 
-
-def single_env_workload(env: gym.Env, actions: NDArray[Any]) -> Callable[[], int]:
-    """A timing workload (``nm-gym bench``, ``nm_gym.physics_study``): one step of a single env per call, from a cycle of pre-drawn ``actions`` (steps, ...); resets at an episode's end."""
-    env.reset(seed=0)
-    k = [0]
-
-    def step() -> int:
-        _, _, terminated, truncated, _ = env.step(actions[k[0] % len(actions)])
-        k[0] += 1
-        if terminated or truncated:
-            env.reset()
-        return 1
-
-    return step
