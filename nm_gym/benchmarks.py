@@ -113,16 +113,25 @@ def make_matched_torque(**kwargs: Any) -> PA10CircleTrackingEnv:
 
     ``gym.make`` passes the registered kwargs (:func:`matched_torque_kwargs`) with the
     caller's on top. Any change other than rendering makes it another task: the env is
-    built as asked, without a score (a warning says so).
+    built as asked, without a score (a warning says so; :func:`matched_torque_params`).
+    """
+    return PA10CircleTrackingEnv.from_params(matched_torque_params(**kwargs))
+
+
+def matched_torque_params(**kwargs: Any) -> EnvParams:
+    """The settings ``nm_gym/PA10MatchedTorque-v1`` makes of its keyword arguments (the registered ones and the caller's).
+
+    A change other than rendering is another task: its settings have no score ceiling, and
+    a warning says so. The single env's and the vector env's entry points both build from these.
     """
     benchmark = matched_torque_kwargs()
     changed = sorted(k for k, v in kwargs.items() if k not in RENDER_ARGUMENTS and benchmark.get(k, _DEFAULTS.get(k)) != v)
     if changed and "score_ceiling_m" not in changed:
         warnings.warn(
-            f"{MATCHED_TORQUE_ID} with {changed} changed is not the benchmark task: no score is reported", stacklevel=2
+            f"{MATCHED_TORQUE_ID} with {changed} changed is not the benchmark task: no score is reported", stacklevel=3
         )
         kwargs = {**kwargs, "score_ceiling_m": None}
-    return PA10CircleTrackingEnv.from_params(EnvParams.from_kwargs(kwargs))
+    return EnvParams.from_kwargs(kwargs)
 
 
 _DEFAULTS = EnvParams().to_kwargs()

@@ -49,7 +49,7 @@ from gymnasium.vector import VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import ArrayLike, NDArray
 
-from nm_gym.benchmarks import make_matched_torque
+from nm_gym.benchmarks import matched_torque_params
 from nm_gym.envs.circle_tracking import (
     DET_J_SCALE_M3,
     LIMIT_FLAGS,
@@ -803,8 +803,4 @@ def make_matched_torque_vector_env(
     the benchmark task, or, when an argument other than rendering changes it, that other
     task without a score (the same warning says so).
     """
-    single = make_matched_torque(**kwargs)
-    try:
-        return PA10CircleTrackingVectorEnv.from_params(num_envs, single.params, accelerator=accelerator)
-    finally:
-        single.close()
+    return PA10CircleTrackingVectorEnv.from_params(num_envs, matched_torque_params(**kwargs), accelerator=accelerator)
