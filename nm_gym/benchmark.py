@@ -52,6 +52,7 @@ from nm_gym.benchmarks import CONFIGURABLE_ENV_ID
 from nm_gym.errors import NmGymError
 from nm_gym.outputs import check_output_file, refuse_existing, write_results
 from nm_gym.timing import ACTION_STEPS, Workload, median_rates, single_env_workload, smooth_actions
+from nm_gym.vector import default_accelerator
 
 nm_gym.require_extra("bench", __name__)  # Gymnasium's Pusher-v5 and Reacher-v5 need imageio
 
@@ -330,7 +331,7 @@ def _bounded_int(name: str, lo: int, hi: int) -> Callable[[str], int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    have_numba = importlib.util.find_spec("numba") is not None
+    have_numba = default_accelerator() == "numba"
     parser = argparse.ArgumentParser(prog="nm-gym bench", description=__doc__.splitlines()[0])
     parser.add_argument(
         "--steps",
@@ -378,7 +379,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     accelerators = list(dict.fromkeys(args.accelerators))
     if len(sizes) > MAX_SIZES:
         parser.error(f"--sizes takes at most {MAX_SIZES} batch sizes, got {len(sizes)}")
-    if "numba" in accelerators and importlib.util.find_spec("numba") is None:
+    if "numba" in accelerators and default_accelerator() != "numba":
         parser.error("--accelerators numba needs numba: pip install 'nm-gym[fast]'")
     try:
         if args.json:

@@ -43,7 +43,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
-from nm_gym import MissingExtraError, missing_modules, references
+from nm_gym import MissingExtraError, references
 from nm_gym.benchmarks import BENCHMARK_IDS, MATCHED_TORQUE_ID, PATH_FAMILY_ID, STUDY_CS_RATE_RAD_S
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 from nm_gym.errors import NmGymError
@@ -51,7 +51,7 @@ from nm_gym.outputs import check_output_file, refuse_existing, write_results
 from nm_gym.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower, PhaseModulatedNMPower
 from nm_gym.rollout import EpisodeMetrics, Policy, rollout
 from nm_gym.tasks import TASK_SETS
-from nm_gym.vector import sub_env_info
+from nm_gym.vector import default_accelerator, sub_env_info
 
 SCRIPTED_POLICIES: tuple[str, ...] = ("cs", "nm3", "nm-p*", "power-law", "search")
 # Significant digits of a score file's floats: far above the episode-to-episode noise of
@@ -302,7 +302,7 @@ def rollout_tasks_batched(
             )
         return None
     if accelerator == "auto":
-        accelerator = "numpy" if missing_modules("fast") else "numba"
+        accelerator = default_accelerator()
     envs = gym.make_vec(
         env_id, num_envs=n, vectorization_mode="vector_entry_point", task_set=task_set, accelerator=accelerator
     )

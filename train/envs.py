@@ -39,6 +39,7 @@ from nm_gym.train.config import ARSConfig, TrainConfig
 from nm_gym.train.lagrangian import BatchPeakTorqueCost, PeakTorqueCost
 from nm_gym.train.residual import ObservationFeatures, ResidualLaw, resolve_base
 from nm_gym.train.vec_env import NOT_THE_BENCHMARK, AgentVecEnv, has_native_vector_env, make_native_vector_env
+from nm_gym.vector import default_accelerator
 
 # Episode figures and limit flags the Monitor records (env info keys).
 INFO_KEYWORDS: tuple[str, ...] = (*EPISODE_METRICS, *LIMIT_FLAGS)
@@ -56,11 +57,6 @@ def training_env_kwargs(config: TrainConfig) -> dict[str, Any]:
         "limit_mode": "cost",
         "joint_speed_limits": [float(config.cost_cap_fraction * v) for v in JOINT_SPEED_LIMITS_RAD_S],
     }
-
-
-def default_accelerator() -> str:
-    """``"numba"`` where the ``fast`` extra is installed, else ``"numpy"`` (the native vector env's step)."""
-    return "numpy" if nm_gym.missing_modules("fast") else "numba"
 
 
 def resolve_vec_env(config: TrainConfig) -> TrainConfig:

@@ -28,7 +28,7 @@ from nm_gym.vector.env import (
 from nm_gym.vector.family import PA10PathFamilyVectorEnv, make_path_family_vector_env
 from nm_gym.vector.kinematics import BatchKinematics
 from nm_gym.vector.paths import BatchPaths
-from nm_gym.vector.tracker import BatchTracker
+from nm_gym.vector.tracker import BatchTracker, default_accelerator
 
 __all__ = [
     "BatchKinematics",
@@ -37,6 +37,7 @@ __all__ = [
     "PA10CircleTrackingVectorEnv",
     "PA10PathFamilyVectorEnv",
     "SubEnvTask",
+    "default_accelerator",
     "make_matched_torque_vector_env",
     "make_path_family_vector_env",
     "make_vector_env",

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+import nm_gym
 from nm_gym.errors import NmGymError
 from nm_gym.ik import _ADJ_STEP_FRACTION, _EXTRAPOLATION_WEIGHTS, adjugates, check_mode
 from nm_gym.tracking import STEP_DISPLACEMENT_FACTOR, STEP_ERROR_LIMIT_RAD, SingularityError
@@ -38,6 +39,12 @@ BatchRateFunction = Callable[[FloatArray], tuple[FloatArray, FloatArray]]
 SOLVERS: tuple[str, ...] = ("auto", "general")
 # How the exact law's step runs: numpy arrays (the default) or the compiled kernel (needs numba).
 ACCELERATORS: tuple[str, ...] = ("numpy", "numba")
+
+
+def default_accelerator() -> str:
+    """What an ``"auto"`` accelerator is here: ``"numba"`` where the ``fast`` extra is installed, else ``"numpy"``."""
+    return "numpy" if nm_gym.missing_modules("fast") else "numba"
+
 
 # The per-sub-env state: the latest sample (PathTracker's attributes) and the running metrics.
 _STATE_FIELDS: tuple[str, ...] = (
