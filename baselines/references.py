@@ -90,7 +90,7 @@ from nm_gym.benchmarks import (
     matched_torque_cap_nm,
 )
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS, PA10CircleTrackingEnv
-from nm_gym.errors import NmGymError
+from nm_gym.errors import NmGymError, int_argument
 from nm_gym.outputs import (
     atomic_write_text,
     check_output_dir,
@@ -861,19 +861,6 @@ def format_summary(docs: Mapping[str, Mapping[str, Any]]) -> str:
 
 
 # -- the command line ----------------------------------------------------------------------------
-def _bounded_int(low: int, high: int) -> Callable[[str], int]:
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be an integer in [{low}, {high}], got {text!r}") from None
-        if not low <= value <= high:
-            raise argparse.ArgumentTypeError(f"must be an integer in [{low}, {high}], got {text!r}")
-        return value
-
-    return parse
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The command's argument parser."""
     d = ReferenceSettings()
@@ -889,10 +876,10 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help=f"resume cache of the computed parts (default: OUT/{DEFAULT_CACHE_NAME}, deleted once the documents are written; a named one is kept)",
     )
-    parser.add_argument("--jobs", type=_bounded_int(1, cpus), default=1, help=f"worker processes (1 to {cpus}, default 1)")
+    parser.add_argument("--jobs", type=int_argument("--jobs", 1, cpus), default=1, help=f"worker processes (1 to {cpus}, default 1)")
     parser.add_argument(
         "--search-budget",
-        type=_bounded_int(d.search_population, MAX_SEARCH_BUDGET),
+        type=int_argument("--search-budget", d.search_population, MAX_SEARCH_BUDGET),
         default=d.search_budget,
         help=f"the matched-torque task's black-box search's episodes ({d.search_population} to {MAX_SEARCH_BUDGET}, default {d.search_budget}: about 5 minutes)",
     )

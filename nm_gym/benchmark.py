@@ -49,7 +49,7 @@ from numpy.typing import NDArray
 
 import nm_gym
 from nm_gym.benchmarks import CONFIGURABLE_ENV_ID
-from nm_gym.errors import NmGymError
+from nm_gym.errors import NmGymError, int_argument
 from nm_gym.outputs import check_output_file, refuse_existing, write_results
 from nm_gym.timing import ACTION_STEPS, Workload, median_rates, single_env_workload, smooth_actions
 from nm_gym.vector import default_accelerator
@@ -317,37 +317,24 @@ def format_memory(memory: dict[str, dict[str, Any]]) -> list[str]:
     return lines
 
 
-def _bounded_int(name: str, lo: int, hi: int) -> Callable[[str], int]:
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
-        if not lo <= value <= hi:
-            raise argparse.ArgumentTypeError(f"{name} must lie in [{lo}, {hi}], got {value}")
-        return value
-
-    return parse
-
-
 def build_parser() -> argparse.ArgumentParser:
     have_numba = default_accelerator() == "numba"
     parser = argparse.ArgumentParser(prog="nm-gym bench", description=__doc__.splitlines()[0])
     parser.add_argument(
         "--steps",
-        type=_bounded_int("--steps", 1, MAX_STEPS),
+        type=int_argument("--steps", 1, MAX_STEPS),
         default=4096,
         help=f"sub-env steps per configuration per round (default 4096, at most {MAX_STEPS})",
     )
     parser.add_argument(
         "--rounds",
-        type=_bounded_int("--rounds", 1, MAX_ROUNDS),
+        type=int_argument("--rounds", 1, MAX_ROUNDS),
         default=5,
         help=f"interleaved rounds, the median reported (default 5, at most {MAX_ROUNDS})",
     )
     parser.add_argument(
         "--sizes",
-        type=_bounded_int("--sizes", 1, MAX_NUM_ENVS),
+        type=int_argument("--sizes", 1, MAX_NUM_ENVS),
         nargs="+",
         default=list(DEFAULT_SIZES),
         help=f"batch sizes N (default {' '.join(map(str, DEFAULT_SIZES))}; at most {MAX_SIZES} sizes, each at most {MAX_NUM_ENVS})",
@@ -361,7 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--memory",
-        type=_bounded_int("--memory", 0, MAX_NUM_ENVS),
+        type=int_argument("--memory", 0, MAX_NUM_ENVS),
         default=256,
         help="N of the batch whose resident memory to measure in a fresh interpreter (default 256; 0: skip)",
     )

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import argparse
 import math
 import numbers
+from collections.abc import Callable
 
 import numpy as np
 
@@ -69,3 +71,18 @@ def check_int_in(name: str, value: object, lo: int, hi: int) -> int:
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or not lo <= int(value) <= hi:
         raise NmGymError(f"{name} must be an integer in [{lo}, {hi}], got {value!r} ({type(value).__name__})")
     return int(value)
+
+
+def int_argument(name: str, lo: int, hi: int) -> Callable[[str], int]:
+    """An argparse ``type`` for the option ``name``: an integer in ``[lo, hi]``, else argparse's error naming the value."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"{name} must lie in [{lo}, {hi}], got {value}")
+        return value
+
+    return parse
