@@ -360,9 +360,10 @@ class ResidualLaw:
             for i in rows:
                 self.gain[i] = self.fraction * task_nm_power_gain(self.task_of_observation(obs[i]), self.p)
 
-    def target_log_gain(self, action: float) -> float:
-        """The target of ``l`` of an action in [-1, 1] (``a log_gain_max`` / ``|a| log_gain_min``)."""
-        return action * self.log_gain_max if action >= 0.0 else -action * self.log_gain_min
+    def target_log_gain(self, actions: ArrayLike) -> NDArray[np.float64]:
+        """The targets of ``l`` of actions in [-1, 1], element by element (``a log_gain_max`` for ``a >= 0``, else ``|a| log_gain_min``)."""
+        a = np.asarray(actions, dtype=np.float64)
+        return np.where(a >= 0.0, a * self.log_gain_max, -a * self.log_gain_min)
 
     def act(self, observations: NDArray[np.float32], actions: ArrayLike) -> NDArray[np.float32]:
         """The env actions (n, 1) float32 of the agent's actions (n, 1) at observations (n, d); advances ``l``.
@@ -381,7 +382,7 @@ class ResidualLaw:
         if not np.isfinite(a).all():
             raise NmGymError(f"actions must be finite, got {actions!r}")
         x = np.minimum(np.maximum(a, -1.0), 1.0)
-        target = x * np.where(x >= 0.0, self.log_gain_max, -self.log_gain_min)  # target_log_gain's numbers, per row
+        target = self.target_log_gain(x)
         x = np.minimum(np.maximum(self.smoothing * (target - self.log_gain) / self.log_gain_step, -1.0), 1.0)
         log_gain = np.minimum(np.maximum(self.log_gain + self.log_gain_step * x, self.log_gain_min), self.log_gain_max)
         det_j = obs[:, _DET_J].astype(np.float64) * DET_J_SCALE_M3
