@@ -121,6 +121,8 @@ def _compiled_model(gravity: bool, viscous_friction: bool, armature: bool) -> mu
     return copy.deepcopy(model)
 
 
+# The settings the compiled model and a physics mode's simulated arm are built from: configure() keeps them.
+_MODEL_FIELDS = ("gravity", "viscous_friction", "armature", *PhysicsTracker.PLANT_FIELDS)
 # The path, nominal start pose and det J's sign there of recent settings, keyed by the fields
 # they depend on (the kinematics and the joint ranges are the same in every model variant):
 # building an env for settings seen before skips the IK and the lap check (~17 ms).
@@ -504,8 +506,7 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             raise NmGymError(f"params must be an EnvParams, got {params!r}")
         current: EnvParams | None = getattr(self, "params", None)
         if current is not None:
-            flags = ("gravity", "viscous_friction", "armature", *PhysicsTracker.PLANT_FIELDS)
-            changed = [f for f in flags if getattr(params, f) != getattr(current, f)]
+            changed = [f for f in _MODEL_FIELDS if getattr(params, f) != getattr(current, f)]
             if changed:
                 raise NmGymError(f"configure() keeps the model; {changed} differ from this env's (build a new env instead)")
         self._done = True
@@ -938,5 +939,4 @@ def check_geometry(params: EnvParams) -> None:
     if not _checker:
         _checker.append(PA10CircleTrackingEnv())
     env = _checker[0]
-    model_fields = ("gravity", "viscous_friction", "armature", *PhysicsTracker.PLANT_FIELDS)
-    env.configure(params.replace(**{name: getattr(env.params, name) for name in model_fields}))
+    env.configure(params.replace(**{name: getattr(env.params, name) for name in _MODEL_FIELDS}))
