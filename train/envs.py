@@ -80,6 +80,11 @@ def resolve_vec_env(config: TrainConfig) -> TrainConfig:
     return config.replace(**changes) if changes else config
 
 
+def initial_multiplier(config: TrainConfig) -> float:
+    """The cost's ``lambda`` at the start of training: ``lagrangian_init`` (PPO-Lagrangian) or the fixed ``cost_penalty``."""
+    return config.lagrangian_init if config.constraint == "lagrangian" else config.cost_penalty
+
+
 def make_benchmark_env(env_id: str, **kwargs: Any) -> gym.Env:
     """``gym.make(env_id, **kwargs)`` of a benchmark id, without the warning that other settings are not the benchmark (training's are)."""
     with warnings.catch_warnings():
@@ -129,8 +134,7 @@ def make_agent_env(config: TrainConfig, training: bool = False, **env_kwargs: An
     """
     env = make_benchmark_env(config.env_id, **{**(training_env_kwargs(config) if training else {}), **env_kwargs})
     if training and config.uses_cost:
-        multiplier = config.lagrangian_init if config.constraint == "lagrangian" else config.cost_penalty
-        env = PeakTorqueCost(env, multiplier, config.cost_cap_fraction)
+        env = PeakTorqueCost(env, initial_multiplier(config), config.cost_cap_fraction)
     raw = env.observation_space
     if not isinstance(raw, spaces.Box) or raw.shape is None:
         raise NmGymError(f"{config.env_id} has no Box observation")
@@ -216,8 +220,7 @@ def make_agent_vec_env(config: TrainConfig, monitor_dir: Path | None, **env_kwar
     features = ObservationFeatures(int(raw.shape[0]), config.drop_obs_fields, config.obs_phase_harmonics)
     cost = None
     if config.uses_cost:
-        multiplier = config.lagrangian_init if config.constraint == "lagrangian" else config.cost_penalty
-        cost = BatchPeakTorqueCost(n, multiplier, config.cost_cap_fraction)
+        cost = BatchPeakTorqueCost(n, initial_multiplier(config), config.cost_cap_fraction)
     return AgentVecEnv(
         vector_env,
         ResidualLaw.from_config(config),
