@@ -676,8 +676,12 @@ class PhysicsTracker:
         ``tau - g(q)`` is the torque "with gravity removed", as the study reported its
         measured torques (motor currents less the manufacturer's gravity model).
         """
+        if q_rad is None:
+            # kin holds the latest sample's pose (_commit_end) with no velocity stage: mj_rne's bias is gravity alone.
+            mujoco.mj_rne(self.kin.model, self.kin.data, 0, self._gravity_out)
+            return self._gravity_out.copy()
         d = self._gravity_data
-        d.qpos[:] = self.q_rad if q_rad is None else q_rad
+        d.qpos[:] = q_rad
         mujoco.mj_kinematics(self.model, d)
         mujoco.mj_comPos(self.model, d)
         # qvel is never set in this data: its velocity stage (cvel) stays zero, so mj_rne's
@@ -691,9 +695,7 @@ class PhysicsTracker:
         Args:
             unstable: whether the latest step ended with :class:`PhysicsUnstableError`.
         """
-        # kin holds the latest sample's pose (_commit_end) with no velocity stage: mj_rne's bias is gravity alone.
-        mujoco.mj_rne(self.kin.model, self.kin.data, 0, self._gravity_out)
-        gravity = self._gravity_out.copy()
+        gravity = self.gravity_torque_nm()
         return {
             "physics_unstable": bool(unstable),
             "torque_saturated": self.torque_saturated,
