@@ -161,7 +161,9 @@ def run_case(
     def record(info: dict[str, Any]) -> None:
         rows.append(info)
         tracker = env.tracker  # the reset's (a physics mode's PhysicsTracker)
-        samples = tracker.interval_samples() if dense and isinstance(tracker, PhysicsTracker) and len(rows) > 1 else None
+        if not (dense and isinstance(tracker, PhysicsTracker) and len(rows) > 1):
+            return
+        samples = tracker.interval_samples()
         if samples is not None:
             gravity = np.array([tracker.gravity_torque_nm(q) for q in samples.q_rad[1:]])
             chunks.append(
