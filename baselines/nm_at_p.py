@@ -30,7 +30,6 @@ from matplotlib.figure import Figure
 from numpy.typing import NDArray
 
 from nm_gym.baselines.calibrate import calibrate_nm_gain
-from nm_gym.baselines.progress import progress_iter
 from nm_gym.baselines.results import ResultSet, round_keys
 from nm_gym.benchmarks import STUDY_CS_RATE_RAD_S
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS, PA10CircleTrackingEnv
@@ -42,6 +41,7 @@ from nm_gym.outputs import check_output_dir
 from nm_gym.params import DEFAULT_RADIUS_M, EnvParams
 from nm_gym.path import CirclePath, EllipsePath
 from nm_gym.policies import ConstantSpeed, NaturalMotion
+from nm_gym.progress import progress_iter
 from nm_gym.rollout import Policy, TimeSeries, make_env, rollout
 
 # Path distances before P (Metres) at which adj(J) t* is reported.

@@ -77,7 +77,6 @@ from nm_gym.baselines.calibrate import (
     largest_gain_within_limits,
 )
 from nm_gym.baselines.nm_power import DEFAULT_GRID_POINTS, DEFAULT_XATOL, PowerLawPoint, best_power_law
-from nm_gym.baselines.progress import progress_bar
 from nm_gym.baselines.search import SearchSettings, run_search
 from nm_gym.baselines.time_optimal.policy import run_ramped_plan
 from nm_gym.baselines.time_optimal.ramp import DEFAULT_FIT_RTOL, env_ramp_aware_ceiling
@@ -101,6 +100,7 @@ from nm_gym.outputs import (
 )
 from nm_gym.params import EnvParams
 from nm_gym.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower, PhaseModulatedNMPower
+from nm_gym.progress import progress_bar
 from nm_gym.references import REFERENCE_SETS, REFERENCES_FORMAT, check_document
 from nm_gym.rollout import EpisodeMetrics, Policy, make_env, rollout
 from nm_gym.score import normalized_score

@@ -40,11 +40,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nm_gym.baselines.calibrate import initial_k_guess
-from nm_gym.baselines.progress import progress_bar
 from nm_gym.benchmarks import STUDY_CS_RATE_RAD_S
 from nm_gym.errors import NmGymError
 from nm_gym.outputs import check_output_file, refuse_existing, write_results
 from nm_gym.policies import ConstantSpeed, PhaseModulatedNMPower
+from nm_gym.progress import progress_bar
 from nm_gym.rollout import EpisodeMetrics, make_env, parse_env_kwargs, rollout
 
 # Bounds of the sizes (a search of MAX_BUDGET episodes takes about 4 hours).

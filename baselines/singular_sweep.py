@@ -41,7 +41,6 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import NullLocator
 
 from nm_gym.baselines.calibrate import calibrate_nm_gain
-from nm_gym.baselines.progress import progress_iter
 from nm_gym.baselines.results import ResultSet, round_keys
 from nm_gym.baselines.time_optimal import Caps
 from nm_gym.baselines.time_optimal.ramp import env_ramp_aware_ceiling
@@ -51,6 +50,7 @@ from nm_gym.errors import NmGymError
 from nm_gym.outputs import check_output_dir
 from nm_gym.params import EnvParams
 from nm_gym.policies import ConstantSpeed, NaturalMotion
+from nm_gym.progress import progress_iter
 from nm_gym.rollout import EpisodeMetrics, Policy, make_env
 
 # The study's closest approach (the wrist centre's distance to the S1 axis at its pose,

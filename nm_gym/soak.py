@@ -23,15 +23,11 @@ from typing import Any
 
 import numpy as np
 
-try:  # the train extra's progress bar; the core install counts on stderr instead
-    from tqdm import tqdm
-except ImportError:
-    tqdm = None  # type: ignore[assignment]
-
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS, PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError
 from nm_gym.outputs import atomic_write_text, check_output_file, refuse_existing
 from nm_gym.params import EnvParams
+from nm_gym.progress import HAVE_TQDM, progress_iter
 
 # Share of arguments drawn from the invalid values below.
 _P_INVALID = 0.03
@@ -151,7 +147,7 @@ def run_episode(rng: np.random.Generator, counts: dict[str, Counter[str]]) -> No
 
 
 def _progress(n: int) -> Iterator[int]:
-    if tqdm is None:
+    if not HAVE_TQDM:  # the core install: counts on stderr
         step = max(1, n // 20)
         for i in range(n):
             if i % step == 0:
@@ -159,7 +155,7 @@ def _progress(n: int) -> Iterator[int]:
             yield i
         print(f"soak: {n}/{n} episodes", file=sys.stderr, flush=True)
         return
-    yield from tqdm(range(n), desc="soak", unit="episode")
+    yield from progress_iter(range(n), total=n, desc="soak", unit="episode")
 
 
 def soak(episodes: int, seed: int = 0, progress: bool = True) -> dict[str, dict[str, int]]:

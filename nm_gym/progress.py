@@ -1,7 +1,8 @@
 """Progress bars of the long commands: tqdm where it is installed, nothing otherwise.
 
-tqdm comes with the ``train`` extra (SB3's progress bar), not with ``baselines``: this module
-holds the one guard for it, so a command runs the same without it, only silently.
+tqdm comes with the ``train`` extra (SB3's progress bar), not with the core or ``baselines``:
+this module holds the one guard for it, so a command runs the same without it
+(:data:`HAVE_TQDM` says which; ``nm-gym soak`` then counts on stderr, the others are silent).
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ try:
     from tqdm import tqdm
 except ImportError:  # the optional extra: no bar
     tqdm = None
+
+HAVE_TQDM = tqdm is not None
 
 T = TypeVar("T")
 
