@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from nm_gym.errors import NmGymError
-from nm_gym.outputs import atomic_write_text, round_floats, write_results
+from nm_gym.outputs import atomic_write_text, results_body, results_unchanged, round_floats, write_results
 
 # Figures' data are compared at this fraction of each array's largest magnitude (a 150 dpi
 # figure resolves ~1e-3 of an axis); scalars at FIGURE_DIGITS significant digits.
@@ -133,13 +133,6 @@ def png_metadata(digest: str) -> dict[str, str | None]:
     return {"Software": None, DIGEST_KEY: digest}
 
 
-def _json_body(doc: Mapping[str, Any], digits: int) -> dict[str, Any]:
-    """What :func:`nm_gym.outputs.write_results` compares: the document without its provenance, rounded, with its precision."""
-    body = round_floats({k: v for k, v in doc.items() if k != "provenance"}, digits)
-    body["precision_significant_digits"] = digits
-    return body
-
-
 @dataclass
 class _Output:
     path: Path
@@ -152,11 +145,7 @@ class _Output:
         if not self.path.is_file():
             return False
         if self.kind == "json":
-            try:
-                old = json.loads(self.path.read_text())
-            except (OSError, json.JSONDecodeError):
-                return False
-            return isinstance(old, dict) and {k: v for k, v in old.items() if k != "provenance"} == _json_body(self.payload, self.digits)
+            return results_unchanged(self.path, self.payload, self.digits)
         if self.kind == "text":
             try:
                 return bool(self.path.read_text() == self.payload)
@@ -184,7 +173,7 @@ class ResultSet:
     def json(self, name: str, doc: Mapping[str, Any], significant_digits: int) -> dict[str, Any]:
         """Add a JSON document; returns it as it will be written (rounded, without provenance), for what derives from it."""
         self._add(name, _Output(self.out_dir / name, "json", dict(doc), significant_digits))
-        return _json_body(doc, significant_digits)
+        return results_body(doc, significant_digits)
 
     def text(self, name: str, text: str) -> None:
         """Add a text file (Markdown derived from a rounded document)."""

@@ -16,6 +16,7 @@ import math
 import os
 import platform
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -161,27 +162,42 @@ def provenance() -> dict[str, Any]:
     return {"python": platform.python_version(), "platform": platform.platform(), "cpu": cpu_name(), "versions": versions}
 
 
+def results_body(doc: Mapping[str, Any], significant_digits: int) -> dict[str, Any]:
+    """A results document as :func:`write_results` writes it, provenance aside: floats rounded, the precision recorded."""
+    body = round_floats({k: v for k, v in doc.items() if k != "provenance"}, significant_digits)
+    body["precision_significant_digits"] = significant_digits
+    return body
+
+
+def results_unchanged(path: str | os.PathLike[str], doc: Mapping[str, Any], significant_digits: int) -> bool:
+    """Whether ``path`` already holds ``doc``'s results at that precision (provenance aside); False for a missing or unreadable file."""
+    out = Path(os.fspath(path))
+    if not out.is_file():
+        return False
+    try:
+        old = json.loads(out.read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return isinstance(old, dict) and {k: v for k, v in old.items() if k != "provenance"} == results_body(
+        doc, significant_digits
+    )
+
+
 def write_results(path: str | os.PathLike[str], doc: dict[str, Any], significant_digits: int) -> bool:
     """Write a results document at a stated precision, with its provenance, unless it would not change.
 
     Floats are rounded to ``significant_digits`` (the document records the precision); the
     ``provenance`` key (:func:`provenance`) says which machine and versions produced it.
-    If ``path`` already holds the same results at that precision (provenance aside), it is
-    left untouched, so a rerun on another machine that reproduces the results leaves a
-    clean tree and keeps the provenance of the machine that first wrote them.
+    If ``path`` already holds the same results at that precision (provenance aside,
+    :func:`results_unchanged`), it is left untouched, so a rerun on another machine that
+    reproduces the results leaves a clean tree and keeps the provenance of the machine that
+    first wrote them.
 
     Returns:
         Whether the file was written.
     """
-    body = round_floats({k: v for k, v in doc.items() if k != "provenance"}, significant_digits)
-    body["precision_significant_digits"] = significant_digits
-    out = Path(os.fspath(path))
-    if out.is_file():
-        try:
-            old = json.loads(out.read_text())
-        except (OSError, json.JSONDecodeError):
-            old = None
-        if isinstance(old, dict) and {k: v for k, v in old.items() if k != "provenance"} == body:
-            return False
-    atomic_write_text(out, json.dumps({**body, "provenance": provenance()}, indent=1) + "\n")
+    if results_unchanged(path, doc, significant_digits):
+        return False
+    body = results_body(doc, significant_digits)
+    atomic_write_text(path, json.dumps({**body, "provenance": provenance()}, indent=1) + "\n")
     return True
