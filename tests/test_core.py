@@ -193,16 +193,16 @@ def test_a_named_run_directory_is_never_overwritten(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("vec_env", ["native", "dummy"])
-def test_the_ars_training_speed_of_either_path(vec_env: str) -> None:
-    speed = core.ars_training_speed(
-        vec_env, "numpy", updates=1, config=make_config("ars", {"n_delta": 1, "n_top": 1, "feasible_steps": 0})
+def test_the_bench_rows_ars_update_counts_its_episodes_on_either_path(vec_env: str) -> None:
+    """One call of nm-gym bench's training workload is one ARS update; it returns the env steps that update counted."""
+    work = core.ARSTrainingWorkload(
+        vec_env, "numpy", config=make_config("ars", {"n_delta": 1, "n_top": 1, "feasible_steps": 0})
     )
-    assert (speed.vec_env, speed.accelerator, speed.updates) == (vec_env, "numpy", 1)
-    assert (
-        speed.steps == 2 * 1200 and speed.steps_per_s > 0.0 and speed.steps_per_cpu_s > 0.0
-    )  # two candidates' episodes
-    with pytest.raises(NmGymError, match="updates"):
-        core.ars_training_speed(updates=0)
+    try:
+        assert (work.config.vec_env, work.config.accelerator) == (vec_env, "numpy")
+        assert work() == 2 * 1200  # two candidates' episodes
+    finally:
+        work.close()
 
 
 @pytest.mark.slow

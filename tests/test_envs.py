@@ -28,7 +28,6 @@ from nm_gym.train.envs import (
     make_benchmark_env,
     resolve_vec_env,
     training_env_kwargs,
-    training_steps_per_second,
 )
 from nm_gym.train.lagrangian import PeakTorqueCost
 from nm_gym.train.residual import ObservationFeatures, ResidualLaw, resolve_base
@@ -126,15 +125,6 @@ def test_run_vec_normalize_matches_vec_normalize_and_skips_unused_return_stats(n
         assert lean.ret_rms.count == sb3.ret_rms.count and lean.ret_rms.var == sb3.ret_rms.var
     else:
         assert lean.ret_rms.count == initial_ret.count and sb3.ret_rms.count > initial_ret.count
-
-
-def test_the_bench_hook_steps_the_shipped_ars_training_env_on_either_path() -> None:
-    assert training_steps_per_second(n_steps=50) > 0.0
-    assert training_steps_per_second(n_steps=20, vec_env="native", accelerator="numpy") > 0.0
-    with pytest.raises(NmGymError, match="n_steps"):
-        training_steps_per_second(n_steps=0)
-    with pytest.raises(NmGymError, match="vec_env"):
-        training_steps_per_second(n_steps=1, vec_env="fast")
 
 
 def test_auto_is_resolved_into_the_runs_config(monkeypatch: pytest.MonkeyPatch) -> None:

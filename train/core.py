@@ -508,28 +508,6 @@ def resume(checkpoint: str | Path, overrides: dict[str, Any] | None = None) -> R
 
 
 # -- the speed of a training step (nm-gym bench) ------------------------------------------------------------
-@dataclass(frozen=True)
-class TrainingSpeed:
-    """Timed ARS updates: the path, the env steps they counted and their wall and CPU time (Seconds, this process's)."""
-
-    vec_env: str
-    accelerator: str
-    updates: int
-    steps: int
-    wall_s: float
-    cpu_s: float
-
-    @property
-    def steps_per_s(self) -> float:
-        """Training steps per second of wall time."""
-        return self.steps / max(self.wall_s, 1e-9)
-
-    @property
-    def steps_per_cpu_s(self) -> float:
-        """Training steps per second of CPU time (one core's work: steady on a shared machine)."""
-        return self.steps / max(self.cpu_s, 1e-9)
-
-
 class ARSTrainingWorkload:
     """The ARS recipe's training (default the shipped one's) on one path, one update per call: returns the env steps the update counted.
 
@@ -538,8 +516,7 @@ class ARSTrainingWorkload:
     records, sb3-contrib's update. ``vec_env`` ``"dummy"`` is the old path (one env, the
     episodes one after another), ``"native"`` the batched one (``accelerator`` numpy, numba
     or auto; :attr:`config` says what ran). Nothing is written. A workload of
-    ``nm_gym.benchmark.register_workload`` (``nm-gym bench``'s training rows);
-    :func:`ars_training_speed` times it.
+    ``nm_gym.benchmark.register_workload`` (``nm-gym bench``'s training rows, timed as every row is).
 
     Raises:
         NmGymError: a bad path or accelerator.
@@ -566,28 +543,6 @@ class ARSTrainingWorkload:
         env = self.model.get_env()
         if env is not None:
             env.close()
-
-
-def ars_training_speed(
-    vec_env: str = "native", accelerator: str = "auto", updates: int = 1, seed: int = 0, config: ARSConfig | None = None
-) -> TrainingSpeed:
-    """Time ``updates`` updates of an :class:`ARSTrainingWorkload` (wall and CPU time of this process).
-
-    Raises:
-        NmGymError: a bad path, accelerator or count.
-    """
-    if isinstance(updates, bool) or not isinstance(updates, int) or not 1 <= updates <= 1000:
-        raise NmGymError(f"updates must be an integer in [1, 1000], got {updates!r}")
-    work = ARSTrainingWorkload(vec_env, accelerator, seed, config)
-    try:
-        steps = 0
-        wall, cpu = time.perf_counter(), time.process_time()
-        for _ in range(updates):
-            steps += work()
-        wall_s, cpu_s = time.perf_counter() - wall, time.process_time() - cpu
-    finally:
-        work.close()
-    return TrainingSpeed(work.config.vec_env, work.config.accelerator, updates, steps, wall_s, cpu_s)
 
 
 # -- the command line ------------------------------------------------------------------------------------
@@ -647,10 +602,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
-
-
 def register_bench_workloads(register: Callable[..., None]) -> None:
     """``nm-gym bench``'s training rows (the ``nm_gym.bench`` entry point): the shipped ARS recipe's update on the old path and the batched one.
 
@@ -662,3 +613,7 @@ def register_bench_workloads(register: Callable[..., None]) -> None:
     register("ARS training, vector (numpy)", lambda: ARSTrainingWorkload("native", "numpy"), 16)
     if not missing_modules("fast"):
         register("ARS training, vector (numba)", lambda: ARSTrainingWorkload("native", "numba"), 16)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -11,14 +11,10 @@
   pipeline on every row at once), or ``dummy``, Monitor-wrapped single envs in
   :class:`ShallowInfoDummyVecEnv`; then :func:`normalize` (:class:`RunVecNormalize`).
   :func:`resolve_vec_env` writes the ``auto`` choices into a run's config.
-
-:func:`training_steps_per_second` builds the shipped ARS recipe's training env as
-training does (either path) and steps it: what ``nm-gym bench`` can time.
 """
 
 from __future__ import annotations
 
-import time
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -35,9 +31,9 @@ import nm_gym  # registers the benchmark ids
 from nm_gym.envs.circle_tracking import EPISODE_METRICS, LIMIT_FLAGS
 from nm_gym.errors import NmGymError
 from nm_gym.model import JOINT_SPEED_LIMITS_RAD_S
-from nm_gym.train.config import ARSConfig, TrainConfig
+from nm_gym.train.config import TrainConfig
 from nm_gym.train.lagrangian import BatchPeakTorqueCost, PeakTorqueCost
-from nm_gym.train.residual import ObservationFeatures, ResidualLaw, resolve_base
+from nm_gym.train.residual import ObservationFeatures, ResidualLaw
 from nm_gym.train.vec_env import NOT_THE_BENCHMARK, AgentVecEnv, has_native_vector_env, make_native_vector_env
 from nm_gym.vector import default_accelerator
 
@@ -246,39 +242,3 @@ def normalize(venv: VecEnv, config: TrainConfig) -> RunVecNormalize:
         gamma=gamma,
         epsilon=NORM_EPSILON,
     )
-
-
-def training_steps_per_second(
-    config: TrainConfig | None = None,
-    n_steps: int = 2400,
-    seed: int = 0,
-    *,
-    vec_env: str = "dummy",
-    accelerator: str = "auto",
-) -> float:
-    """Env steps per second of wall time of a config's training env as training builds it (default: the shipped ARS recipe's).
-
-    The vec env with its records and VecNormalize, stepped ``n_steps`` times with the zero
-    action (the residual's base) from ``reset(seed)``; policy calls and updates are not
-    included. ``vec_env`` ``"dummy"`` (the single envs, one after the other: the old path)
-    or ``"native"`` (the batched vector env with ``accelerator``; the ARS recipe's 16 rows).
-    :func:`nm_gym.train.core.ars_training_speed` times the ARS recipe's training itself.
-
-    Raises:
-        NmGymError: ``n_steps`` not a positive integer, or a bad ``vec_env`` or ``accelerator``.
-    """
-    if isinstance(n_steps, bool) or not isinstance(n_steps, int) or n_steps < 1:
-        raise NmGymError(f"n_steps must be a positive integer, got {n_steps!r}")
-    base = config if config is not None else ARSConfig()
-    resolved = resolve_vec_env(resolve_base(base.replace(vec_env=vec_env, accelerator=accelerator)))
-    venv = normalize(make_vec_env(resolved, None), resolved)
-    try:
-        venv.seed(seed)
-        venv.reset()
-        actions = np.zeros((venv.num_envs, 1), dtype=np.float32)
-        start = time.perf_counter()
-        for _ in range(n_steps):
-            venv.step(actions)
-        return n_steps * venv.num_envs / (time.perf_counter() - start)
-    finally:
-        venv.close()
