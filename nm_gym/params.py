@@ -52,6 +52,11 @@ KINDS: tuple[str, ...] = ("physics", "action", "reward", "limits", "score", "ren
 # Table 1), or simulated by MuJoCo under velocity servos (the study's real-robot runs) or
 # computed-torque control (the study's next step).
 DYNAMICS_MODES: tuple[str, ...] = ("kinematic", "velocity_servo", "computed_torque")
+# Which joint torque the episode's peaks, the torque limits and the cost read in the physics modes:
+# the drives' own ("drive", gravity included: what a drive's limit bounds) or the drives' less the
+# model's gravity term at the simulated pose ("gravity_removed": the study's measured quantity,
+# Figs. 4-6, and the kinematic mode's torque, whose inverse dynamics has no gravity by default).
+TORQUE_MEASURES: tuple[str, ...] = ("drive", "gravity_removed")
 # MuJoCo's step in the physics modes (Seconds) when physics_dt is None. The servo's: 10 ms (Gymnasium's
 # MuJoCo envs' step), where CS-1's and NM-1's figures lie within 1 % of a 1 ms step and 0.3 % of 0.25 ms
 # (MuJoCo's implicitfast integrates the velocity loop implicitly; tests/test_physics.py). Computed torque's:
@@ -272,6 +277,7 @@ class EnvParams:
     torque_pd_frequency_hz: float = _kind("physics", DEFAULT_TORQUE_PD_FREQUENCY_HZ)
     model_error: float = _kind("physics", 0.0)
     model_error_seed: int = _kind("physics", 0)
+    torque_measure: str = _kind("physics", "drive")
 
     KINDS: ClassVar[tuple[str, ...]] = KINDS
 
@@ -381,7 +387,14 @@ class EnvParams:
             value = getattr(self, name)
             if value is not None and not low <= value <= high:
                 raise NmGymError(f"{name} must lie in [{low:g}, {high:g}]{unit}, got {value!r}")
+        if not isinstance(self.torque_measure, str) or self.torque_measure not in TORQUE_MEASURES:
+            raise NmGymError(f"torque_measure must be one of {list(TORQUE_MEASURES)}, got {self.torque_measure!r}")
         if self.dynamics == "kinematic":
+            if self.torque_measure == "gravity_removed" and self.gravity:
+                raise NmGymError(
+                    'torque_measure="gravity_removed" in the kinematic mode is its inverse dynamics without gravity: '
+                    "it needs gravity=False (got gravity=True)"
+                )
             return
         flags = [f for f in ("gravity", "viscous_friction", "armature") if getattr(self, f)]
         if flags:

@@ -425,6 +425,7 @@ class PhysicsTracker:
             raise NmGymError("the reference tracker needs kinematics of its own (it keeps its pose between steps)")
         self.reference, self.path, self.params = reference, path, params
         self.singular_speed = params.singular_joint_speed
+        self._gravity_removed = params.torque_measure == "gravity_removed"
         n, m = params.physics_steps, self.model
         if n != self.n_steps:
             self.n_steps = n
@@ -480,7 +481,8 @@ class PhysicsTracker:
         self._commit_end(0.0, q, zero, tau)
         xd, yd, zd, _, _, _ = self.path_reference(q_star0_rad, 0.0)
         self.tracking_error_m = math.dist(self.tip_position_m, (xd, yd, zd))
-        torques = np.abs(tau).tolist()
+        self._gravity_last = self.gravity_torque_nm(q)
+        torques = np.abs(tau - self._gravity_last if self._gravity_removed else tau).tolist()
         self._fold([0.0] * n, torques, [0.0] * n + torques, self.tracking_error_m)
         self._has_interval = False
 
@@ -526,6 +528,13 @@ class PhysicsTracker:
         self._commit_state()
         latest = absolute[-1].tolist()
         power_end = sum(map(mul, latest[:nv], latest[nv:]))
+        measured = latest
+        if self._gravity_removed:  # the peaks (and so the limits and the cost) read tau - g(q) at every sample
+            gravity = self._gravity_rows()
+            removed = np.abs(samples[:, 3 + nv :] - gravity)
+            peaks[nv:] = np.maximum.reduce(removed, axis=0).tolist()
+            measured = latest[:nv] + removed[-1].tolist()
+            self._gravity_last = gravity[-1]
         # Work: trapezoids between the samples (sample 0 is the previous step's last).
         m = self.metrics
         work = float(np.vdot(absolute[:, :nv], absolute[:, nv:]))  # sum over samples and joints of |qdot| |tau|
@@ -536,7 +545,7 @@ class PhysicsTracker:
         self.q_star_rad, self.q_star_dot_rad_s = ref.q_star_rad, ref.q_star_dot_rad_s
         xd, yd, zd, _, _, _ = self.path_reference(ref.q_star_rad, 0.0)
         self.tracking_error_m = math.dist(self.tip_position_m, (xd, yd, zd))
-        self._fold(peaks[:nv], peaks[nv:], latest, self.tracking_error_m)
+        self._fold(peaks[:nv], peaks[nv:], measured, self.tracking_error_m)
         # The samples of the step whose torque command passed a drive's limit (the drive applied its limit).
         self.torque_saturated = self._saturated_samples > 0
         self.saturated_time_s += h * self._saturated_samples
@@ -591,6 +600,19 @@ class PhysicsTracker:
     def _interval_q(self) -> NDArray[np.float64]:
         """The joint angles (N+1, 6) at the latest step's samples."""
         return self._q.copy()
+
+    def _end_poses(self) -> NDArray[np.float64]:
+        """The joint angles (N, 6) at samples 1 .. N of the step just simulated (sample 0 is the step's start)."""
+        return self._q[1:]
+
+    def _gravity_rows(self) -> NDArray[np.float64]:
+        """The gravity term (N+1, 6) (N m) at the step's samples: the start's from the previous step, the rest computed."""
+        poses = self._end_poses()
+        rows = np.empty((len(poses) + 1, self.model.nv))
+        rows[0] = self._gravity_last
+        for j, q in enumerate(poses, start=1):
+            rows[j] = self.gravity_torque_nm(q)
+        return rows
 
     def _drive_torque(
         self,
@@ -791,7 +813,10 @@ class ServoTracker(PhysicsTracker):
         return states[-1, self._qpos_cols].copy(), qdot[-1].copy()
 
     def _interval_q(self) -> NDArray[np.float64]:
-        return np.vstack((self._q_start, self._states[0][:, self._qpos_cols]))
+        return np.vstack((self._q_start, self._end_poses()))
+
+    def _end_poses(self) -> NDArray[np.float64]:
+        return self._states[0][:, self._qpos_cols]
 
     def _commit_state(self) -> None:
         self._state[:] = self._states[0, -1]  # the rollout's last state (data is its scratch)

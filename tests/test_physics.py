@@ -505,11 +505,73 @@ def test_the_stability_limits_are_those_of_the_sampled_loops() -> None:
         ({**SERVO, "physics_dt": 0.003}, "control_dt (0.05 s) must be a whole number of physics_dt (0.003 s)"),
         ({**SERVO, "gravity": True}, "['gravity'] are the kinematic mode's inverse-dynamics options"),
         ({**TORQUE, "armature": True, "viscous_friction": True}, "['viscous_friction', 'armature']"),
+        ({**SERVO, "torque_measure": "gravity"}, "torque_measure must be one of ['drive', 'gravity_removed'], got 'gravity'"),
+        ({"torque_measure": "gravity_removed", "gravity": True}, 'torque_measure="gravity_removed" in the kinematic mode'),
     ],
 )
 def test_bad_physics_settings_are_refused_by_name(kwargs: dict, needle: str) -> None:
     with pytest.raises(NmGymError, match=re.escape(needle)):
         PA10CircleTrackingEnv(**kwargs)
+
+
+# -- what the peaks, the cap and the cost read ---------------------------------------------------------
+def _episode_with_samples(kwargs: dict) -> tuple[PA10CircleTrackingEnv, dict, list]:
+    """CS-1 over a short episode; the last info and every step's physics samples with their gravity terms."""
+    env = PA10CircleTrackingEnv(**{**SHORT, **NO_CAPS, **kwargs})
+    _, info = env.reset(seed=0)
+    action = env.rate_to_action(CS1_RATE_RAD_S)
+    tracker = env.tracker
+    assert isinstance(tracker, PhysicsTracker)
+    removed = [np.abs(info["joint_torque_gravity_removed_nm"])]
+    terminated = truncated = False
+    while not (terminated or truncated):
+        _, _, terminated, truncated, info = env.step(action)
+        samples = tracker.interval_samples()
+        gravity = np.array([tracker.gravity_torque_nm(q) for q in samples.q_rad])
+        removed.append(np.abs(samples.tau_nm - gravity))
+    return env, info, removed
+
+
+@pytest.mark.parametrize("kwargs", [SERVO, TORQUE], ids=["servo", "torque"])
+def test_the_gravity_removed_measure_is_the_peak_of_torque_less_gravity_over_every_sample(kwargs: dict) -> None:
+    env, drive, _ = _episode_with_samples(kwargs)
+    env, info, removed = _episode_with_samples({**kwargs, "torque_measure": "gravity_removed"})
+    peaks = np.max(np.vstack(removed), axis=0)
+    # The same motion (the measure changes no torque the drives apply): distance and work are the drive run's.
+    assert info["distance_m"] == drive["distance_m"] and info["work_j"] == drive["work_j"]
+    assert info["peak_joint_torque_nm"] == pytest.approx(peaks.max(), rel=1e-12)
+    assert info["peak_joint_torque_joint"] == ["S1", "S2", "E1", "E2", "W1", "W2"][int(np.argmax(peaks))]
+    # Gravity dominates the drives' torque (S2 holds the arm), not the torque less gravity.
+    assert drive["peak_joint_torque_nm"] > 5.0 * info["peak_joint_torque_nm"]
+
+
+def test_the_cap_bounds_the_measured_torque() -> None:
+    """A cap between the two measures' peaks: it ends the drive-measured episode and not the gravity-removed one."""
+    cap = 5.0  # N m: CS-1's drive torque passes it at once (gravity, some 20 N m), its torque less gravity stays below 2.5
+    kwargs = {**SERVO, **SHORT, "joint_torque_limits": cap}
+    _, drive = rollout_cs1(kwargs)
+    _, removed = rollout_cs1({**kwargs, "torque_measure": "gravity_removed"})
+    assert drive["joint_torque_limit"] and drive["time_s"] <= 0.05
+    assert not removed["joint_torque_limit"] and removed["peak_joint_torque_nm"] < cap
+
+
+def rollout_cs1(kwargs: dict) -> tuple[int, dict]:
+    env = PA10CircleTrackingEnv(**kwargs)
+    _, info = env.reset(seed=0)
+    action, steps = env.rate_to_action(CS1_RATE_RAD_S), 0
+    terminated = truncated = False
+    while not (terminated or truncated):
+        _, _, terminated, truncated, info = env.step(action)
+        steps += 1
+    return steps, info
+
+
+def test_the_kinematic_mode_s_gravity_removed_measure_changes_nothing() -> None:
+    steps, info = rollout_cs1(SHORT)
+    steps_removed, removed = rollout_cs1({**SHORT, "torque_measure": "gravity_removed"})
+    assert steps == steps_removed
+    for key in ("distance_m", "peak_joint_torque_nm", "work_j", "peak_joint_speed_rad_s"):
+        assert removed[key] == info[key]
 
 
 # -- the study's cases ---------------------------------------------------------------------------------

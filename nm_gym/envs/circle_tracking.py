@@ -350,6 +350,7 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     | torque_pd_frequency_hz | 10 | Hz | physics | computed_torque: natural frequency w / (2 pi) of the critically damped error dynamics (Kp = w^2, Kd = 2 w), up to 1000; ``w * physics_dt`` must be below 0.8284 |
     | model_error | 0 | | physics | computed_torque: the controller's link masses and inertias off by up to this fraction, 0 to 0.5 |
     | model_error_seed | 0 | | physics | computed_torque: the seed of those errors, 0 to 2^32 - 1 |
+    | torque_measure | drive | | physics | the torque the peaks, ``joint_torque_limits`` and the cost read: "drive" (the drives' torque, gravity included) or "gravity_removed" (less the model's gravity term at the pose: the study's measured torque; in the kinematic mode it needs gravity=False and changes nothing) |
 
     ## Physics modes
     With ``dynamics="velocity_servo"`` or ``"computed_torque"`` the tracking loop above is the
@@ -366,7 +367,9 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
       from the controller's model, exact or perturbed by ``model_error``.
 
     The arm starts at rest where its drives hold it against gravity. Peaks, work and the
-    cost read the drives' torques at every physics step; the tracking error and det J are
+    cost read the drives' torques at every physics step (with ``torque_measure=
+    "gravity_removed"`` the peaks, the torque limits and the cost read them less the gravity
+    term at each sample's pose; work stays the drives'); the tracking error and det J are
     sampled at the control steps. A torque command past a drive's limit saturates (the
     drive applies its limit) and sets ``torque_saturated``; it does not end the episode
     (``joint_torque_limits`` below the drives' limits still does). Every ``reset`` and
@@ -402,7 +405,7 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
       ``info["score"]``; :meth:`configure` (new settings on the same physics); ``dynamics``
       (the physics modes: velocity servos or computed-torque control simulated by MuJoCo),
       ``physics_dt``, ``servo_bandwidth_hz``, ``torque_pd_frequency_hz``, ``model_error`` and
-      ``model_error_seed`` (the default, ``"kinematic"``, is the motion above to the last
+      ``model_error_seed``, ``torque_measure`` (the default, ``"kinematic"``, is the motion above to the last
       digit; the model gained actuators and sensors, which the kinematic mode does not use).
     * v0: initial release.
     """
@@ -455,6 +458,7 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         torque_pd_frequency_hz: float = _D.torque_pd_frequency_hz,
         model_error: float = _D.model_error,
         model_error_seed: int = _D.model_error_seed,
+        torque_measure: str = _D.torque_measure,
     ) -> None:
         kwargs = {k: v for k, v in locals().items() if k in _PARAM_NAMES}
         self._init_from_params(EnvParams(**kwargs))
