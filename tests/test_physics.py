@@ -93,7 +93,13 @@ def _run_episodes(pythonpath: Path | None) -> dict:
     if pythonpath is not None:
         env = {"PYTHONPATH": str(pythonpath), "PATH": "/usr/bin:/bin"}
     out = subprocess.run(
-        [sys.executable, "-c", _EPISODES_SCRIPT], capture_output=True, text=True, timeout=600, env=env, cwd=pythonpath or REPO_ROOT, check=True
+        [sys.executable, "-c", _EPISODES_SCRIPT],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+        cwd=pythonpath or REPO_ROOT,
+        check=True,
     )
     return json.loads(out.stdout)
 
@@ -108,7 +114,10 @@ def test_the_kinematic_mode_moves_bit_for_bit_as_before_the_physics_modes(tmp_pa
         pytest.skip(f"commit {KINEMATIC_BASELINE_COMMIT[:10]} is not in this clone")
     subprocess.run(["tar", "-x", "-C", str(tmp_path)], input=archive.stdout, check=True)
     # The baseline reads the same gain b (the references are data, regenerated independently of the motion).
-    shutil.copy(REPO_ROOT / "nm_gym" / "references" / "matched_torque.json", tmp_path / "nm_gym" / "references" / "matched_torque.json")
+    shutil.copy(
+        REPO_ROOT / "nm_gym" / "references" / "matched_torque.json",
+        tmp_path / "nm_gym" / "references" / "matched_torque.json",
+    )
     before = _run_episodes(tmp_path)
     now = _run_episodes(REPO_ROOT)
     for case in ("cs1", "nm3"):
@@ -172,7 +181,9 @@ def test_plant_is_the_arm_with_its_drives_gravity_armature_and_friction() -> Non
     np.testing.assert_allclose(plant.actuator_biasprm[:, 1], -plant.actuator_gainprm[:, 0] * p.kp, rtol=1e-15)
     np.testing.assert_allclose(plant.actuator_biasprm[:, 2], -plant.actuator_gainprm[:, 0], rtol=1e-15)
     torque = plant_model(EnvParams(**TORQUE))
-    assert np.all(torque.actuator_gaintype == mujoco.mjtGain.mjGAIN_FIXED) and np.all(torque.actuator_gainprm[:, 0] == 1.0)
+    assert np.all(torque.actuator_gaintype == mujoco.mjtGain.mjGAIN_FIXED) and np.all(
+        torque.actuator_gainprm[:, 0] == 1.0
+    )
     assert np.all(torque.actuator_biastype == mujoco.mjtBias.mjBIAS_NONE)
     with pytest.raises(NmGymError, match="no plant"):
         plant_model(EnvParams())
@@ -217,7 +228,9 @@ def test_a_perturbed_controller_model_is_seeded_bounded_and_exact_at_zero() -> N
 
 
 # -- the env in the physics modes ---------------------------------------------------------------------
-def _episode(kwargs: dict, rate_rad_s: float = CS1_RATE_RAD_S, seed: int = 0) -> tuple[PA10CircleTrackingEnv, list, list]:
+def _episode(
+    kwargs: dict, rate_rad_s: float = CS1_RATE_RAD_S, seed: int = 0
+) -> tuple[PA10CircleTrackingEnv, list, list]:
     env = PA10CircleTrackingEnv(**kwargs)
     obs, info = env.reset(seed=seed)
     action = env.rate_to_action(rate_rad_s)
@@ -282,7 +295,9 @@ def test_servo_observation_fields_match_their_independent_sources(servo_cs1) -> 
         assert info["tracking_error_m"] == pytest.approx(np.linalg.norm(kin.tip_position - desired), rel=1e-4, abs=1e-8)
         assert obs[OBS_INDEX["tracking_error"]] == pytest.approx(1e3 * info["tracking_error_m"], rel=1e-5)
         np.testing.assert_allclose(info["tip_position_m"], kin.tip_position, atol=1e-6)
-        np.testing.assert_allclose(obs[OBS_INDEX["qdot_S1"] : OBS_INDEX["qdot_W2"] + 1], info["joint_speed_rad_s"], rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(
+            obs[OBS_INDEX["qdot_S1"] : OBS_INDEX["qdot_W2"] + 1], info["joint_speed_rad_s"], rtol=1e-6, atol=1e-9
+        )
     # The simulated arm lags its reference (it does not copy it): by the static lag against gravity at rest
     # (E1, 3 mrad), by more where the weak wrist drives (kv 2 to 5 N m s/rad) fight their 1 N m s/rad friction.
     lag = [np.abs(i["reference_q_rad"] - o[:6]).max() for i, o in zip(infos, observations)]
@@ -337,7 +352,9 @@ def test_the_gravity_removed_torque_is_the_torque_less_mujoco_s_gravity_term(ser
         data.qpos[:] = observations[k][:6]
         mujoco.mj_forward(plant, data)  # at rest: qfrc_bias is gravity alone
         np.testing.assert_allclose(infos[k]["gravity_torque_nm"], data.qfrc_bias, rtol=1e-5, atol=1e-5)
-        np.testing.assert_allclose(infos[k]["joint_torque_gravity_removed_nm"], infos[k]["joint_torque_nm"] - data.qfrc_bias, atol=1e-4)
+        np.testing.assert_allclose(
+            infos[k]["joint_torque_gravity_removed_nm"], infos[k]["joint_torque_nm"] - data.qfrc_bias, atol=1e-4
+        )
 
 
 def test_the_servo_starts_held_by_its_drives_at_the_static_lag() -> None:
@@ -406,7 +423,9 @@ def test_an_unstable_simulation_ends_the_episode_with_a_flag_never_a_nan(kwargs:
         obs, reward, terminated, _, info = env.step(env.rate_to_action(0.5))
     assert terminated and info["physics_unstable"] and not info["singular"]
     assert np.all(np.isfinite(obs)) and math.isfinite(reward)
-    assert all(np.all(np.isfinite(np.asarray(v, dtype=float))) for v in info.values() if isinstance(v, (float, np.ndarray)))
+    assert all(
+        np.all(np.isfinite(np.asarray(v, dtype=float))) for v in info.values() if isinstance(v, (float, np.ndarray))
+    )
     assert env.observation_space.contains(obs)
     with pytest.raises(NmGymError, match="finished episode"):
         env.step(env.rate_to_action(0.5))
@@ -505,8 +524,14 @@ def test_the_stability_limits_are_those_of_the_sampled_loops() -> None:
         ({**SERVO, "physics_dt": 0.003}, "control_dt (0.05 s) must be a whole number of physics_dt (0.003 s)"),
         ({**SERVO, "gravity": True}, "['gravity'] are the kinematic mode's inverse-dynamics options"),
         ({**TORQUE, "armature": True, "viscous_friction": True}, "['viscous_friction', 'armature']"),
-        ({**SERVO, "torque_measure": "gravity"}, "torque_measure must be one of ['drive', 'gravity_removed'], got 'gravity'"),
-        ({"torque_measure": "gravity_removed", "gravity": True}, 'torque_measure="gravity_removed" in the kinematic mode'),
+        (
+            {**SERVO, "torque_measure": "gravity"},
+            "torque_measure must be one of ['drive', 'gravity_removed'], got 'gravity'",
+        ),
+        (
+            {"torque_measure": "gravity_removed", "gravity": True},
+            'torque_measure="gravity_removed" in the kinematic mode',
+        ),
     ],
 )
 def test_bad_physics_settings_are_refused_by_name(kwargs: dict, needle: str) -> None:
@@ -515,7 +540,7 @@ def test_bad_physics_settings_are_refused_by_name(kwargs: dict, needle: str) -> 
 
 
 # -- what the peaks, the cap and the cost read ---------------------------------------------------------
-def _episode_with_samples(kwargs: dict) -> tuple[PA10CircleTrackingEnv, dict, list]:
+def _episode_with_samples(kwargs: dict) -> tuple[dict, list]:
     """CS-1 over a short episode; the last info and every step's physics samples with their gravity terms."""
     env = PA10CircleTrackingEnv(**{**SHORT, **NO_CAPS, **kwargs})
     _, info = env.reset(seed=0)
@@ -529,13 +554,13 @@ def _episode_with_samples(kwargs: dict) -> tuple[PA10CircleTrackingEnv, dict, li
         samples = tracker.interval_samples()
         gravity = np.array([tracker.gravity_torque_nm(q) for q in samples.q_rad])
         removed.append(np.abs(samples.tau_nm - gravity))
-    return env, info, removed
+    return info, removed
 
 
 @pytest.mark.parametrize("kwargs", [SERVO, TORQUE], ids=["servo", "torque"])
 def test_the_gravity_removed_measure_is_the_peak_of_torque_less_gravity_over_every_sample(kwargs: dict) -> None:
-    env, drive, _ = _episode_with_samples(kwargs)
-    env, info, removed = _episode_with_samples({**kwargs, "torque_measure": "gravity_removed"})
+    drive, _ = _episode_with_samples(kwargs)
+    info, removed = _episode_with_samples({**kwargs, "torque_measure": "gravity_removed"})
     peaks = np.max(np.vstack(removed), axis=0)
     # The same motion (the measure changes no torque the drives apply): distance and work are the drive run's.
     assert info["distance_m"] == drive["distance_m"] and info["work_j"] == drive["work_j"]
@@ -582,7 +607,9 @@ def test_run_case_series_agree_with_the_episode_figures() -> None:
     assert result.dense is not None and len(result.dense.time_s) == 100 * 5
     dense_peak = max(np.abs(result.dense.joint_torque_nm).max(), np.abs(s.joint_torque_nm).max())
     assert f["peak_joint_torque_nm"] == pytest.approx(dense_peak, rel=1e-12)
-    assert f["peak_joint_speed_rad_s"] == pytest.approx(max(np.abs(result.dense.joint_speed_rad_s).max(), np.abs(s.joint_speed_rad_s).max()))
+    assert f["peak_joint_speed_rad_s"] == pytest.approx(
+        max(np.abs(result.dense.joint_speed_rad_s).max(), np.abs(s.joint_speed_rad_s).max())
+    )
     np.testing.assert_allclose(result.dense.time_s[4::5], s.time_s[1:], rtol=0, atol=1e-12)
     np.testing.assert_allclose(result.dense.joint_torque_nm[4::5], s.joint_torque_nm[1:], rtol=0, atol=1e-12)
     np.testing.assert_allclose(result.dense.tracking_error_m[4::5], s.tracking_error_m[1:], rtol=1e-6, atol=1e-9)
@@ -606,12 +633,19 @@ def test_the_servo_report_checks_the_study_s_findings() -> None:
     assert report["nm1"]["distance_m"] == pytest.approx(report["cs1"]["distance_m"], rel=1e-3)
     assert 0.25 < report["peak_joint_speed_ratio_nm1_over_cs1"] < 0.4
     assert report["joint1_spread_ratio_nm1_over_cs1"] < 0.5  # joint 1 steadier under NM near P
-    assert report["joint1_torque_near_p"]["cs1"]["samples"] > 10 and report["joint1_torque_near_p"]["nm1"]["samples"] > 10
+    assert (
+        report["joint1_torque_near_p"]["cs1"]["samples"] > 10 and report["joint1_torque_near_p"]["nm1"]["samples"] > 10
+    )
 
 
 def test_the_command_line_writes_its_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "servo.json"
-    assert main(["--dynamics", "velocity_servo", "--nm-gain", "7.72", "--env-kwargs", json.dumps(SHORT), "--json", str(out)]) == 0
+    assert (
+        main(
+            ["--dynamics", "velocity_servo", "--nm-gain", "7.72", "--env-kwargs", json.dumps(SHORT), "--json", str(out)]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "NM-1 / CS-1 peak joint speed" in text and "dynamics=velocity_servo" in text
     doc = json.loads(out.read_text())
