@@ -72,6 +72,11 @@ _STUDY_VALUES: dict[str, Any] = {
 }
 
 
+# The physics fields of a task and their kinematic defaults: left out of to_dict() (and so of the
+# key) at these values, so that the documents and keys of every kinematic task stay as written.
+_PHYSICS_DEFAULTS: dict[str, str] = {"dynamics": "kinematic", "torque_measure": "drive"}
+PHYSICS_TASK_FIELDS: tuple[str, ...] = tuple(_PHYSICS_DEFAULTS)
+
 _real, _positive = check_finite, check_positive
 
 
@@ -92,6 +97,10 @@ class Task:
         duration_s: episode length (Seconds), a whole number of the env's control steps.
         ramp_time_s: the quintic start/stop blend at each end (Seconds), at most half
             the duration.
+        dynamics: how the arm moves, the env's ``dynamics`` (``"kinematic"``, the default, or
+            a physics mode, :mod:`nm_gym.physics`).
+        torque_measure: the torque the cap bounds, the env's ``torque_measure`` (``"drive"``
+            or ``"gravity_removed"``).
 
     Raises:
         NmGymError: a bad field, or a task the env rejects (out of reach, singular or
@@ -106,6 +115,8 @@ class Task:
     start_phase_rad: float = 0.0
     duration_s: float = DEFAULT_DURATION_S
     ramp_time_s: float = DEFAULT_RAMP_TIME_S
+    dynamics: str = _PHYSICS_DEFAULTS["dynamics"]
+    torque_measure: str = _PHYSICS_DEFAULTS["torque_measure"]
 
     def __post_init__(self) -> None:
         put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 (frozen)
@@ -133,7 +144,8 @@ class Task:
         ``radius``, ``duration``, ``ramp_time``, ``joint_torque_limits`` (the cap) and the
         matched-torque reward :data:`TASK_REWARD_KWARGS` always; the path arguments
         ``path_shape``, ``ellipse_ratio``, ``singular_distance_m`` and ``start_phase_rad``
-        where they differ from the study's (the env's defaults).
+        where they differ from the study's (the env's defaults); ``dynamics`` and
+        ``torque_measure`` where they differ from the kinematic defaults.
         """
         kwargs: dict[str, Any] = {
             **TASK_REWARD_KWARGS,
@@ -149,6 +161,7 @@ class Task:
             "start_phase_rad": self.start_phase_rad,
         }
         kwargs.update({k: v for k, v in own.items() if v != _STUDY_VALUES[k]})
+        kwargs.update({k: getattr(self, k) for k, v in _PHYSICS_DEFAULTS.items() if getattr(self, k) != v})
         return kwargs
 
     @property
@@ -158,8 +171,12 @@ class Task:
 
     # -- JSON -----------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        """Every field, JSON-ready (read back by :meth:`from_dict`)."""
-        return dataclasses.asdict(self)
+        """Every field, JSON-ready (read back by :meth:`from_dict`); the physics fields only away from their kinematic defaults."""
+        out = dataclasses.asdict(self)
+        for name, default in _PHYSICS_DEFAULTS.items():
+            if out[name] == default:
+                del out[name]
+        return out
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Task:

@@ -52,7 +52,7 @@ from nm_gym.envs.path_tracking import OBS_INDEX as FAMILY_OBS_INDEX
 from nm_gym.envs.path_tracking import OBSERVATION_FIELDS as FAMILY_OBSERVATION_FIELDS
 from nm_gym.envs.path_tracking import TASK_OBSERVATION_FIELDS, PA10PathTrackingEnv
 from nm_gym.errors import NmGymError
-from nm_gym.tasks import Task, TaskDistribution
+from nm_gym.tasks import PHYSICS_TASK_FIELDS, Task, TaskDistribution
 from nm_gym.vector.env import PA10CircleTrackingVectorEnv, SubEnvTask
 
 FloatArray = NDArray[np.float64]
@@ -61,7 +61,9 @@ _N_BASE_OBS = len(FAMILY_OBSERVATION_FIELDS) - len(TASK_OBSERVATION_FIELDS)
 _RATIO_COLUMN = FAMILY_OBS_INDEX["peak_torque_over_cap"]
 _RATIO_BOUND = FAMILY_OBSERVATION_FIELDS[_RATIO_COLUMN][2]
 # The fields of info["task"] (nm_gym.tasks.Task.to_dict), and those that are numbers.
-TASK_FIELDS: tuple[str, ...] = tuple(Task.__dataclass_fields__)
+# The family's task fields (a task's info holds them; the physics fields stay at their kinematic
+# defaults in the vector env, which runs the kinematic mode only, and Task.to_dict leaves them out there).
+TASK_FIELDS: tuple[str, ...] = tuple(f for f in Task.__dataclass_fields__ if f not in PHYSICS_TASK_FIELDS)
 _STR_FIELDS = frozenset({"path_shape"})
 _OPTIONAL_FIELDS = frozenset({"singular_distance_m"})  # None: the study's geometry
 _NO_TASK_INDEX = -1
