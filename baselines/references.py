@@ -83,7 +83,10 @@ from nm_gym.baselines.time_optimal.ramp import DEFAULT_FIT_RTOL, env_ramp_aware_
 from nm_gym.benchmarks import (
     CAP_SIGNIFICANT_DIGITS,
     MATCHED_TORQUE_ID,
+    MATCHED_TORQUE_SERVO_ID,
     PATH_FAMILY_ID,
+    SERVO_DOCUMENT,
+    SERVO_PHYSICS,
     STUDY_CS_RATE_RAD_S,
     cs1_peak_torque_nm,
     matched_torque_cap_nm,
@@ -101,7 +104,7 @@ from nm_gym.outputs import (
 from nm_gym.params import EnvParams
 from nm_gym.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower, PhaseModulatedNMPower
 from nm_gym.progress import progress_bar
-from nm_gym.references import REFERENCE_SETS, REFERENCES_FORMAT, check_document
+from nm_gym.references import REFERENCES_FORMAT, check_document, load_document
 from nm_gym.rollout import EpisodeMetrics, Policy, make_env, rollout
 from nm_gym.score import normalized_score
 from nm_gym.tasks import Task, load_task_set
@@ -116,7 +119,14 @@ KEEP_MARGIN = 1e-9
 # ~1e-12 relative (below DETERMINISTIC_RTOL), and the ceilings keep the planner's digits.
 REFERENCES_DIGITS = 12
 # The benchmark each document belongs to.
-DOCUMENT_BENCHMARK: dict[str, str] = {"matched_torque": MATCHED_TORQUE_ID, "validation": PATH_FAMILY_ID, "test": PATH_FAMILY_ID}
+DOCUMENT_BENCHMARK: dict[str, str] = {
+    "matched_torque": MATCHED_TORQUE_ID,
+    "validation": PATH_FAMILY_ID,
+    "test": PATH_FAMILY_ID,
+    SERVO_DOCUMENT: MATCHED_TORQUE_SERVO_ID,
+}
+# The documents the kinematic pipeline writes together (the study's task defines p* for the others).
+REFERENCE_SETS: tuple[str, ...] = ("matched_torque", "validation", "test")
 # --search-budget's bounds: at least one generation; at most ~4 hours of episodes.
 MAX_SEARCH_BUDGET = 100_000
 CACHE_FORMAT = "nm-gym references cache 1"
@@ -527,6 +537,15 @@ def search_part(task: Task, settings: ReferenceSettings, power_law: Mapping[str,
     return out
 
 
+# What a physics-mode task's ceiling is.
+SERVO_CEILING_NOTE = (
+    "ramp-aware time-optimal plan (toppra) of the kinematic model with the plant's motor inertias, without gravity "
+    "(the cap bounds the torque less gravity), under the cap and the PA-10's joint speed limits scaled by the re-plan "
+    "loop until its run in the servo mode keeps them, replayed in the task's env: the planner holds neither the plant's "
+    "viscous friction (linear in qdot*) nor the servos' lag, so this is a fitted plan, not a bound"
+)
+
+
 def ceiling_part(task: Task, settings: ReferenceSettings) -> dict[str, Any]:
     """The ramp-aware time-optimal ceiling under the task's cap and speed limits, run in the task's env.
 
@@ -860,6 +879,66 @@ def format_summary(docs: Mapping[str, Mapping[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+# -- the servo benchmark's document -------------------------------------------------------------
+def servo_task() -> tuple[Task, float]:
+    """``nm_gym/PA10MatchedTorqueServo-v1``'s task and CS-1's unrounded peak gravity-removed torque there (N m).
+
+    CS-1 (the study's rate) in the servo mode with the limits off, its peak torque less gravity
+    over every physics sample (:data:`nm_gym.benchmarks.SERVO_PHYSICS`), rounded up as the
+    kinematic cap is.
+    """
+    peak = cs1_peak_torque_nm(dict(SERVO_PHYSICS))
+    return Task(torque_cap_nm=matched_torque_cap_nm(peak), **SERVO_PHYSICS), peak
+
+
+def servo_document(settings: ReferenceSettings, command: str, *, progress: bool = True) -> dict[str, Any]:
+    """The :data:`~nm_gym.benchmarks.SERVO_DOCUMENT` document: the servo task's rules, search and (no) ceiling.
+
+    NM-p* keeps the kinematic study task's p* (the shipped ``matched_torque`` document's);
+    the power law, NM-3 and the search are tuned in the servo mode, as the kinematic
+    pipeline tunes them in the kinematic one.
+    """
+    p_star = float(load_document("matched_torque")["settings"]["p_star"])
+    task, peak = servo_task()
+    with progress_bar(total=3, desc="servo references", unit="part", enabled=progress) as bar:
+        with TaskEnvs(task, settings) as envs:
+            parts = rules_part(envs, p_star, is_study=False)
+        bar.update(1)
+        power_law = parts["power_law"]["entry"]
+        parts["search"] = (
+            search_part(task, settings, power_law)
+            if power_law is not None
+            else {"entry": None, "note": "the task has no power law to start from"}
+        )
+        bar.update(1)
+        parts["ceiling"] = ceiling_part(task, settings)
+        bar.update(1)
+    entries = [task_entry(task, parts)]
+    doc_settings = {
+        **settings.to_dict(),
+        "p_star": p_star,
+        "physics": dict(SERVO_PHYSICS),
+        "runs": "one deterministic episode per rule in the task's own env (Task.env_kwargs(): the servo mode, the cap on every joint's gravity-removed torque, the PA-10's joint speed and position limits, terminate mode)",
+        "calibration": "as the kinematic documents' (gain calibrated with the limits off to cap / (1 + tolerance), then lowered until the task-env run keeps every limit with keep_margin)",
+        "power_law": f"grid of {settings.power_law_grid_points} p then bounded Brent (xatol {settings.power_law_xatol}), seeded with NM-3 and NM-p* (the kinematic study task's p*); at most {settings.power_law_max_episodes} episodes",
+        "ceiling": SERVO_CEILING_NOTE,
+        "cs1_peak_torque_nm": peak,
+        "cap_rounding": f"CS-1's peak gravity-removed torque in the servo mode rounded up at {CAP_SIGNIFICANT_DIGITS} significant digits (nm_gym.benchmarks.matched_torque_cap_nm)",
+        "search": f"CEM over PhaseModulatedNMPower warm-started at the task's power law, {settings.search_fourier} Fourier terms, {settings.search_budget} episodes, in the task's env",
+    }
+    doc = {
+        "format": REFERENCES_FORMAT,
+        "name": SERVO_DOCUMENT,
+        "benchmark": MATCHED_TORQUE_SERVO_ID,
+        "command": command,
+        "provenance": provenance(),
+        "settings": doc_settings,
+        "summary": summary(entries),
+        "tasks": entries,
+    }
+    return check_document(json.loads(json.dumps(doc)), f"the {SERVO_DOCUMENT} document")
+
+
 # -- the command line ----------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     """The command's argument parser."""
@@ -883,6 +962,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=d.search_budget,
         help=f"the matched-torque task's black-box search's episodes ({d.search_population} to {MAX_SEARCH_BUDGET}, default {d.search_budget}: about 5 minutes)",
     )
+    parser.add_argument(
+        "--servo",
+        action="store_true",
+        help=f"write {SERVO_DOCUMENT}.json only (the servo benchmark's task, {MATCHED_TORQUE_SERVO_ID}; about 10 minutes)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
@@ -893,13 +977,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         out = check_output_dir("--out", args.out)
-        for name in REFERENCE_SETS:
+        for name in (SERVO_DOCUMENT,) if args.servo else REFERENCE_SETS:
             refuse_existing("--out", out / f"{name}.json", args.force)
         cache_path = check_output_file("--cache", args.cache) if args.cache is not None else out / DEFAULT_CACHE_NAME
         settings = ReferenceSettings(search_budget=args.search_budget)
     except NmGymError as exc:
         parser.error(str(exc))
     start = time.perf_counter()
+    if args.servo:
+        doc = servo_document(settings, f"nm-gym references --servo --search-budget {settings.search_budget}", progress=not args.no_progress)
+        write_results(out / f"{SERVO_DOCUMENT}.json", doc, REFERENCES_DIGITS)
+        print(format_summary({SERVO_DOCUMENT: doc}))
+        print(f"wrote {out / f'{SERVO_DOCUMENT}.json'} ({time.perf_counter() - start:.0f} s)")
+        return 0
     task_sets = TaskSets.benchmark()
     cache = PartCache(cache_path)
     parts = compute_parts(task_sets, settings, cache, jobs=args.jobs, progress=not args.no_progress)

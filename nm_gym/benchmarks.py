@@ -4,6 +4,7 @@
 |---|---|---|
 | ``nm_gym/PA10CircleTracking-v1`` | the configurable env (:class:`~nm_gym.envs.circle_tracking.PA10CircleTrackingEnv`); its defaults are the study's circle with a reward on distance, torque and work | (23,) |
 | ``nm_gym/PA10MatchedTorque-v1`` | **benchmark**: the study's circle under CS-1's peak joint torque (the NM-3 comparison); reward = distance, crossing the cap ends the episode and costs 5 m | (23,) |
+| ``nm_gym/PA10MatchedTorqueServo-v1`` | **benchmark**: the same task with the arm simulated under its velocity servos (``dynamics="velocity_servo"``, the study's real-robot runs), the cap CS-1's peak *gravity-removed* torque there; scored against a time-optimal plan fitted to the servo run (its references document says how; not a bound) | (23,) |
 | ``nm_gym/PA10PathFamily-v1`` | **benchmark**: a new task (path, distance to P, start, timing, cap) every episode, :mod:`nm_gym.tasks`; ``task_set="validation"`` or ``"test"`` runs the held-out tasks in order | (30,) |
 
 Both benchmarks report the normalised score (:mod:`nm_gym.score`) in the ``info`` of an
@@ -19,6 +20,13 @@ digits: CS-1's peak differs across CPUs and MuJoCo builds by about 3e-13 relativ
 rounding up keeps CS-1 itself under the cap on every machine. The rounded cap is data
 (``nm_gym/references/matched_torque.json``, written by ``nm-gym references``), so the
 benchmark is the same number everywhere.
+
+The servo benchmark's cap is measured the same way in its own physics
+(:data:`SERVO_PHYSICS`: CS-1 under the velocity servos, its peak torque less gravity over
+every physics sample; ``matched_torque_servo.json``, ``nm-gym references --servo``). Its
+episodes moved by 5e-12 relative between MuJoCo 3.3.4 with numpy 1.26 and MuJoCo 4.1.0
+with numpy 2.4 (CS-1's peak 1.369693920863213 and 1.3696939208563248 N m): 20 times the
+kinematic spread, still 20 times below :data:`DETERMINISTIC_RTOL`.
 """
 
 from __future__ import annotations
@@ -37,9 +45,18 @@ from nm_gym.tasks import TASK_REWARD_KWARGS
 CONFIGURABLE_ENV_ID = "nm_gym/PA10CircleTracking-v1"
 MATCHED_TORQUE_ID = "nm_gym/PA10MatchedTorque-v1"
 PATH_FAMILY_ID = "nm_gym/PA10PathFamily-v1"
-BENCHMARK_IDS: tuple[str, ...] = (MATCHED_TORQUE_ID, PATH_FAMILY_ID)
+MATCHED_TORQUE_SERVO_ID = "nm_gym/PA10MatchedTorqueServo-v1"
+BENCHMARK_IDS: tuple[str, ...] = (MATCHED_TORQUE_ID, PATH_FAMILY_ID, MATCHED_TORQUE_SERVO_ID)
 # The references document of each benchmark's reported tasks.
-BENCHMARK_REFERENCES: dict[str, tuple[str, ...]] = {MATCHED_TORQUE_ID: ("matched_torque",), PATH_FAMILY_ID: ("validation", "test")}
+BENCHMARK_REFERENCES: dict[str, tuple[str, ...]] = {
+    MATCHED_TORQUE_ID: ("matched_torque",),
+    PATH_FAMILY_ID: ("validation", "test"),
+    MATCHED_TORQUE_SERVO_ID: ("matched_torque_servo",),
+}
+# The servo benchmark's physics: the velocity servos of the study's real-robot runs, the cap on the
+# drives' torque less gravity (the study's measured torque, and the kinematic cap's quantity).
+SERVO_PHYSICS: dict[str, Any] = {"dynamics": "velocity_servo", "torque_measure": "gravity_removed"}
+SERVO_DOCUMENT = "matched_torque_servo"
 
 # CS-1's constant path rate (rad/s), the study's Table 1.
 STUDY_CS_RATE_RAD_S = 0.279
@@ -86,26 +103,34 @@ def matched_torque_cap_nm(peak_torque_nm: float) -> float:
     return round_up(peak_torque_nm, CAP_SIGNIFICANT_DIGITS)
 
 
-def matched_torque_entry() -> dict[str, Any]:
-    """The shipped references entry of the matched-torque task (its ``task`` holds the cap)."""
-    (entry,) = references.entries("matched_torque")
+def matched_torque_entry(document: str = "matched_torque") -> dict[str, Any]:
+    """The shipped references entry of a matched-torque task (its ``task`` holds the cap): ``document``
+    ``"matched_torque"`` or :data:`SERVO_DOCUMENT`."""
+    (entry,) = references.entries(document)
     return entry
 
 
-def matched_torque_kwargs() -> dict[str, Any]:
+def matched_torque_kwargs(document: str = "matched_torque") -> dict[str, Any]:
     """The keyword arguments of ``nm_gym/PA10MatchedTorque-v1`` (the base env's): the study's task at the shipped cap.
 
     The distance-only reward with the 5 m penalty (:data:`nm_gym.tasks.TASK_REWARD_KWARGS`),
     ``joint_torque_limits`` = the cap on every joint (the PA-10's speed limits stay), and
-    ``score_ceiling_m`` = the task's reference ceiling.
+    ``score_ceiling_m`` = the task's reference ceiling (where it has one). ``document``
+    :data:`SERVO_DOCUMENT`: ``nm_gym/PA10MatchedTorqueServo-v1``'s (its task's physics too).
     """
-    entry = matched_torque_entry()
+    entry = matched_torque_entry(document)
     task = entry["task"]
     kwargs: dict[str, Any] = {**TASK_REWARD_KWARGS, "joint_torque_limits": float(task["torque_cap_nm"])}
+    kwargs.update({k: task[k] for k in SERVO_PHYSICS if k in task})
     ceiling = references.ceiling_m(entry)
     if ceiling is not None:
         kwargs["score_ceiling_m"] = ceiling
     return kwargs
+
+
+def make_matched_torque_servo(**kwargs: Any) -> PA10CircleTrackingEnv:
+    """The entry point of ``nm_gym/PA10MatchedTorqueServo-v1`` (:func:`make_matched_torque`'s, in the servo mode)."""
+    return PA10CircleTrackingEnv.from_params(matched_torque_params(document=SERVO_DOCUMENT, **kwargs))
 
 
 def make_matched_torque(**kwargs: Any) -> PA10CircleTrackingEnv:
@@ -118,18 +143,18 @@ def make_matched_torque(**kwargs: Any) -> PA10CircleTrackingEnv:
     return PA10CircleTrackingEnv.from_params(matched_torque_params(**kwargs))
 
 
-def matched_torque_params(**kwargs: Any) -> EnvParams:
+def matched_torque_params(document: str = "matched_torque", **kwargs: Any) -> EnvParams:
     """The settings ``nm_gym/PA10MatchedTorque-v1`` makes of its keyword arguments (the registered ones and the caller's).
 
     A change other than rendering is another task: its settings have no score ceiling, and
     a warning says so. The single env's and the vector env's entry points both build from these.
+    ``document`` :data:`SERVO_DOCUMENT`: ``nm_gym/PA10MatchedTorqueServo-v1``'s.
     """
-    benchmark = matched_torque_kwargs()
+    benchmark = matched_torque_kwargs(document)
+    env_id = MATCHED_TORQUE_SERVO_ID if document == SERVO_DOCUMENT else MATCHED_TORQUE_ID
     changed = sorted(k for k, v in kwargs.items() if k not in RENDER_ARGUMENTS and benchmark.get(k, _DEFAULTS.get(k)) != v)
     if changed and "score_ceiling_m" not in changed:
-        warnings.warn(
-            f"{MATCHED_TORQUE_ID} with {changed} changed is not the benchmark task: no score is reported", stacklevel=3
-        )
+        warnings.warn(f"{env_id} with {changed} changed is not the benchmark task: no score is reported", stacklevel=3)
         kwargs = {**kwargs, "score_ceiling_m": None}
     return EnvParams.from_kwargs(kwargs)
 
@@ -149,7 +174,8 @@ def episode_score(info: dict[str, Any], ceiling_m: float) -> float:
 def registrations() -> list[dict[str, Any]]:
     """The ``gymnasium.register`` arguments of the suite (what ``import nm_gym`` registers).
 
-    Every id has a ``vector_entry_point`` (:mod:`nm_gym.vector`): ``gym.make_vec(id,
+    Every id has a ``vector_entry_point`` (:mod:`nm_gym.vector`; the servo id's steps its
+    single envs in turn, :class:`nm_gym.vector.physics.PhysicsVectorEnv`): ``gym.make_vec(id,
     num_envs=N, vectorization_mode="vector_entry_point", **kwargs)`` steps N sub-envs of
     ``gym.make(id, **kwargs)`` in one call (``accelerator="numba"`` among the kwargs: the
     compiled step).
@@ -165,6 +191,12 @@ def registrations() -> list[dict[str, Any]]:
             "entry_point": "nm_gym.benchmarks:make_matched_torque",
             "vector_entry_point": "nm_gym.vector:make_matched_torque_vector_env",
             "kwargs": matched_torque_kwargs(),
+        },
+        {
+            "id": MATCHED_TORQUE_SERVO_ID,
+            "entry_point": "nm_gym.benchmarks:make_matched_torque_servo",
+            "vector_entry_point": "nm_gym.vector.physics:make_matched_torque_servo_vector_env",
+            "kwargs": matched_torque_kwargs(SERVO_DOCUMENT),
         },
         {
             "id": PATH_FAMILY_ID,

@@ -44,7 +44,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nm_gym import MissingExtraError, references
-from nm_gym.benchmarks import BENCHMARK_IDS, MATCHED_TORQUE_ID, PATH_FAMILY_ID, STUDY_CS_RATE_RAD_S
+from nm_gym.benchmarks import (
+    BENCHMARK_IDS,
+    BENCHMARK_REFERENCES,
+    MATCHED_TORQUE_ID,
+    PATH_FAMILY_ID,
+    STUDY_CS_RATE_RAD_S,
+)
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 from nm_gym.errors import NmGymError
 from nm_gym.outputs import check_output_file, refuse_existing, write_results
@@ -192,10 +198,11 @@ def _benchmark_tasks(env_id: str, task_set: str | None) -> tuple[list[dict[str, 
     """The references entries of the tasks a score runs, and the task set (None for the matched-torque task)."""
     if env_id not in BENCHMARK_IDS:
         raise NmGymError(f"env_id must be a benchmark id {list(BENCHMARK_IDS)}, got {env_id!r}")
-    if env_id == MATCHED_TORQUE_ID:
+    if env_id != PATH_FAMILY_ID:  # a matched-torque benchmark: one task, one document
         if task_set is not None:
-            raise NmGymError(f"{MATCHED_TORQUE_ID} is one task; task_set is the family's, got {task_set!r}")
-        return references.entries("matched_torque"), None
+            raise NmGymError(f"{env_id} is one task; task_set is the family's, got {task_set!r}")
+        (document,) = BENCHMARK_REFERENCES[env_id]
+        return references.entries(document), None
     chosen = "test" if task_set is None else task_set
     if chosen not in TASK_SETS:
         raise NmGymError(f"task_set must be one of {list(TASK_SETS)}, got {task_set!r}")
@@ -360,7 +367,7 @@ def score_policy(
             family); a ``predict`` is called with ``episode_start`` as SB3 does, on a batch
             of the family's held-out tasks at once where it can (``batched``,
             :func:`score_each_task`); a plain callable gets one observation at a time.
-        env_id: ``nm_gym/PA10MatchedTorque-v1`` or ``nm_gym/PA10PathFamily-v1``.
+        env_id: a benchmark id (:data:`nm_gym.benchmarks.BENCHMARK_IDS`).
         task_set: the family's held-out set (``"validation"`` or ``"test"``; ``None``: test).
         name: the policy's name in the report.
         batched: :func:`score_each_task`'s.

@@ -17,7 +17,10 @@ from nm_gym.benchmarks import (
     CONFIGURABLE_ENV_ID,
     DETERMINISTIC_RTOL,
     MATCHED_TORQUE_ID,
+    MATCHED_TORQUE_SERVO_ID,
     PATH_FAMILY_ID,
+    SERVO_DOCUMENT,
+    SERVO_PHYSICS,
     STUDY_CS_RATE_RAD_S,
     matched_torque_cap_nm,
     round_up,
@@ -33,9 +36,10 @@ from nm_gym.tasks import Task, load_task_set
 
 
 def test_every_id_is_registered_and_makes_its_class() -> None:
-    assert set(BENCHMARK_IDS) == {MATCHED_TORQUE_ID, PATH_FAMILY_ID} and nm_gym.ENV_ID == CONFIGURABLE_ENV_ID
+    assert set(BENCHMARK_IDS) == {MATCHED_TORQUE_ID, PATH_FAMILY_ID, MATCHED_TORQUE_SERVO_ID} and nm_gym.ENV_ID == CONFIGURABLE_ENV_ID
     assert isinstance(gym.make(CONFIGURABLE_ENV_ID).unwrapped, PA10CircleTrackingEnv)
     assert isinstance(gym.make(MATCHED_TORQUE_ID).unwrapped, PA10CircleTrackingEnv)
+    assert isinstance(gym.make(MATCHED_TORQUE_SERVO_ID).unwrapped, PA10CircleTrackingEnv)
     assert isinstance(gym.make(PATH_FAMILY_ID).unwrapped, PA10PathTrackingEnv)
     for old in ("nm_gym/PA10CircleTracking-v0", "nm_gym/PA10PathTracking-v0"):
         with pytest.raises(gym.error.Error):
@@ -63,6 +67,25 @@ def test_the_cap_is_cs1s_peak_rounded_up_and_cs1_keeps_it() -> None:
     env = gym.make(MATCHED_TORQUE_ID)
     metrics = rollout(env, ConstantSpeed.from_env(env, STUDY_CS_RATE_RAD_S), seed=0).metrics
     assert metrics.completed and not metrics.joint_torque_limit
+
+
+def test_the_servo_id_is_the_study_task_in_the_servo_mode_at_its_own_cap() -> None:
+    """Its cap is CS-1's peak torque less gravity there, rounded up; CS-1 keeps it and its episode scores."""
+    entry = benchmarks.matched_torque_entry(SERVO_DOCUMENT)
+    task = Task.from_dict(entry["task"])
+    assert task == Task(torque_cap_nm=task.torque_cap_nm, **SERVO_PHYSICS)
+    env = gym.make(MATCHED_TORQUE_SERVO_ID)
+    assert env.unwrapped.params == EnvParams.from_kwargs({**task.env_kwargs(), "score_ceiling_m": references.ceiling_m(entry)})
+    peak = benchmarks.cs1_peak_torque_nm(dict(SERVO_PHYSICS))
+    doc = references.load_document(SERVO_DOCUMENT)
+    # Servo episodes moved by 5e-12 relative between MuJoCo 3.3.4 (numpy 1.26) and 4.1.0 (numpy 2.4): within the tolerance.
+    assert peak == pytest.approx(doc["settings"]["cs1_peak_torque_nm"], rel=DETERMINISTIC_RTOL)
+    assert task.torque_cap_nm == matched_torque_cap_nm(peak) and (task.torque_cap_nm - peak) / peak > DETERMINISTIC_RTOL
+    # Far above the kinematic cap: the plant's motor inertias and viscous friction add to the torque less gravity.
+    assert task.torque_cap_nm > 1.5 * benchmarks.matched_torque_entry()["task"]["torque_cap_nm"]
+    metrics = rollout(env, ConstantSpeed.from_env(env, STUDY_CS_RATE_RAD_S), seed=0).metrics
+    assert metrics.completed and not metrics.joint_torque_limit
+    assert metrics.score == pytest.approx(entry["cs"]["distance_m"] / references.ceiling_m(entry), rel=1e-9)
 
 
 @pytest.mark.parametrize("value", [0.7251245405337641, 0.725124541, 1.0, 123.456789, 5e-7, 0.9999999999])

@@ -29,6 +29,7 @@ from nm_gym.benchmarks import (
     CAP_SIGNIFICANT_DIGITS,
     DETERMINISTIC_RTOL,
     MATCHED_TORQUE_ID,
+    MATCHED_TORQUE_SERVO_ID,
     PATH_FAMILY_ID,
     cs1_peak_torque_nm,
 )
@@ -68,6 +69,10 @@ def test_the_documents_hold_the_benchmark_tasks_in_order() -> None:
         doc = shipped.load_document(name)
         assert doc["benchmark"] == PATH_FAMILY_ID and doc["settings"]["p_star"] == study["power_law"]["p"]
     assert shipped.load_document("matched_torque")["benchmark"] == MATCHED_TORQUE_ID
+    (servo,) = shipped.entries("matched_torque_servo")
+    assert Task.from_dict(servo["task"]) == refs.servo_task()[0]  # CS-1's servo peak, rounded up, as it measures here
+    assert shipped.load_document("matched_torque_servo")["settings"]["p_star"] == study["power_law"]["p"]
+    assert servo["search"] is not None and servo["ceiling"] is not None
     assert study["search"] is not None and study["search"]["episodes"] == SETTINGS.search_budget
 
 
@@ -109,7 +114,7 @@ def _replay(task: Task, policy_of: Any) -> EpisodeMetrics:
         envs.close()
 
 
-CHECKED_TASKS = [("matched_torque", 0), ("validation", 0), ("test", "speed-limited")]
+CHECKED_TASKS = [("matched_torque", 0), ("validation", 0), ("test", "speed-limited"), ("matched_torque_servo", 0)]
 
 
 def _checked(name: str, which: int | str) -> tuple[Task, dict[str, Any]]:
@@ -146,7 +151,11 @@ def test_regenerated_gains_agree_with_the_shipped_ones(name: str, which: int | s
 
 def test_nm_gym_score_runs_the_episodes_the_references_ran() -> None:
     """The benchmark ids (what ``nm-gym score`` makes) run each rule exactly as the task's env did."""
-    for env_id, name, index, kwargs in ((MATCHED_TORQUE_ID, "matched_torque", 0, {}), (PATH_FAMILY_ID, "validation", 3, {"task_set": "validation"})):
+    for env_id, name, index, kwargs in (
+        (MATCHED_TORQUE_ID, "matched_torque", 0, {}),
+        (PATH_FAMILY_ID, "validation", 3, {"task_set": "validation"}),
+        (MATCHED_TORQUE_SERVO_ID, "matched_torque_servo", 0, {}),
+    ):
         entry = shipped.entries(name)[index]
         env = gym.make(env_id, **kwargs)
         try:

@@ -396,7 +396,8 @@ class TimeOptimal:
             radius_m=params.radius,
             initial_qpos_deg=params.initial_qpos_deg,
             gravity=params.gravity,
-            armature=params.armature,
+            # The physics modes' plant has the motor inertias (nm_gym.physics.plant_model).
+            armature=params.armature or params.dynamics != "kinematic",
             path=path,
             start_qpos_rad=q_start,
             start_phase_rad=params.start_phase_rad,
@@ -665,7 +666,9 @@ def planner_follows_env(planner: TimeOptimal, env: Any) -> bool:
     for s in np.linspace(0.0, 2.0 * math.pi, 13):
         if np.linalg.norm(np.asarray(ours.position(s)) - np.asarray(theirs.position(s))) > _SAME_PATH_TOL_M:
             return False
-    start = np.asarray(getattr(env.tracker, "q_rad", planner.q0_rad))
+    # A physics mode's tracker is the simulated arm (sagging under gravity): the plan follows its reference.
+    tracker = getattr(env.tracker, "reference", None) or env.tracker
+    start = np.asarray(getattr(tracker, "q_rad", planner.q0_rad))
     phase = float(getattr(planner, "start_phase_rad", 0.0))
-    return bool(np.allclose(planner.q0_rad, start, atol=1e-9)) and math.isclose(env.tracker.q_star_rad, phase, abs_tol=1e-12)
+    return bool(np.allclose(planner.q0_rad, start, atol=1e-9)) and math.isclose(tracker.q_star_rad, phase, abs_tol=1e-12)
 
