@@ -55,7 +55,7 @@ from nm_gym.train.residual import ObservationFeatures, ResidualLaw
 
 AGENTS_DIR = Path(__file__).resolve().parent / "agents"
 # The shipped agent sets (train/agents/NAME/), written by nm-gym experiment --ship NAME.
-SHIPPED_SETS: tuple[str, ...] = ("matched_torque", "family")
+SHIPPED_SETS: tuple[str, ...] = ("matched_torque", "family", "matched_torque_servo")
 CONFIG_FILE, POLICY_FILE, STATS_FILE = "config.json", "policy.pt", "obs_stats.npz"
 AGENT_FILES: tuple[str, ...] = (CONFIG_FILE, POLICY_FILE, STATS_FILE)
 DEFAULT_FILE, RESULTS_FILE = "default.json", "results.json"

@@ -104,7 +104,7 @@ class TrainConfig:
     algo: ClassVar[str] = ""
 
     env_id: str = _opt(PATH_FAMILY_ID, choices=BENCHMARK_IDS)
-    """the benchmark to train on: nm_gym/PA10MatchedTorque-v1 (the study's circle under CS-1's peak torque) or nm_gym/PA10PathFamily-v1 (a new task every episode)"""
+    """the benchmark to train on: nm_gym/PA10MatchedTorque-v1 (the study's circle under CS-1's peak torque), nm_gym/PA10MatchedTorqueServo-v1 (the same under velocity servos, its cap measured there) or nm_gym/PA10PathFamily-v1 (a new task every episode)"""
     seed: int = _opt(0, low=0, high=SEED_BOUND - 1)
     """seed of torch, numpy and the training envs (env i is seeded seed + i): an integer in [0, 2**32)"""
     total_timesteps: int = _opt(300_000, low=1, high=10**9)
@@ -188,7 +188,7 @@ class TrainConfig:
         if len(set(self.drop_obs_fields)) != len(self.drop_obs_fields):
             raise NmGymError(f"drop_obs_fields names a field twice: {self.drop_obs_fields!r}")
         if self.nm_power_p is None:
-            if self.env_id != MATCHED_TORQUE_ID:
+            if self.env_id == PATH_FAMILY_ID:
                 raise NmGymError(
                     f"nm_power_p none means the matched-torque task's NM-p*; {self.env_id} draws new tasks: give nm_power_p (the family recipe: 0.2)"
                 )
@@ -333,7 +333,7 @@ class ARSConfig(TrainConfig):
     algo: ClassVar[str] = "ars"
 
     env_id: str = _opt(MATCHED_TORQUE_ID, choices=BENCHMARK_IDS)
-    """the benchmark to train on: nm_gym/PA10MatchedTorque-v1 (the study's circle under CS-1's peak torque) or nm_gym/PA10PathFamily-v1 (a new task every episode)"""
+    """the benchmark to train on: nm_gym/PA10MatchedTorque-v1 (the study's circle under CS-1's peak torque), nm_gym/PA10MatchedTorqueServo-v1 (the same under velocity servos, its cap measured there) or nm_gym/PA10PathFamily-v1 (a new task every episode)"""
     total_timesteps: int = _opt(1_600_000, low=1, high=10**9)
     """env steps to train for (a resumed run counts the checkpoint's steps)"""
     checkpoint_freq: int = _opt(200_000, low=0, high=10**9)

@@ -57,7 +57,7 @@ from rliable import library as rly
 from rliable import metrics
 
 from nm_gym import references
-from nm_gym.benchmarks import BENCHMARK_REFERENCES, MATCHED_TORQUE_ID, PATH_FAMILY_ID
+from nm_gym.benchmarks import BENCHMARK_REFERENCES, MATCHED_TORQUE_ID, MATCHED_TORQUE_SERVO_ID, PATH_FAMILY_ID
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 from nm_gym.errors import NmGymError
 from nm_gym.evaluation import score_policy
@@ -91,6 +91,7 @@ BOOTSTRAP_SEED = 0
 STRONGEST_CANDIDATES: dict[str, tuple[str, ...]] = {
     MATCHED_TORQUE_ID: ("nm_p_star", "power_law", "search"),
     PATH_FAMILY_ID: ("power_law",),
+    MATCHED_TORQUE_SERVO_ID: ("nm_p_star", "power_law", "search"),
 }
 # The config fields each seed sets (the rest is the experiment's config).
 SEED_FIELDS = ("seed", "runs_dir", "run_name", "progress_bar")
@@ -335,7 +336,7 @@ def interval(matrix: np.ndarray, statistic: str, reps: int) -> dict[str, Any]:
 
 def reference_scores(env_id: str, task_set: str | None) -> list[dict[str, Any]]:
     """Per reported task: NM-3's score and the strongest scripted rule's (name, score), from the shipped references."""
-    name = "matched_torque" if env_id == MATCHED_TORQUE_ID else str(task_set)
+    name = BENCHMARK_REFERENCES[env_id][0] if env_id != PATH_FAMILY_ID else str(task_set)
     if name not in BENCHMARK_REFERENCES[env_id]:
         raise NmGymError(f"{env_id} has no references set {name!r}")
     out = []

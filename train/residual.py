@@ -41,7 +41,13 @@ from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
 
 from nm_gym.baselines.calibrate import initial_k_guess
-from nm_gym.benchmarks import MATCHED_TORQUE_ID, PATH_FAMILY_ID, STUDY_CS_RATE_RAD_S, matched_torque_entry
+from nm_gym.benchmarks import (
+    BENCHMARK_IDS,
+    BENCHMARK_REFERENCES,
+    PATH_FAMILY_ID,
+    STUDY_CS_RATE_RAD_S,
+    matched_torque_entry,
+)
 from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, OBS_INDEX
 from nm_gym.envs.path_tracking import OBS_INDEX as FAMILY_OBS_INDEX
 from nm_gym.errors import NmGymError
@@ -223,9 +229,16 @@ def family_task_of_observation(observation: ArrayLike) -> Task:
 
 
 @functools.cache
-def matched_torque_task() -> Task:
-    """The matched-torque benchmark's one task (its shipped references entry)."""
-    return Task.from_dict(matched_torque_entry()["task"])
+def matched_torque_task(env_id: str) -> Task:
+    """A matched-torque benchmark's one task (its shipped references entry)."""
+    return Task.from_dict(matched_torque_entry(_document(env_id))["task"])
+
+
+def _document(env_id: str) -> str:
+    """The references document of a one-task benchmark id."""
+    if env_id == PATH_FAMILY_ID or env_id not in BENCHMARK_REFERENCES:
+        raise NmGymError(f"env_id must be a one-task benchmark id, got {env_id!r}")
+    return BENCHMARK_REFERENCES[env_id][0]
 
 
 def resolve_base(config: TrainConfig) -> TrainConfig:
@@ -236,13 +249,13 @@ def resolve_base(config: TrainConfig) -> TrainConfig:
     """
     if config.nm_power_p is not None:
         return config
-    run = matched_torque_entry()["nm_p_star"]
+    run = matched_torque_entry(_document(config.env_id))["nm_p_star"]
     return config.replace(nm_power_p=float(run["p"]), nm_power_k=float(run["k"]))
 
 
 def action_map_rad_s(env_id: str) -> float:
     """The path rate (rad/s) the action +1 commands on a benchmark id (its registered ``max_path_rate``)."""
-    if env_id not in (MATCHED_TORQUE_ID, PATH_FAMILY_ID):
+    if env_id not in BENCHMARK_IDS:
         raise NmGymError(f"env_id must be a benchmark id, got {env_id!r}")
     kwargs = gym.spec(env_id).kwargs or {}
     return float(kwargs.get("max_path_rate", EnvParams().max_path_rate))
@@ -315,7 +328,9 @@ class ResidualLaw:
         task_of: Callable[[NDArray[np.float32]], Task] | None = None
         if config.nm_power_k is None:
             task_of = (
-                family_task_of_observation if config.env_id == PATH_FAMILY_ID else (lambda obs: matched_torque_task())
+                family_task_of_observation
+                if config.env_id == PATH_FAMILY_ID
+                else (lambda obs: matched_torque_task(config.env_id))
             )
         return cls(
             p=config.nm_power_p,
