@@ -23,12 +23,14 @@ COMMANDS: dict[str, tuple[str, str | None, str]] = {
     "search": ("nm_gym.baselines.search", "baselines", "black-box (CEM) search of a phase-modulated NM-p schedule under CS-1's torque"),
     "time-optimal": ("nm_gym.baselines.time_optimal", "baselines", "the time-optimal ceiling (toppra)"),
     "sweep": ("nm_gym.baselines.singular_sweep", "baselines", "CS, DLS, NM and the ceiling as the path nears the singularity"),
+    "modes": ("nm_gym.baselines.modes", "baselines", "the matched-torque task's scripted profiles and plan run unchanged in every physics mode"),
     "nm-at-p": ("nm_gym.baselines.nm_at_p", "baselines", "natural motion at the singular point P: theory table and figure"),
     "bench": ("nm_gym.benchmark", "bench", "env and vector-env steps per second next to Pusher-v5 and Reacher-v5"),
     "train": ("nm_gym.train.core", "train", "train an agent on a benchmark id (--algo ppo|sac|ars; the defaults are the shipped recipes)"),
     "experiment": ("nm_gym.train.experiment", "train", "N seeds of one recipe on a benchmark id: train, choose on validation tasks, report, ship"),
     "leaderboard": ("nm_gym.train.leaderboard", "train", "the standing table of each benchmark id from the shipped results"),
     "sensitivity": ("nm_gym.train.sensitivity", "train", "the spread of shipped agents' and scripted rules' results under tiny start perturbations"),
+    "transfer": ("nm_gym.train.transfer", "train", "a shipped agent set run unchanged on another one-task benchmark (the servo mode, say)"),
 }
 
 

@@ -27,11 +27,18 @@ from pathlib import Path
 from typing import Any
 
 from nm_gym import references
-from nm_gym.benchmarks import BENCHMARK_IDS, MATCHED_TORQUE_ID, PATH_FAMILY_ID
+from nm_gym.benchmarks import (
+    BENCHMARK_IDS,
+    BENCHMARK_REFERENCES,
+    MATCHED_TORQUE_ID,
+    MATCHED_TORQUE_SERVO_ID,
+    PATH_FAMILY_ID,
+)
 from nm_gym.errors import NmGymError
 from nm_gym.score import normalized_score
 from nm_gym.train.agent import AGENTS_DIR
 from nm_gym.train.sensitivity import SENSITIVITY_FILE, load_sensitivity, shipped_sets
+from nm_gym.train.transfer import shipped_transfers
 
 # (references key, the row's name, nm-gym score's --policy) of the scripted rows.
 SCRIPTED: tuple[tuple[str, str, str], ...] = (
@@ -45,13 +52,23 @@ SCRIPTED: tuple[tuple[str, str, str], ...] = (
 EXPECTED_SETS: dict[str, tuple[str, str]] = {
     MATCHED_TORQUE_ID: ("matched_torque", "nm-gym experiment --algo ars --ship matched_torque"),
     PATH_FAMILY_ID: ("family", "nm-gym experiment --algo ppo --ship family"),
+    MATCHED_TORQUE_SERVO_ID: (
+        "matched_torque_servo",
+        f"nm-gym experiment --algo ars --env {MATCHED_TORQUE_SERVO_ID} --ship matched_torque_servo",
+    ),
 }
 # Where the leaderboard's sensitivity file ships (as the message names it, the same on every machine).
 SHIPPED_SENSITIVITY = "train/agents/sensitivity.json"
 TITLES = {
     MATCHED_TORQUE_ID: "the study's circle under CS-1's peak torque",
     PATH_FAMILY_ID: "the task family, 24 held-out test tasks",
+    MATCHED_TORQUE_SERVO_ID: "the study's circle under velocity servos, at CS-1's peak gravity-removed torque there",
 }
+# The ceiling row's name: the kinematic benchmarks' plan is a bound; the servo's is fitted to its runs.
+CEILING_NAMES = {
+    MATCHED_TORQUE_SERVO_ID: "time-optimal plan fitted to the servo runs (not a bound)",
+}
+CEILING_NAME = "time-optimal ceiling (ramp-aware, toppra)"
 
 
 @dataclass(frozen=True)
@@ -69,20 +86,28 @@ class Row:
 
 
 def _reference_set(env_id: str) -> str:
-    return "matched_torque" if env_id == MATCHED_TORQUE_ID else "test"
+    """The references document a benchmark's table reports: its one task's, or the family's test set."""
+    return "test" if env_id == PATH_FAMILY_ID else BENCHMARK_REFERENCES[env_id][0]
+
+
+def _score_options(env_id: str) -> str:
+    """``nm-gym score``'s options that choose the table's tasks (none for the default benchmark)."""
+    if env_id == MATCHED_TORQUE_ID:
+        return ""
+    return f" --env {env_id}" + (" --task-set test" if env_id == PATH_FAMILY_ID else "")
 
 
 def scripted_rows(env_id: str) -> tuple[list[Row], float | None, list[str]]:
     """The scripted rows of a benchmark, the strongest scripted score (the ceiling's aside) and notes on missing references."""
     entries = references.entries(_reference_set(env_id))
     ceilings = [references.ceiling_m(e) for e in entries]
-    task_set = "" if env_id == MATCHED_TORQUE_ID else " --env nm_gym/PA10PathFamily-v1 --task-set test"
+    task_set = _score_options(env_id)
     rows, notes, best = [], [], None
     if all(c is not None for c in ceilings):
         mean_ceiling = statistics.fmean(c for c in ceilings if c is not None)
         rows.append(
             Row(
-                "time-optimal ceiling (ramp-aware, toppra)",
+                CEILING_NAMES.get(env_id, CEILING_NAME),
                 "1.000",
                 f"{mean_ceiling:.3f}",
                 "-",
@@ -154,6 +179,21 @@ def learned_rows(env_id: str, best: float | None, agents_dir: Path) -> tuple[lis
                 str(n_seeds),
                 ratio,
                 shown_command(doc["command"]),
+                float(stats["score"]["iqm"]),
+            )
+        )
+    for name, doc in shipped_transfers(env_id, agents_dir).items():
+        stats = doc["statistics"]
+        n_seeds, n_tasks = int(stats["n_seeds"]), int(stats["n_tasks"])
+        rows.append(
+            Row(
+                f"learned: {doc['algo'].upper()} (train/agents/{name}, trained on {doc['trained_on']}, run unchanged)",
+                _ci(stats["score"]),
+                _ci(stats["mean_distance_m"]),
+                f"{sum(int(r['under_cap']) for r in doc['rows'])}/{n_seeds * n_tasks}",
+                str(n_seeds),
+                _ci(stats["score"], scale=best) if best else "-",
+                doc["command"],
                 float(stats["score"]["iqm"]),
             )
         )

@@ -1,0 +1,148 @@
+"""A shipped agent set run unchanged on another one-task benchmark: ``nm-gym transfer --set NAME --env ID``.
+
+The agents of ``train/agents/NAME`` were trained on one benchmark id (``results.json``'s
+``env_id``); this runs every seed's shipped agent, as it is, on another id with the same
+observation (the matched-torque task in another physics mode, say: does a profile learned
+on the kinematic arm still keep the cap when the arm's velocity servos move it?). Each
+seed's episode is scored by :func:`nm_gym.evaluation.score_policy` and the seeds are
+summarised as ``nm-gym experiment`` summarises them (rliable's IQM, 95 % stratified-bootstrap
+CIs, :func:`nm_gym.train.experiment.statistics`). The document goes to
+``train/agents/NAME/transfer_<ID's name>.json`` by default, where ``nm-gym leaderboard`` reads
+it (a row beside the target benchmark's own)::
+
+    nm-gym transfer --set matched_torque --env nm_gym/PA10MatchedTorqueServo-v1
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from nm_gym.benchmarks import BENCHMARK_IDS, PATH_FAMILY_ID
+from nm_gym.errors import NmGymError, int_argument
+from nm_gym.outputs import check_output_file, refuse_existing, results_unchanged, write_results
+from nm_gym.progress import progress_bar
+from nm_gym.train.agent import AGENTS_DIR
+from nm_gym.train.config import read_json_file
+from nm_gym.train.experiment import DEFAULT_REPS, RESULTS_DIGITS, score_agent, statistics
+from nm_gym.train.sensitivity import shipped_sets
+
+TRANSFER_FORMAT = 1
+TRANSFER_KIND = "nm-gym transfer"
+TRANSFER_PREFIX = "transfer_"
+
+
+def transfer_file(set_name: str, env_id: str, agents_dir: Path = AGENTS_DIR) -> Path:
+    """Where a set's transfer to ``env_id`` ships: ``agents_dir/NAME/transfer_<the id's name>.json``."""
+    return agents_dir / set_name / f"{TRANSFER_PREFIX}{env_id.split('/')[-1]}.json"
+
+
+def transfer(set_name: str, env_id: str, reps: int = DEFAULT_REPS, agents_dir: Path = AGENTS_DIR, *, progress: bool = True) -> dict[str, Any]:
+    """Every seed of a shipped set on ``env_id``, unchanged: the rows and their statistics (JSON-ready).
+
+    Raises:
+        NmGymError: an unknown set or id, the set's own id, or the family (whose observation
+            differs from the one-task benchmarks').
+    """
+    sets = shipped_sets(agents_dir)
+    if set_name not in sets:
+        raise NmGymError(f"--set must be a shipped agent set {sorted(sets)}, got {set_name!r}")
+    source = sets[set_name]
+    if env_id not in BENCHMARK_IDS:
+        raise NmGymError(f"--env must be a benchmark id {list(BENCHMARK_IDS)}, got {env_id!r}")
+    if env_id == source["env_id"]:
+        raise NmGymError(f"the set {set_name!r} was trained on {env_id}: its own results say how it does there")
+    if PATH_FAMILY_ID in (env_id, source["env_id"]):
+        raise NmGymError(f"a transfer runs between one-task benchmarks (the family's observation differs), got {source['env_id']} -> {env_id}")
+    rows = []
+    with progress_bar(total=len(source["rows"]), desc=f"{set_name} on {env_id}", unit="seed", enabled=progress) as bar:
+        for row in source["rows"]:
+            report = score_agent(agents_dir / set_name / str(row["agent"]), env_id, None)
+            rows.append(
+                {
+                    "seed": int(row["seed"]),
+                    "agent": str(row["agent"]),
+                    "task_set": None,
+                    "score": report["score"],
+                    "mean_distance_m": report["mean_distance_m"],
+                    "under_cap": report["under_cap"],
+                    "n_tasks": report["n_tasks"],
+                    "tasks": report["tasks"],
+                }
+            )
+            bar.update(1)
+    return {
+        "format": TRANSFER_FORMAT,
+        "kind": TRANSFER_KIND,
+        "env_id": env_id,
+        "trained_on": source["env_id"],
+        "set": set_name,
+        "algo": source["algo"],
+        "command": f"nm-gym transfer --set {set_name} --env {env_id}",
+        "protocol": "each seed's shipped agent, unchanged, on the benchmark's deterministic episode (nothing chosen, nothing trained)",
+        "rows": rows,
+        "statistics": statistics(rows, env_id, reps),
+    }
+
+
+def shipped_transfers(env_id: str, agents_dir: Path = AGENTS_DIR) -> dict[str, dict[str, Any]]:
+    """``{set name: its transfer document}`` of the shipped sets run on ``env_id``.
+
+    Raises:
+        NmGymError: a malformed transfer file, naming it.
+    """
+    out = {}
+    for name in sorted(shipped_sets(agents_dir)):
+        path = transfer_file(name, env_id, agents_dir)
+        if not path.is_file():
+            continue
+        doc = read_json_file(path, "transfer results")
+        if not isinstance(doc, dict) or doc.get("kind") != TRANSFER_KIND or doc.get("env_id") != env_id or "statistics" not in doc:
+            raise NmGymError(f"{str(path)!r} is not nm-gym transfer's results on {env_id}")
+        out[name] = doc
+    return out
+
+
+def format_summary(doc: dict[str, Any]) -> str:
+    """One line per seed and the statistics."""
+    lines = [f"{doc['set']} ({doc['algo']}, trained on {doc['trained_on']}) on {doc['env_id']}, unchanged:"]
+    for r in doc["rows"]:
+        lines.append(f"  seed {r['seed']}: score {r['score']:.3f}, {r['under_cap']}/{r['n_tasks']} under the cap, distance {r['mean_distance_m']:.3f} m")
+    s = doc["statistics"]
+    for key in ("score", "mean_distance_m", "under_cap_share", "vs_strongest"):
+        stat = s.get(key)
+        if isinstance(stat, dict):
+            kind = "iqm" if "iqm" in stat else "mean"
+            lines.append(f"{key}: {kind.upper()} {stat[kind]:.3f} [{stat['ci'][0]:.3f}, {stat['ci'][1]:.3f}]")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``nm-gym transfer``: run a shipped set on another benchmark, print and write the results; 2 on bad input."""
+    parser = argparse.ArgumentParser(prog="nm-gym transfer", description=__doc__.splitlines()[0])
+    parser.add_argument("--set", required=True, help="a shipped agent set (train/agents/NAME)")
+    parser.add_argument("--env", required=True, choices=BENCHMARK_IDS, help="the benchmark to run it on")
+    parser.add_argument("--out", default="", help="the results file (default train/agents/NAME/transfer_<ID>.json)")
+    parser.add_argument("--reps", type=int_argument("--reps", 100, 1_000_000), default=DEFAULT_REPS, help="rliable's bootstrap replications")
+    parser.add_argument("--force", action="store_true", help="replace an existing results file whose results differ")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    try:
+        out = Path(args.out) if args.out else transfer_file(args.set, args.env)
+        check_output_file("--out", str(out))
+        doc = transfer(args.set, args.env, args.reps, progress=not args.no_progress)
+        if out.exists() and not results_unchanged(out, doc, RESULTS_DIGITS):
+            refuse_existing("--out", out, args.force)
+    except NmGymError as exc:
+        parser.error(str(exc))
+    write_results(out, doc, RESULTS_DIGITS)
+    print(format_summary(doc))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
