@@ -2,8 +2,10 @@
 
 Distance, peak joint speed and peak joint torque all grow monotonically with ``b``
 (``qdot* = b det J`` scales every rate), and so with NM-p's ``k`` at a fixed ``p``
-(:func:`calibrate_nm_power`); :func:`calibrate_gain` is the one routine for any such
-one-gain family. The gain is found by a bracketing root finder
+(:func:`calibrate_nm_power`); :func:`calibrate_gain` calibrates any such one-gain family
+in an env, and :func:`match_gain`, the one root finder under it, any measurement that
+grows with a gain (e.g. a physics mode's gravity-removed torque,
+:mod:`nm_gym.baselines.physics_modes`). The gain is found by a bracketing root finder
 on ``metric(b) / target - 1``: the bracket grows geometrically from a first guess until
 the sign changes, then :func:`scipy.optimize.brentq` closes it. The achieved metric is
 re-checked against the target; a miss raises :class:`CalibrationError`.
@@ -123,6 +125,7 @@ def calibrate_gain(
     at a fixed ``p``, CS's rate), so that the metric grows monotonically with it. An
     episode that ends on a limit (singular, joint speed/torque/position, tracking error)
     counts as overshooting: limits are crossed only by going faster, i.e. by a larger gain.
+    :func:`match_gain` with the episodes of ``policy_of(g)`` in ``env``.
 
     Args:
         env: the benchmark env (one instance, reused for every run).
@@ -145,6 +148,75 @@ def calibrate_gain(
     """
     if match not in MATCH_METRICS:
         raise NmGymError(f"match must be one of {sorted(MATCH_METRICS)}, got {match!r}")
+    field = MATCH_METRICS[match]
+
+    def measure(g: float) -> tuple[float, bool, EpisodeMetrics]:
+        m = rollout(env, policy_of(g)).metrics
+        return float(getattr(m, field)), m.hit_limit, m
+
+    found = match_gain(
+        measure,
+        target,
+        field,
+        gain_guess=gain_guess,
+        tolerance=tolerance,
+        growth=growth,
+        max_expansions=max_expansions,
+        progress=progress,
+        gain_name=gain_name,
+    )
+    return Calibration(match, float(target), found.gain, found.result, found.n_runs)
+
+
+@dataclass(frozen=True)
+class GainMatch(Generic[R]):
+    """Result of :func:`match_gain`.
+
+    Attributes:
+        gain: the gain whose measured value matches the target.
+        value: that value.
+        result: the measurement's result at ``gain`` (episode metrics, a case's figures, ...).
+        n_runs: measurements made (bracketing, root finding and checks).
+    """
+
+    gain: float
+    value: float
+    result: R
+    n_runs: int
+
+
+def match_gain(
+    measure: Callable[[float], tuple[float, bool, R]],
+    target: float,
+    metric: str,
+    *,
+    gain_guess: float = DEFAULT_B_GUESS,
+    tolerance: float = DEFAULT_TOLERANCE,
+    growth: float = 1.5,
+    max_expansions: int = 40,
+    progress: Callable[[str], None] | None = None,
+    gain_name: str = "b",
+) -> GainMatch[R]:
+    """Find the gain whose measured value equals ``target`` within ``tolerance`` (relative): the one routine of every calibration.
+
+    The bracket grows geometrically (by ``growth``) from ``gain_guess`` until the sign of
+    ``value / target - 1`` changes, then :func:`scipy.optimize.brentq` closes it (to
+    ``tolerance / 20`` relative on the gain) and the value there is checked against the
+    target; a miss closes in on the tightest bracket seen and tries again with a finer
+    tolerance, up to three times.
+
+    Args:
+        measure: the gain (> 0) -> ``(value, hit_limit, result)``; the value grows with the
+            gain and a run that hit a limit counts as overshooting.
+        target: the target value, > 0.
+        metric: the value's name in messages (e.g. ``"distance_m"``).
+        gain_guess, tolerance, growth, max_expansions, progress, gain_name: as
+            :func:`calibrate_gain`'s.
+
+    Raises:
+        NmGymError: a non-positive target, guess or tolerance, or a growth not above 1.
+        CalibrationError: the target could not be bracketed or matched.
+    """
     target, gain_guess, tolerance, growth = (
         _number_above(name, value, low)
         for name, value, low in (
@@ -154,28 +226,31 @@ def calibrate_gain(
             ("growth", growth, 1.0),
         )
     )
-    field = MATCH_METRICS[match]
-    runs: dict[float, EpisodeMetrics] = {}
+    runs: dict[float, tuple[float, bool, R]] = {}
 
-    def metrics_at(g: float) -> EpisodeMetrics:
+    def measured(g: float) -> tuple[float, bool, R]:
         if g not in runs:
-            runs[g] = rollout(env, policy_of(g)).metrics
+            runs[g] = measure(g)
             if progress is not None:
-                m = runs[g]
-                note = " (hit a limit)" if m.hit_limit else ""
-                progress(f"  {gain_name} = {g:.6g}: {field} = {getattr(m, field):.6g}{note}")
+                value, hit, _ = runs[g]
+                note = " (hit a limit)" if hit else ""
+                progress(f"  {gain_name} = {g:.6g}: {metric} = {value:.6g}{note}")
         return runs[g]
 
     def excess(g: float) -> float:
-        m = metrics_at(g)
-        rel = getattr(m, field) / target - 1.0
-        return max(rel, 1.0) if m.hit_limit else rel
+        value, hit, _ = measured(g)
+        rel = value / target - 1.0
+        return max(rel, 1.0) if hit else rel
+
+    def found(g: float) -> GainMatch[R]:
+        value, _, result = runs[g]
+        return GainMatch(g, value, result, len(runs))
 
     # Bracket: grow geometrically away from the guess until the sign changes.
     lo = hi = float(gain_guess)
     f0 = excess(lo)
     if f0 == 0.0:
-        return Calibration(match, float(target), lo, runs[lo], len(runs))
+        return found(lo)
     for _ in range(max_expansions):
         if f0 < 0.0:
             lo, hi = hi, hi * growth
@@ -187,26 +262,26 @@ def calibrate_gain(
                 break
     else:
         raise CalibrationError(
-            f"could not bracket {field} = {target!r} in {max_expansions} expansions from {gain_name} = {gain_guess!r} "
+            f"could not bracket {metric} = {target!r} in {max_expansions} expansions from {gain_name} = {gain_guess!r} "
             f"(last {gain_name} in [{lo:.6g}, {hi:.6g}])"
         )
 
     rtol = _B_RTOL_FRACTION * tolerance
     for _ in range(_MAX_REFINEMENTS):
         g = float(brentq(excess, lo, hi, xtol=1e-12 * hi, rtol=rtol))
-        m = metrics_at(g)
-        if abs(getattr(m, field) / target - 1.0) <= tolerance and not m.hit_limit:
-            return Calibration(match, float(target), g, m, len(runs))
+        value, hit, _ = measured(g)
+        if abs(value / target - 1.0) <= tolerance and not hit:
+            return found(g)
         # Close in on the tightest bracket seen so far and try again with a finer tolerance.
         below = [x for x in runs if x <= g and excess(x) < 0.0]
         above = [x for x in runs if x >= g and excess(x) > 0.0]
         if not below or not above:
             break
         lo, hi, rtol = max(below), min(above), rtol / 10.0
-    m = metrics_at(g)
+    value, hit, _ = measured(g)
     raise CalibrationError(
-        f"cannot match {field} = {target:.6g} within {tolerance:.2%}: {gain_name} = {g:.6g} gives "
-        f"{getattr(m, field):.6g}{' and hits a limit' if m.hit_limit else ''}"
+        f"cannot match {metric} = {target:.6g} within {tolerance:.2%}: {gain_name} = {g:.6g} gives "
+        f"{value:.6g}{' and hits a limit' if hit else ''}"
     )
 
 
