@@ -40,6 +40,7 @@ from scipy.optimize import brentq
 
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS, PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError
+from nm_gym.model import ACTIVE_JOINT_NAMES
 from nm_gym.outputs import check_output_file, refuse_existing, write_results
 from nm_gym.params import DYNAMICS_MODES, EnvParams
 from nm_gym.physics import PhysicsTracker
@@ -116,7 +117,8 @@ class CaseResult:
         figures: ``distance_m``, ``peak_joint_speed_rad_s`` (and ``_joint``),
             ``peak_joint_torque_nm`` (and ``_joint``), ``work_j``, ``max_tracking_error_m``,
             ``steps``, ``completed`` and the end flags; in the physics modes also
-            ``saturated_time_s``, ``physics_unstable`` and ``peak_joint_torque_gravity_removed_nm``.
+            ``saturated_time_s``, ``physics_unstable`` and ``peak_joint_torque_gravity_removed_nm``
+            (and ``_joint``: over every physics step, as the drives' peak).
         series: at the control steps.
         dense: at every physics step (``run_case(dense=True)`` in a physics mode), else None.
     """
@@ -158,14 +160,20 @@ def run_case(
     chunks: list[tuple[NDArray[np.float64], ...]] = []
     physics = params.dynamics != "kinematic"
 
+    # The gravity-removed torque's peak over every physics step (as the drives' peak in info is), kept in any case.
+    peak_gravity_removed = np.zeros(6)
+
     def record(info: dict[str, Any]) -> None:
         rows.append(info)
         tracker = env.tracker  # the reset's (a physics mode's PhysicsTracker)
-        if not (dense and isinstance(tracker, PhysicsTracker) and len(rows) > 1):
+        if not (isinstance(tracker, PhysicsTracker) and len(rows) > 1):
             return
         samples = tracker.interval_samples()
-        if samples is not None:
-            gravity = np.array([tracker.gravity_torque_nm(q) for q in samples.q_rad[1:]])
+        if samples is None:
+            return
+        gravity = np.array([tracker.gravity_torque_nm(q) for q in samples.q_rad[1:]])
+        np.maximum(peak_gravity_removed, np.abs(samples.tau_nm[1:] - gravity).max(axis=0), out=peak_gravity_removed)
+        if dense:
             chunks.append(
                 (samples.time_s[1:], samples.qdot_rad_s[1:], samples.tau_nm[1:], gravity, samples.tracking_error_m[1:])
             )
@@ -200,7 +208,10 @@ def run_case(
     }
     if physics:
         figures["saturated_time_s"] = float(info["saturated_time_s"])
-        figures["peak_joint_torque_gravity_removed_nm"] = float(np.abs(series.joint_torque_gravity_removed_nm).max())
+        # The reset's sample (no step's) and every physics step's.
+        peaks = np.maximum(np.abs(series.joint_torque_gravity_removed_nm[0]), peak_gravity_removed)
+        figures["peak_joint_torque_gravity_removed_nm"] = float(peaks.max())
+        figures["peak_joint_torque_gravity_removed_joint"] = ACTIVE_JOINT_NAMES[int(np.argmax(peaks))]
     dense_series = None
     if chunks:
         t, qdot, tau, gravity, error = (np.concatenate(parts) for parts in zip(*chunks, strict=True))
@@ -247,43 +258,54 @@ def calibrate_nm_gain(
     return float(brentq(excess, lo, hi, xtol=NM_GAIN_XTOL))
 
 
+def near_p_window(
+    result: CaseResult, ramp_time_s: float, duration_s: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
+    """Joint 1's (S1's) gravity-removed torque over time and the mask of the near-singularity window.
+
+    The window: the wrist centre within :data:`NEAR_P_WRIST_DISTANCE_M` of the S1 axis while
+    ``ramp_time_s <= t <= duration_s - ramp_time_s`` (the ramp at full rate). At every physics
+    step where the dense samples are recorded (the wrist distance interpolated in time from
+    the control steps), else at the control steps.
+
+    Returns:
+        ``(time_s, torque_nm, near)``, each (n,).
+    """
+    s = result.series
+    t, torque, wrist = s.time_s, s.joint_torque_gravity_removed_nm[:, 0], s.wrist_axis_distance_m
+    if result.dense is not None:
+        t, torque = result.dense.time_s, result.dense.joint_torque_gravity_removed_nm[:, 0]
+        wrist = np.interp(t, s.time_s, s.wrist_axis_distance_m)
+    near = (wrist <= NEAR_P_WRIST_DISTANCE_M) & (t >= ramp_time_s) & (t <= duration_s - ramp_time_s)
+    return t, torque, near
+
+
 def joint1_spread_near_p(result: CaseResult, ramp_time_s: float, duration_s: float) -> dict[str, float]:
     """Joint 1's (S1's) gravity-removed torque near the singularity, at full rate: its spread (N m).
 
-    The window: the wrist centre within :data:`NEAR_P_WRIST_DISTANCE_M` of the S1 axis while
-    ``ramp_time_s <= t <= duration_s - ramp_time_s`` (dense samples where recorded).
+    The window of :func:`near_p_window` (dense samples where recorded).
 
     Returns:
         ``std_nm``, ``peak_to_peak_nm``, ``peak_abs_nm`` and ``samples`` of the window, and the
-        whole episode's ``std_all_nm`` for scale.
+        whole episode's ``std_all_nm`` (at the control steps) for scale.
     """
-    s = result.series
-    near = (
-        (s.wrist_axis_distance_m <= NEAR_P_WRIST_DISTANCE_M)
-        & (s.time_s >= ramp_time_s)
-        & (s.time_s <= duration_s - ramp_time_s)
-    )
-    torque = s.joint_torque_gravity_removed_nm[:, 0]
+    _, torque, near = near_p_window(result, ramp_time_s, duration_s)
     window = torque[near]
-    if result.dense is not None:  # the same window at every physics step: the wrist distance interpolated in time
-        wrist = np.interp(result.dense.time_s, s.time_s, s.wrist_axis_distance_m)
-        t = result.dense.time_s
-        near_dense = (wrist <= NEAR_P_WRIST_DISTANCE_M) & (t >= ramp_time_s) & (t <= duration_s - ramp_time_s)
-        window = result.dense.joint_torque_gravity_removed_nm[near_dense, 0]
+    std_all = float(np.std(result.series.joint_torque_gravity_removed_nm[:, 0]))
     if window.size == 0:
         return {
             "std_nm": math.nan,
             "peak_to_peak_nm": math.nan,
             "peak_abs_nm": math.nan,
             "samples": 0,
-            "std_all_nm": float(np.std(torque)),
+            "std_all_nm": std_all,
         }
     return {
         "std_nm": float(np.std(window)),
         "peak_to_peak_nm": float(np.ptp(window)),
         "peak_abs_nm": float(np.abs(window).max()),
         "samples": int(window.size),
-        "std_all_nm": float(np.std(torque)),
+        "std_all_nm": std_all,
     }
 
 

@@ -527,6 +527,18 @@ def test_run_case_series_agree_with_the_episode_figures() -> None:
     assert f["max_tracking_error_m"] == pytest.approx(s.tracking_error_m.max(), rel=1e-9)
 
 
+def test_the_gravity_removed_peak_is_over_every_physics_step_kept_or_not() -> None:
+    kwargs = {**SERVO, **SHORT, **NO_CAPS}
+    kept, not_kept = run_case(kwargs, ConstantSpeed(0.5), dense=True), run_case(kwargs, ConstantSpeed(0.5))
+    assert kept.dense is not None and not_kept.dense is None
+    per_joint = np.maximum(np.abs(kept.dense.joint_torque_gravity_removed_nm).max(axis=0), np.abs(kept.series.joint_torque_gravity_removed_nm[0]))
+    for r in (kept, not_kept):
+        assert r.figures["peak_joint_torque_gravity_removed_nm"] == per_joint.max()
+        assert r.figures["peak_joint_torque_gravity_removed_joint"] == ("S1", "S2", "E1", "E2", "W1", "W2")[int(np.argmax(per_joint))]
+    # The control steps alone miss the peak between them: the physics steps' is what the drives' peak is taken over.
+    assert np.abs(kept.series.joint_torque_gravity_removed_nm).max() < per_joint.max()
+
+
 @pytest.mark.slow
 def test_nm1_in_the_kinematic_mode_is_the_calibrated_gain_and_a_third_of_cs1_s_peak_speed() -> None:
     kwargs = study_env_kwargs("kinematic")
