@@ -1,4 +1,4 @@
-"""Figures of the reproduction: the study's Fig. 2/3 time series, the path, and the Pareto plot.
+"""Figures of the reproduction: the study's Fig. 2/3 time series, its Figs. 4-6 in a physics mode, the path, the Pareto plot.
 
 Figures are built on :class:`matplotlib.figure.Figure` directly (no pyplot), so they
 render with the Agg canvas whatever backend the caller has and leave no global state.
@@ -28,6 +28,7 @@ from nm_gym.baselines.sweep import Sweep
 from nm_gym.errors import NmGymError
 from nm_gym.model import ACTIVE_JOINT_NAMES
 from nm_gym.path import EllipsePath
+from nm_gym.physics_study import DenseSeries
 from nm_gym.rollout import EpisodeMetrics, TimeSeries
 
 _DPI = 150
@@ -140,10 +141,7 @@ def plot_time_series(
         (ax_tau, series.joint_torque_nm, "(c) joint torques (inverse dynamics)", "joint torque [N m]"),
     )
     for ax, data, title_text, ylabel in panels:
-        for i, name in enumerate(ACTIVE_JOINT_NAMES):
-            ax.plot(t, data[:, i], label=name, linewidth=1.2)
-        ax.set(title=title_text, ylabel=ylabel)
-        ax.legend(ncol=3, fontsize="small")
+        _joint_panel(ax, t, data, title_text, ylabel)
     ax_det.plot(t, series.det_j_m3, color="k")
     ax_det.set(title="(d) det J", ylabel="det J [m$^3$]")
     for ax in axes.ravel():
@@ -154,13 +152,133 @@ def plot_time_series(
     return _save(fig, out_path, metadata)
 
 
+def _joint_panel(ax: Any, time_s: NDArray[np.float64], data: NDArray[np.float64], title: str, ylabel: str) -> None:
+    """One panel of the study's time-series figures: a line per joint (S1 ... W2) over time."""
+    for i, name in enumerate(ACTIVE_JOINT_NAMES):
+        ax.plot(time_s, data[:, i], label=name, linewidth=1.2)
+    ax.set(title=title, ylabel=ylabel)
+    ax.legend(ncol=3, fontsize="small")
+
+
+def physics_series_data(series: DenseSeries, title: str) -> dict[str, Any]:
+    """What :func:`plot_physics_series` draws (for its digest)."""
+    return {
+        "title": title,
+        "time_s": series.time_s,
+        "joint_speed_rad_s": series.joint_speed_rad_s,
+        "joint_torque_gravity_removed_nm": series.joint_torque_gravity_removed_nm,
+    }
+
+
+def plot_physics_series(
+    series: DenseSeries, title: str, out_path: str | Path, metadata: Mapping[str, str | None] | None = None
+) -> Path:
+    """The study's Fig. 4/5 (its real-robot runs): (a) joint speeds, (b) joint torques with gravity removed, over time.
+
+    The panels of :func:`plot_time_series` (b) and (c), from a physics mode's samples at every
+    physics step (:class:`nm_gym.physics_study.DenseSeries`).
+
+    Args:
+        series: a physics-mode episode's dense samples.
+        title: figure title.
+        out_path: PNG file to write.
+        metadata: the PNG's text entries (as :func:`plot_time_series`).
+
+    Returns:
+        The written path.
+    """
+    fig = Figure(figsize=(10, 7), layout="constrained")
+    ax_qd, ax_tau = fig.subplots(2, 1, sharex=True)
+    t = series.time_s
+    _joint_panel(ax_qd, t, series.joint_speed_rad_s, "(a) joint speeds", "joint speed [rad/s]")
+    _joint_panel(
+        ax_tau, t, series.joint_torque_gravity_removed_nm, "(b) joint torques, gravity removed", "joint torque [N m]"
+    )
+    for ax in (ax_qd, ax_tau):
+        ax.grid(True, alpha=0.3)
+    ax_tau.set_xlabel("time [s]")
+    fig.suptitle(title)
+    return _save(fig, out_path, metadata)
+
+
+@dataclass(frozen=True)
+class Joint1Curve:
+    """One case's joint-1 torque for :func:`plot_joint1`.
+
+    Attributes:
+        label: the case (``"CS-1"``, ``"NM-1"``: its :data:`POINT_STYLES` colour) and its legend text.
+        time_s: (n,) time (Seconds).
+        torque_nm: (n,) S1's torque with gravity removed (N m).
+        near: (n,) the samples in the near-singularity window
+            (:func:`nm_gym.physics_study.near_p_window`).
+        legend: the line's legend text (default: ``label``).
+    """
+
+    label: str
+    time_s: NDArray[np.float64]
+    torque_nm: NDArray[np.float64]
+    near: NDArray[np.bool_]
+    legend: str = ""
+
+
+def joint1_data(curves: Sequence[Joint1Curve], title: str) -> dict[str, Any]:
+    """What :func:`plot_joint1` draws (for its digest)."""
+    return {
+        "title": title,
+        "curves": [
+            {
+                "label": c.label,
+                "legend": c.legend,
+                "time_s": c.time_s,
+                "torque_nm": c.torque_nm,
+                "near": c.near.astype(float),
+            }
+            for c in curves
+        ],
+    }
+
+
+def plot_joint1(
+    curves: Sequence[Joint1Curve], title: str, out_path: str | Path, metadata: Mapping[str, str | None] | None = None
+) -> Path:
+    """The study's Fig. 6: joint 1's (S1's) torque with gravity removed over time, the cases overlaid.
+
+    Each case's near-singularity window is shaded in its colour (its spans of ``near``).
+
+    Args:
+        curves: the cases.
+        title: figure title.
+        out_path: PNG file to write.
+        metadata: the PNG's text entries (as :func:`plot_time_series`).
+
+    Returns:
+        The written path.
+    """
+    fig = Figure(figsize=(10, 4.5), layout="constrained")
+    ax = fig.subplots()
+    for c in curves:
+        color = POINT_STYLES.get(c.label, ("o", None))[1]
+        ax.plot(c.time_s, c.torque_nm, color=color, linewidth=1.2, label=c.legend or c.label)
+        # Contiguous runs of the window: a change of ``near`` starts or ends one.
+        edges = np.flatnonzero(np.diff(np.concatenate(([0], c.near.astype(np.int8), [0]))))
+        for k, (i, j) in enumerate(zip(edges[::2], edges[1::2], strict=True)):
+            label = f"{c.label} near P" if k == 0 else None
+            ax.axvspan(c.time_s[i], c.time_s[j - 1], color=color, alpha=0.12, label=label)
+    ax.set(xlabel="time [s]", ylabel="S1 torque, gravity removed [N m]", title=title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize="small")
+    return _save(fig, out_path, metadata)
+
+
 def _tip_label(label: str, max_tracking_error_m: Mapping[str, float] | None) -> str:
     err = (max_tracking_error_m or {}).get(label)
     return label if err is None else f"{label} tip (max error {err * 1e6:.2g} µm)"
 
 
 def path_data(
-    path: EllipsePath, tips_m: Mapping[str, NDArray[np.float64]], max_tracking_error_m: Mapping[str, float] | None = None
+    path: EllipsePath,
+    tips_m: Mapping[str, NDArray[np.float64]],
+    max_tracking_error_m: Mapping[str, float] | None = None,
 ) -> dict[str, Any]:
     """What :func:`plot_path` draws (for its digest)."""
     return {
