@@ -106,6 +106,38 @@ def initial_b_guess(env: gym.Env, rate_rad_s: float) -> float:
     return abs(rate_rad_s / det_j)
 
 
+def next_study_b_guess(
+    case: str,
+    reference: Mapping[str, Any],
+    calibrated: Mapping[str, tuple[float, Mapping[str, Any]]],
+    torque_key: str = "peak_joint_torque_nm",
+) -> float:
+    """A first guess of ``b`` ((rad/s)/m^3) for NM-2 or NM-3 from the NM cases calibrated before it.
+
+    NM-2 (CS-1's peak joint speed): NM-1's ``b`` scaled by the speed ratio (every joint rate
+    scales with ``b``). NM-3 (CS-1's peak torque): the power law ``torque ~ b^p`` through
+    NM-1 and NM-2.
+
+    Args:
+        case: ``"NM-2"`` or ``"NM-3"``.
+        reference: CS-1's figures (``table1.json`` keys).
+        calibrated: ``"NM-1"`` (and for NM-3 ``"NM-2"``) -> ``(b, figures)``.
+        torque_key: the torque NM-3 matches (a physics mode's gravity-removed peak).
+
+    Raises:
+        NmGymError: another case, or the cases it needs are missing.
+    """
+    needs = {"NM-2": ("NM-1",), "NM-3": ("NM-1", "NM-2")}
+    if case not in needs or any(k not in calibrated for k in needs[case]):
+        raise NmGymError(f"a guess for {case!r} needs {needs.get(case, 'NM-2 or NM-3')}, calibrated: {sorted(calibrated)}")
+    b1, nm1 = calibrated["NM-1"]
+    if case == "NM-2":
+        return float(b1 * reference["peak_joint_speed_rad_s"] / nm1["peak_joint_speed_rad_s"])
+    b2, nm2 = calibrated["NM-2"]
+    p = math.log(nm2[torque_key] / nm1[torque_key]) / math.log(b2 / b1)
+    return float(b1 * (reference[torque_key] / nm1[torque_key]) ** (1.0 / p))
+
+
 def calibrate_gain(
     env: gym.Env,
     policy_of: Callable[[float], Policy],

@@ -38,6 +38,7 @@ from nm_gym.baselines.calibrate import (
     CalibrationError,
     calibrate_nm,
     initial_b_guess,
+    next_study_b_guess,
 )
 from nm_gym.baselines.nm_power import best_nm_power
 from nm_gym.baselines.plots import ParetoPoint
@@ -220,10 +221,14 @@ def run_reproduction(settings: ReproduceSettings, log: Callable[[str], None] = p
         )
         cases: dict[str, CaseResult] = {"CS-1": CaseResult("CS-1", "cs", rate, None, m)}
 
-        # First guesses: NM starting at CS's rate, then power laws through the runs so far.
-        b_guess = initial_b_guess(env, rate)
+        # First guesses: NM starting at CS's rate, then scalings through the runs so far.
         calibrated: dict[str, Calibration] = {}
         for name, match in STUDY_CASE_MATCH.items():
+            b_guess = (
+                initial_b_guess(env, rate)
+                if name == "NM-1"
+                else next_study_b_guess(name, m.to_dict(), {k: (c.b, c.metrics.to_dict()) for k, c in calibrated.items()})
+            )
             field_name = MATCH_METRICS[match]
             target = getattr(m, field_name)
             log(f"{name}: calibrating b so that {field_name} = {target:.6g} (CS-1), first guess b = {b_guess:.4g}")
@@ -233,16 +238,6 @@ def run_reproduction(settings: ReproduceSettings, log: Callable[[str], None] = p
             )
             cases[name] = CaseResult(name, "nm", None, cal.b, cal.metrics, cal)
             calibrated[name] = cal
-            nm1 = calibrated["NM-1"]
-            if name == "NM-1":
-                b_guess = nm1.b * m.peak_joint_speed_rad_s / nm1.metrics.peak_joint_speed_rad_s
-            elif name == "NM-2":
-                # Peak torque ~ b^p with p from NM-1 and NM-2.
-                nm2 = calibrated["NM-2"]
-                p = math.log(nm2.metrics.peak_joint_torque_nm / nm1.metrics.peak_joint_torque_nm) / math.log(
-                    nm2.b / nm1.b
-                )
-                b_guess = nm1.b * (m.peak_joint_torque_nm / nm1.metrics.peak_joint_torque_nm) ** (1.0 / p)
 
         log("NM-1: recording the figure run")
         nm1_run = rollout(env, NaturalMotion.from_env(env, calibrated["NM-1"].b), record_tip=True)
