@@ -79,12 +79,17 @@ def rounded(doc: Mapping[str, Any]) -> dict[str, Any]:
     out = round_keys(doc, NOISY_KEYS)
     extra = out.get("beyond_the_study")
     if isinstance(extra, dict):
-        out["beyond_the_study"] = {k: round_floats(v, TOPPRA_DIGITS) if k in TOPPRA_ROWS else v for k, v in extra.items()}
+        out["beyond_the_study"] = {
+            k: round_floats(v, TOPPRA_DIGITS) if k in TOPPRA_ROWS else v for k, v in extra.items()
+        }
         row = out["beyond_the_study"].get("TO-3r")
         if isinstance(row, dict):
             # Excesses over the caps are differences: absolute decimals. The fitted run's moves by
             # ~1e-6 (its plan's 3e-7), the first plan's run's by 8e-5 (that plan's bracket is 1e-4 m).
-            for part, decimals in ((row, TOPPRA_EXCESS_DECIMALS), (row.get("executed_unfitted"), UNFITTED_EXCESS_DECIMALS)):
+            for part, decimals in (
+                (row, TOPPRA_EXCESS_DECIMALS),
+                (row.get("executed_unfitted"), UNFITTED_EXCESS_DECIMALS),
+            ):
                 if isinstance(part, dict) and isinstance(part.get("cap_excess"), float):
                     part["cap_excess"] = round(part["cap_excess"], decimals)
     points = out.get("points")
@@ -117,7 +122,11 @@ def format_table(table1: Mapping[str, Any]) -> str:
     ]
     for name, c in cases.items():
         s = STUDY_CASES[name]
-        rule = f"qdot* = {c['rate_rad_s']:g} rad/s" if c["rule"] == "cs" else f"qdot* = b det J, {STUDY_CASE_MATCH[name]} as CS-1"
+        rule = (
+            f"qdot* = {c['rate_rad_s']:g} rad/s"
+            if c["rule"] == "cs"
+            else f"qdot* = b det J, {STUDY_CASE_MATCH[name]} as CS-1"
+        )
         lines.append(
             f"| {name} | {rule} | {_fmt(c['b'], 3)} | {_fmt(s['b'], 2)} | {c['distance_m']:.3f} | {s['distance_m']:.2f} | "
             f"{c['peak_joint_speed_rad_s']:.3f} ({c['peak_joint_speed_joint']}) | {s['peak_joint_speed_rad_s']:.3f} | "
@@ -192,9 +201,10 @@ def format_table(table1: Mapping[str, Any]) -> str:
 
 
 class ReproductionResults(ResultSet):
-    """The reproduction's :class:`ResultSet` and its ``table1.md`` text (printed by the command)."""
+    """The reproduction's :class:`ResultSet` and its ``table1.md`` and ``table1_modes.md`` texts (printed by the command)."""
 
     table1_markdown: str = ""
+    modes_markdown: str = ""
 
 
 def reproduction_results(
@@ -250,7 +260,11 @@ def reproduction_results(
         out.figure(name, time_series_data(ts, title), functools.partial(_draw_time_series, ts, title))
     tips = {label: ts.tip_position_m for label, ts in (("CS-1", cs1), ("NM-1", nm1)) if ts.tip_position_m is not None}
     errors = dict(max_tracking_error_m)
-    out.figure("path.png", path_data(circle, tips, errors), lambda path, meta: _drawn(plot_path(circle, tips, path, errors, meta)))
+    out.figure(
+        "path.png",
+        path_data(circle, tips, errors),
+        lambda path, meta: _drawn(plot_path(circle, tips, path, errors, meta)),
+    )
     out.figure(
         "pareto.png",
         pareto_figure_data(sweeps, shown_points),

@@ -6,7 +6,9 @@ peak joint speed) and NM-3 (same peak joint torque) against it, at the env defau
 Pareto plot; adds, beyond the study, NM-p* (the best power-law schedule between NM and
 CS under CS-1's peak torque, :mod:`nm_gym.baselines.nm_power`), TO-3 (the time-optimal
 profile under that cap, ramps off) and TO-3r (the same under the env's ramps, the fair
-ceiling; :mod:`nm_gym.baselines.time_optimal`). :mod:`nm_gym.baselines.report` writes the
+ceiling; :mod:`nm_gym.baselines.time_optimal`); and the study's experiment: Table 1 in each
+dynamics mode and its Figs. 4-6 under velocity servos (:mod:`nm_gym.baselines.physics_modes`).
+:mod:`nm_gym.baselines.report` writes the
 tables and figures into ``--out`` (default ``results/``), which is checked before any run, at
 the precision each figure is deterministic to across machines: a rerun that reproduces them
 changes no file, and an existing file that would change is replaced only with ``--force``
@@ -30,7 +32,7 @@ from typing import Any, cast
 import gymnasium as gym
 import numpy as np
 
-from nm_gym.baselines import report
+from nm_gym.baselines import physics_modes, report
 from nm_gym.baselines.calibrate import (
     DEFAULT_TOLERANCE,
     MATCH_METRICS,
@@ -79,6 +81,10 @@ class ReproduceSettings:
             about 20-30 s).
         nm_power: add NM-p*, the best power-law schedule ``k |det J|^(1-p)`` under
             CS-1's peak torque (:func:`nm_gym.baselines.nm_power.best_nm_power`, about 15 s).
+        physics: add Table 1 in each dynamics mode (CS-1 and NM-1..3 calibrated anew in the
+            velocity_servo and computed_torque modes), the study's findings checked and its
+            Figs. 4-6 in the velocity_servo mode (:mod:`nm_gym.baselines.physics_modes`; needs
+            the kinematic mode's env kwargs; about 30 s).
     """
 
     out_dir: Path = Path("results")
@@ -91,12 +97,20 @@ class ReproduceSettings:
     figures: bool = True
     time_optimal: bool = True
     nm_power: bool = True
+    physics: bool = True
 
     def __post_init__(self) -> None:
         self.out_dir = Path(self.out_dir)
+        if self.physics and self.env_kwargs.get("dynamics", "kinematic") != "kinematic":
+            raise NmGymError(
+                f"the three modes' table takes Table 1's rows as its kinematic ones: env_kwargs must leave dynamics "
+                f"kinematic (or skip it with --no-physics), got dynamics={self.env_kwargs['dynamics']!r}"
+            )
         if not (math.isfinite(self.cs_rate_rad_s) and self.cs_rate_rad_s > 0.0):
             raise NmGymError(f"cs_rate_rad_s must be a positive number, got {self.cs_rate_rad_s!r}")
-        if isinstance(self.sweep_points, bool) or not (isinstance(self.sweep_points, int) and 2 <= self.sweep_points <= MAX_SWEEP_POINTS):
+        if isinstance(self.sweep_points, bool) or not (
+            isinstance(self.sweep_points, int) and 2 <= self.sweep_points <= MAX_SWEEP_POINTS
+        ):
             raise NmGymError(f"sweep_points must be an integer in [2, {MAX_SWEEP_POINTS}], got {self.sweep_points!r}")
         for name in ("cs_sweep_rate_factors", "nm_sweep_b_factors"):
             lo, hi = getattr(self, name)
@@ -149,6 +163,7 @@ class Reproduction:
     episodes: dict[str, Episode]  # recorded runs (time series) for the figures
     circle: EllipsePath  # the env's path, for path.png
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)  # TO-3: beyond the study
+    modes: physics_modes.ModesReport | None = None  # Table 1 in each dynamics mode
     written: list[Path] = field(default_factory=list)
 
     def ratios(self) -> dict[str, dict[str, float]]:
@@ -227,7 +242,9 @@ def run_reproduction(settings: ReproduceSettings, log: Callable[[str], None] = p
             b_guess = (
                 initial_b_guess(env, rate)
                 if name == "NM-1"
-                else next_study_b_guess(name, m.to_dict(), {k: (c.b, c.metrics.to_dict()) for k, c in calibrated.items()})
+                else next_study_b_guess(
+                    name, m.to_dict(), {k: (c.b, c.metrics.to_dict()) for k, c in calibrated.items()}
+                )
             )
             field_name = MATCH_METRICS[match]
             target = getattr(m, field_name)
@@ -266,7 +283,14 @@ def run_reproduction(settings: ReproduceSettings, log: Callable[[str], None] = p
             extra["NM-p*"] = nm_power_case(settings.env_kwargs, m.peak_joint_torque_nm, settings.tolerance, log, known)
         if settings.time_optimal:
             extra.update(time_optimal_cases(env, m.peak_joint_torque_nm, log))
-        return Reproduction(settings, cases, sweeps, episodes, cast(PA10CircleTrackingEnv, env.unwrapped).path, extra)
+        rep = Reproduction(settings, cases, sweeps, episodes, cast(PA10CircleTrackingEnv, env.unwrapped).path, extra)
+        if settings.physics:
+            table1 = rep.table1()
+            log("Table 1 in each dynamics mode: the kinematic rows are the above; the physics modes calibrated anew")
+            rep.modes = physics_modes.run_modes(
+                settings.env_kwargs, table1["cases"], table1["calibration"], tolerance=settings.tolerance, log=log
+            )
+        return rep
     finally:
         env.close()
 
@@ -376,10 +400,11 @@ def _executed_row(info: dict[str, Any], rule: str, ramp: bool, planned: dict[str
 
 
 def reproduction_results(rep: Reproduction) -> report.ReproductionResults:
-    """The reproduction's files (:func:`nm_gym.baselines.report.reproduction_results`), not yet written."""
+    """The reproduction's files (:func:`nm_gym.baselines.report.reproduction_results`, and
+    :func:`nm_gym.baselines.physics_modes.add_results` for the three modes), not yet written."""
     series = {name: ep.series for name, ep in rep.episodes.items()}
     errors = {name: ep.metrics.max_tracking_error_m for name, ep in rep.episodes.items()}
-    return report.reproduction_results(
+    results = report.reproduction_results(
         rep.settings.out_dir,
         table1=rep.table1(),
         settings=rep.settings.to_dict(),
@@ -392,6 +417,9 @@ def reproduction_results(rep: Reproduction) -> report.ReproductionResults:
         b_nm1=rep.cases["NM-1"].b,
         cs_rate_rad_s=rep.settings.cs_rate_rad_s,
     )
+    if rep.modes is not None:
+        results.modes_markdown = physics_modes.add_results(results, rep.modes, figures=rep.settings.figures)
+    return results
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -419,6 +447,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--no-nm-power", action="store_true", help="skip NM-p*, the best power-law schedule (about 15 s)"
     )
+    parser.add_argument(
+        "--no-physics",
+        action="store_true",
+        help="skip Table 1 in the velocity_servo and computed_torque modes and Figs. 4-6 (about 30 s)",
+    )
     return parser
 
 
@@ -438,6 +471,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             figures=not args.no_figures,
             time_optimal=not args.no_time_optimal,
             nm_power=not args.no_nm_power,
+            physics=not args.no_physics,
         )
         EnvParams.from_kwargs(env_kwargs)  # reject bad env kwargs before any work
     except NmGymError as exc:
@@ -457,6 +491,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"cannot write the results into --out {str(out_dir)!r}: {exc}")
     print()
     print(results.table1_markdown)
+    if results.modes_markdown:
+        print(results.modes_markdown)
     for path in results.paths:
         print(f"{'wrote' if path in written else 'unchanged'} {path}")
     print(f"wall time: {clock.elapsed_s:.1f} s")

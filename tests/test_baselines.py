@@ -51,7 +51,8 @@ FIGURES = ("fig2_cs1.png", "fig3_nm1.png", "path.png", "pareto.png")
 def reproduction(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("results")
     # 4 runs per family (not 10) for the Pareto lines: the cases checked here are the same; about 55 s of CPU.
-    assert reproduce.main(["--out", str(out), "--sweep-points", "4"]) == 0
+    # The physics modes' table has its own tests (tests/test_physics_modes.py).
+    assert reproduce.main(["--out", str(out), "--sweep-points", "4", "--no-physics"]) == 0
     return out, json.loads((out / "table1.json").read_text())
 
 
@@ -408,7 +409,7 @@ def test_evaluate_names_every_limit_flag_that_ended_the_episode(flag: str) -> No
 
 
 # -- a rerun changes nothing ----------------------------------------------------------------------
-QUICK_REPRODUCTION = ["--no-time-optimal", "--no-nm-power", "--sweep-points", "2"]
+QUICK_REPRODUCTION = ["--no-time-optimal", "--no-nm-power", "--no-physics", "--sweep-points", "2"]
 
 
 @pytest.mark.slow  # four quick reproductions (about 30 s)
