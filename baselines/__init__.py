@@ -2,11 +2,11 @@
 
 ``ConstantSpeed`` and ``NaturalMotion`` (:mod:`nm_gym.policies`) have Stable-Baselines3's
 ``predict``, so :func:`rollout` runs them and trained agents alike. :mod:`.study` holds the
-study's published numbers, :mod:`.reproduce` runs and calibrates its cases, :mod:`.report`
-writes the tables and figures, :mod:`.time_optimal` plans the toppra ceiling,
+study's published numbers, :mod:`.reproduce` runs and calibrates its cases (and, by
+:mod:`.physics_modes`, in each dynamics mode), :mod:`.report` writes the tables and figures, :mod:`.time_optimal` plans the toppra ceiling,
 :mod:`.references` writes the benchmark's reference documents. Command lines:
 ``python -m nm_gym.baselines.evaluate`` (one profile), ``python -m nm_gym.baselines.reproduce``
-(Table 1, Fig. 2/3, path and Pareto figures), ``python -m nm_gym.baselines.references`` and
+(Table 1, Fig. 2/3, path and Pareto figures; Table 1 in each dynamics mode and Figs. 4-6), ``python -m nm_gym.baselines.references`` and
 ``python -m nm_gym.baselines.time_optimal``. The figures are :mod:`.plots`' (it imports
 matplotlib, which code that only runs episodes does not need).
 """

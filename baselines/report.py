@@ -11,6 +11,8 @@
   :func:`nm_gym.baselines.plots.plot_pareto_from_json`): distance against peak joint
   torque and peak joint speed for both families, the study's cases, NM-p*, TO-3 and TO-3r.
   The reproduction reads no other command's files (learned agents are on their leaderboard).
+* and, added by :func:`nm_gym.baselines.physics_modes.add_results`, ``table1_modes.json``,
+  ``table1_modes.md`` and the study's Figs. 4-6 under velocity servos.
 
 Precision (measured by rerunning with ``kp`` one ulp off and the cap 1e-13 relative off, which
 moves every run as another CPU or MuJoCo build does, ~1e-13 relative). A value whose spread
