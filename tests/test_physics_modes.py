@@ -138,6 +138,7 @@ def test_the_findings_are_the_rows_and_spreads_ratios(quick: Path) -> None:
             assert nm["samples"] > 4 * kinematic["joint1_near_p"]["nm1"]["samples"]
 
 
+@pytest.mark.slow  # a second quick reproduction (about 10 s)
 def test_a_rerun_changes_no_file_of_the_modes(quick: Path, capsys: pytest.CaptureFixture[str]) -> None:
     before = {name: ((quick / name).read_bytes(), (quick / name).stat().st_mtime_ns) for name in MODE_FILES}
     capsys.readouterr()
