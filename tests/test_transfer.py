@@ -1,0 +1,72 @@
+"""nm-gym transfer: a shipped set run unchanged on another one-task benchmark, as score_policy runs each seed."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from nm_gym.benchmarks import MATCHED_TORQUE_ID, MATCHED_TORQUE_SERVO_ID, PATH_FAMILY_ID
+from nm_gym.errors import NmGymError
+from nm_gym.evaluation import score_policy
+from nm_gym.train.agent import AGENTS_DIR, load_agent
+from nm_gym.train.transfer import main, shipped_transfers, transfer, transfer_file
+
+
+@pytest.fixture(scope="module")
+def servo_transfer() -> dict:
+    return transfer("matched_torque", MATCHED_TORQUE_SERVO_ID, reps=200, progress=False)
+
+
+def test_every_seed_runs_as_score_policy_runs_it(servo_transfer: dict) -> None:
+    doc = servo_transfer
+    assert doc["trained_on"] == MATCHED_TORQUE_ID and doc["env_id"] == MATCHED_TORQUE_SERVO_ID
+    seeds = json.loads((AGENTS_DIR / "matched_torque" / "results.json").read_text())["rows"]
+    assert [r["seed"] for r in doc["rows"]] == [r["seed"] for r in seeds]
+    row = doc["rows"][0]
+    report = score_policy(load_agent(AGENTS_DIR / "matched_torque" / row["agent"]).policy(), MATCHED_TORQUE_SERVO_ID)
+    assert row["score"] == report.score and row["mean_distance_m"] == report.mean_distance_m
+    assert doc["statistics"]["n_seeds"] == len(seeds) and doc["statistics"]["n_tasks"] == 1
+    lo, hi = doc["statistics"]["score"]["ci"]
+    assert lo <= doc["statistics"]["score"]["iqm"] <= hi
+
+
+@pytest.mark.parametrize(
+    ("set_name", "env_id", "needle"),
+    [
+        ("nope", MATCHED_TORQUE_SERVO_ID, "--set must be a shipped agent set"),
+        ("matched_torque", MATCHED_TORQUE_ID, "was trained on"),
+        ("matched_torque", PATH_FAMILY_ID, "one-task benchmarks"),
+        ("family", MATCHED_TORQUE_SERVO_ID, "one-task benchmarks"),
+        ("matched_torque", "nm_gym/Nope-v1", "--env must be a benchmark id"),
+    ],
+)
+def test_bad_transfers_are_refused_by_name(set_name: str, env_id: str, needle: str) -> None:
+    with pytest.raises(NmGymError, match=needle):
+        transfer(set_name, env_id, reps=200, progress=False)
+
+
+def test_the_command_writes_the_document_and_refuses_to_replace_another(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "t.json"
+    args = ["--set", "matched_torque", "--env", MATCHED_TORQUE_SERVO_ID, "--out", str(out), "--reps", "200", "--no-progress"]
+    assert main(args) == 0
+    assert "unchanged" in capsys.readouterr().out and json.loads(out.read_text())["kind"] == "nm-gym transfer"
+    before = out.read_text()
+    assert main(args) == 0 and out.read_text() == before  # the same results: the file is left as it was
+    doc = json.loads(before)
+    doc["rows"][0]["score"] = 0.0
+    out.write_text(json.dumps(doc))
+    with pytest.raises(SystemExit) as exit_info:
+        main(args)  # other results in the file: refused without --force
+    assert exit_info.value.code == 2 and json.loads(out.read_text())["rows"][0]["score"] == 0.0
+
+
+def test_the_shipped_transfer_is_what_the_command_computes(servo_transfer: dict) -> None:
+    """The leaderboard's transfer row is reproducible: the shipped file holds this run's results."""
+    path = transfer_file("matched_torque", MATCHED_TORQUE_SERVO_ID)
+    shipped = shipped_transfers(MATCHED_TORQUE_SERVO_ID)
+    assert path.is_file() and set(shipped) == {"matched_torque"}
+    rows = shipped["matched_torque"]["rows"]
+    # A learned policy feeds its running peaks back: its episodes move more across machines than a rule's (nm-gym sensitivity).
+    assert [r["score"] for r in rows] == pytest.approx([r["score"] for r in servo_transfer["rows"]], rel=1e-6)
