@@ -156,7 +156,10 @@ def _ceiling_run(settings: SweepSettings, d_m: float) -> dict[str, Any]:
     except NmGymError as exc:
         return {"available": False, "reason": f"{type(exc).__name__}: {exc}"}
     plan, info = result.fair  # the run that keeps the cap (re-planned under a scaled cap if needed)
-    out = {k: float(info[k]) for k in ("distance_m", "peak_joint_speed_rad_s", "peak_joint_torque_nm", "work_j", "max_tracking_error_m")}
+    out = {
+        k: float(info[k])
+        for k in ("distance_m", "peak_joint_speed_rad_s", "peak_joint_torque_nm", "work_j", "max_tracking_error_m")
+    }
     out.update({k: float(info[k]) for k in EXTRA_INFO_KEYS if k in info})
     out.update({flag: bool(info.get(flag, False)) for flag in LIMIT_FLAGS})
     out["duration_s"] = float(info["time_s"])
@@ -195,7 +198,9 @@ def run_case(settings: SweepSettings, case: str, d_m: float) -> dict[str, Any]:
     if case == "CS":
         out = _episode(settings.env_kwargs(d_m), lambda env: ConstantSpeed.from_env(env, rate))
     elif case == "CS-DLS":
-        out = _episode(settings.env_kwargs(d_m, inverse_kinematics="dls"), lambda env: ConstantSpeed.from_env(env, rate))
+        out = _episode(
+            settings.env_kwargs(d_m, inverse_kinematics="dls"), lambda env: ConstantSpeed.from_env(env, rate)
+        )
     elif case in ("NM-1", "NM-3"):
         b = settings.b_nm1 if case == "NM-1" else settings.b_nm3
         if b is None:
@@ -356,9 +361,13 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m nm_gym.baselines.singular_sweep",
         description="CS, CS with DLS, NM-1, NM-3 and the ramp-aware time-optimal profile as the path's closest approach to P shrinks to 0.",
     )
-    parser.add_argument("--out-dir", default="results", help="directory for singular_sweep.{json,md,png} (default results)")
     parser.add_argument(
-        "--d", default=",".join(f"{d:g}" for d in SWEEP_D_M), help=f"closest approaches to P (m), comma-separated (at most {MAX_DISTANCES})"
+        "--out-dir", default="results", help="directory for singular_sweep.{json,md,png} (default results)"
+    )
+    parser.add_argument(
+        "--d",
+        default=",".join(f"{d:g}" for d in SWEEP_D_M),
+        help=f"closest approaches to P (m), comma-separated (at most {MAX_DISTANCES})",
     )
     parser.add_argument("--cases", default=",".join(CASES), help=f"comma-separated subset of {','.join(CASES)}")
     parser.add_argument("--duration", type=float, default=EnvParams().duration, help="episode length (s)")
@@ -366,7 +375,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--b-nm1", type=float, default=None, help="NM-1's b ((rad/s)/m^3; default: calibrated)")
     parser.add_argument("--b-nm3", type=float, default=None, help="NM-3's b ((rad/s)/m^3; default: calibrated)")
     parser.add_argument("--cap", type=float, default=None, help="TO-3r's torque cap (N m; default: CS-1's peak)")
-    parser.add_argument("--force", action="store_true", help="replace existing results in --out-dir that this run changes")
+    parser.add_argument(
+        "--force", action="store_true", help="replace existing results in --out-dir that this run changes"
+    )
     return parser
 
 
@@ -396,7 +407,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     results = ResultSet(out_dir)
     doc = results.json(OUTPUT_NAMES[0], sweep_document(settings, rows), SWEEP_DIGITS)
     results.text(OUTPUT_NAMES[1], sweep_markdown(doc))
-    results.figure(OUTPUT_NAMES[2], sweep_figure_data(doc["runs"]), lambda path, meta: plot_sweep(doc["runs"], path, meta))
+    results.figure(
+        OUTPUT_NAMES[2], sweep_figure_data(doc["runs"]), lambda path, meta: plot_sweep(doc["runs"], path, meta)
+    )
     try:
         results.refuse_changes(args.force)
         written = results.write()

@@ -46,7 +46,12 @@ def test_the_sweeps_distances_are_the_briefs() -> None:
 
 @pytest.mark.parametrize(
     ("fields", "named"),
-    [({"d_m": (0.01, -0.001)}, "d must be"), ({"d_m": ()}, "--d"), ({"cases": ("CS", "XX")}, "--cases"), ({"d_m": (math.nan,)}, "d must be")],
+    [
+        ({"d_m": (0.01, -0.001)}, "d must be"),
+        ({"d_m": ()}, "--d"),
+        ({"cases": ("CS", "XX")}, "--cases"),
+        ({"d_m": (math.nan,)}, "d must be"),
+    ],
 )
 def test_bad_settings_are_named(fields: dict, named: str) -> None:
     with pytest.raises(NmGymError, match=named):
@@ -82,7 +87,20 @@ def test_bad_arguments_exit_2_before_any_run(tmp_path, capsys) -> None:
 
 @needs_path_args
 def test_tiny_sweep_end_to_end(tmp_path) -> None:
-    argv = ["--out-dir", str(tmp_path), "--d", "0.03,0", "--cases", "CS,NM-1", "--b-nm1", "8.0", "--duration", "20", "--ramp-time", "2.5"]
+    argv = [
+        "--out-dir",
+        str(tmp_path),
+        "--d",
+        "0.03,0",
+        "--cases",
+        "CS,NM-1",
+        "--b-nm1",
+        "8.0",
+        "--duration",
+        "20",
+        "--ramp-time",
+        "2.5",
+    ]
     assert sweep.main(argv) == 0
     doc = json.loads((tmp_path / "singular_sweep.json").read_text())
     runs = {(r["d_m"], r["case"]): r for r in doc["runs"]}
@@ -91,7 +109,10 @@ def test_tiny_sweep_end_to_end(tmp_path) -> None:
         assert r["available"] and r["end"] == sweep.end_of(r)
     # CS at 0.279 rad/s passes P within 20 s from opposite it (pi rad): at d = 0 it needs
     # faster joints than at d = 0.03 m, or ends singular.
-    assert runs[(0.0, "CS")]["end"] != "completed" or runs[(0.0, "CS")]["peak_joint_speed_rad_s"] > runs[(0.03, "CS")]["peak_joint_speed_rad_s"]
+    assert (
+        runs[(0.0, "CS")]["end"] != "completed"
+        or runs[(0.0, "CS")]["peak_joint_speed_rad_s"] > runs[(0.03, "CS")]["peak_joint_speed_rad_s"]
+    )
     assert (tmp_path / "singular_sweep.md").read_text().count("\n| 0") == 4
     assert (tmp_path / "singular_sweep.png").stat().st_size > 10_000
     # A rerun reproduces its files to their precision: nothing is written (no wall time in them).
