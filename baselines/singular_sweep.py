@@ -25,6 +25,20 @@ limits off (the peaks are what is measured), the singular, position and tracking
 ends on. Writes ``singular_sweep.json`` (every run's metrics and how it ended),
 ``singular_sweep.md`` (the table) and ``singular_sweep.png`` (peak joint speed and
 distance against ``d``, log axes, ``d = 0`` in its own marked column) into ``--out-dir``.
+
+``--dynamics velocity_servo`` runs the same cases with MuJoCo integrating the arm under the
+velocity servos (:mod:`nm_gym.physics`; the env's servo defaults), whose torques saturate at
+the PA-10's drive limits, and writes ``singular_sweep_servo.{json,md,png}``. Each run then
+also reports, over every physics step, the peak torque with gravity removed (the drives'
+torque less the model's gravity term at the simulated pose: the study's measured quantity)
+against the cap (CS-1's peak torque in the kinematic mode), the peak tracking error of the
+simulated tip, the time the drives spent saturated and whether MuJoCo found the simulation
+unstable (``physics_unstable``, an end of its own). NM-1's and NM-3's ``b`` are the kinematic
+calibrations, as above; NM reads det J at the simulated pose (the observation's). TO-3r is
+planned and fitted kinematically, exactly as above (its plan needs the arm to move exactly
+along its joint path), and the plan is replayed under the servos (``distance_kept``: the
+replay's distance over the kinematic run's). ``distance_m`` is the path's in both modes:
+the radius times the reference's ``q*``; the simulated tip follows it at the tracking error.
 """
 
 from __future__ import annotations
@@ -35,20 +49,23 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
+import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.ticker import NullLocator
 
 from nm_gym.baselines.calibrate import calibrate_nm_gain
 from nm_gym.baselines.results import ResultSet, round_keys
-from nm_gym.baselines.time_optimal import Caps
+from nm_gym.baselines.time_optimal import Caps, TimeOptimalPlan
+from nm_gym.baselines.time_optimal.policy import RampedTimeOptimalPolicy
 from nm_gym.baselines.time_optimal.ramp import env_ramp_aware_ceiling
 from nm_gym.benchmarks import STUDY_CS_RATE_RAD_S, cs1_peak_torque_nm
-from nm_gym.envs.circle_tracking import LIMIT_FLAGS
+from nm_gym.envs.circle_tracking import LIMIT_FLAGS, PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError
 from nm_gym.outputs import check_output_dir
 from nm_gym.params import EnvParams
+from nm_gym.physics import PhysicsTracker, plant_model
 from nm_gym.policies import ConstantSpeed, NaturalMotion
 from nm_gym.progress import progress_iter
 from nm_gym.rollout import EpisodeMetrics, Policy, make_env
@@ -60,7 +77,13 @@ SWEEP_D_M: tuple[float, ...] = (STUDY_D_M, 0.03, 0.01, 0.003, 0.001, 0.0)
 CASES: tuple[str, ...] = ("CS", "CS-DLS", "NM-1", "NM-3", "TO-3r")
 # Opposite P: the start is well conditioned and the tip heads for P.
 START_PHASE_RAD = math.pi
-OUTPUT_NAMES = ("singular_sweep.json", "singular_sweep.md", "singular_sweep.png")
+# The modes the sweep runs in (nm_gym.params.DYNAMICS_MODES; computed torque has no shipped sweep) and their files.
+DYNAMICS: tuple[str, ...] = ("kinematic", "velocity_servo")
+OUTPUT_NAMES_BY_DYNAMICS: dict[str, tuple[str, str, str]] = {
+    "kinematic": ("singular_sweep.json", "singular_sweep.md", "singular_sweep.png"),
+    "velocity_servo": ("singular_sweep_servo.json", "singular_sweep_servo.md", "singular_sweep_servo.png"),
+}
+OUTPUT_NAMES = OUTPUT_NAMES_BY_DYNAMICS["kinematic"]
 
 
 @dataclass
@@ -75,7 +98,10 @@ class SweepSettings:
         cs_rate_rad_s: CS's path rate (rad/s).
         b_nm1: NM-1's gain ((rad/s)/m^3); ``None``: calibrated on the study's task.
         b_nm3: NM-3's gain; ``None``: calibrated on the study's task.
-        torque_cap_nm: TO-3r's cap (N m); ``None``: CS-1's peak torque on the study's task.
+        torque_cap_nm: TO-3r's cap (N m); ``None``: CS-1's peak torque on the study's task (in the
+            kinematic mode). In the servo mode also the cap each run's gravity-removed torque is
+            compared against.
+        dynamics: the env's ``dynamics``, one of :data:`DYNAMICS` (TO-3r is planned kinematically in both).
     """
 
     d_m: tuple[float, ...] = SWEEP_D_M
@@ -87,6 +113,7 @@ class SweepSettings:
     b_nm3: float | None = None
     torque_cap_nm: float | None = None
     notes: dict[str, str] = field(default_factory=dict)
+    dynamics: str = "kinematic"
 
     def __post_init__(self) -> None:
         if not self.d_m:
@@ -97,6 +124,13 @@ class SweepSettings:
         unknown = sorted(set(self.cases) - set(CASES))
         if unknown or not self.cases:
             raise NmGymError(f"--cases must be a non-empty subset of {list(CASES)}, got {list(self.cases)}")
+        if self.dynamics not in DYNAMICS:
+            raise NmGymError(f"--dynamics must be one of {list(DYNAMICS)}, got {self.dynamics!r}")
+
+    @property
+    def physics(self) -> bool:
+        """MuJoCo simulates the arm (the servo mode)."""
+        return self.dynamics != "kinematic"
 
     def env_kwargs(self, d_m: float, **extra: Any) -> dict[str, Any]:
         """The base env's kwargs of one run at closest approach ``d_m``.
@@ -114,15 +148,20 @@ class SweepSettings:
             "ramp_time": self.ramp_time_s,
             "joint_speed_limits": None,
             "joint_torque_limits": None,
+            "dynamics": self.dynamics,
             **extra,
         }
         EnvParams.from_kwargs(kwargs)
         return kwargs
 
 
+# The ends of an episode before its duration: the env's limit flags, and in the servo mode the simulation's instability.
+END_FLAGS: tuple[str, ...] = (*LIMIT_FLAGS, "physics_unstable")
+
+
 def end_of(metrics: dict[str, Any]) -> str:
-    """How an episode ended: ``"completed"`` or its limit flags joined by ``+``."""
-    flags = [f for f in LIMIT_FLAGS if metrics.get(f)]
+    """How an episode ended: ``"completed"`` or its end flags (:data:`END_FLAGS`) joined by ``+``."""
+    flags = [f for f in END_FLAGS if metrics.get(f)]
     return "+".join(flags) if flags else "completed"
 
 
@@ -130,31 +169,72 @@ def end_of(metrics: dict[str, Any]) -> str:
 EXTRA_INFO_KEYS = ("min_wrist_axis_distance_m",)
 
 
+class _PhysicsPeaks:
+    """A physics mode's peaks over every physics sample: the gravity-removed torque and the tip's tracking error.
+
+    The env's info has them at the control steps only; :meth:`PhysicsTracker.interval_samples`
+    has each step's physics samples (as the env's own peak torque reads them).
+    """
+
+    def __init__(self, tracker: PhysicsTracker, reset_info: dict[str, Any]) -> None:
+        self.tracker = tracker
+        self.torque_nm = float(np.abs(reset_info["joint_torque_gravity_removed_nm"]).max())
+        self.error_m = float(reset_info["tracking_error_m"])
+
+    def fold(self, info: dict[str, Any]) -> None:
+        """Fold the step just taken (none when it ended unstable: its samples are the failed step's)."""
+        tracker = self.tracker
+        samples = tracker.interval_samples()
+        if samples is None or info["physics_unstable"]:
+            return
+        # Sample 0 is the previous step's last (folded then, or the reset's).
+        gravity = np.array([tracker.gravity_torque_nm(q) for q in samples.q_rad[1:]])
+        self.torque_nm = max(self.torque_nm, float(np.abs(samples.tau_nm[1:] - gravity).max()))
+        self.error_m = max(self.error_m, float(samples.tracking_error_m[1:].max()))
+
+
 def _episode(kwargs: dict[str, Any], make_policy: Callable[[Any], Policy]) -> dict[str, Any]:
-    """One episode's metrics (:class:`EpisodeMetrics`) and :data:`EXTRA_INFO_KEYS` from its last info."""
+    """One episode's metrics (:class:`EpisodeMetrics`) and :data:`EXTRA_INFO_KEYS` from its last info.
+
+    In a physics mode also ``physics_unstable`` and ``saturated_time_s`` (the last info's) and,
+    over every physics sample, ``peak_joint_torque_gravity_removed_nm`` (N m) and
+    ``peak_tracking_error_m`` (the simulated tip's distance to ``x_d(q*)``).
+    """
     env = make_env(kwargs)
     try:
         policy = make_policy(env)
         obs, info = env.reset()
+        tracker = cast(PA10CircleTrackingEnv, env.unwrapped).tracker
+        peaks = _PhysicsPeaks(tracker, info) if isinstance(tracker, PhysicsTracker) else None
         n_steps, terminated, truncated = 0, False, False
         while not (terminated or truncated):
             action, _ = policy.predict(obs, deterministic=True)
             obs, _, terminated, truncated, info = env.step(action)
             n_steps += 1
+            if peaks is not None:
+                peaks.fold(info)
     finally:
         env.close()
     out = EpisodeMetrics.from_info(info, n_steps, terminated, truncated).to_dict()
     out.update({k: float(info[k]) for k in EXTRA_INFO_KEYS if k in info})
+    if peaks is not None:
+        out.update(
+            physics_unstable=bool(info["physics_unstable"]),
+            saturated_time_s=float(info["saturated_time_s"]),
+            peak_joint_torque_gravity_removed_nm=peaks.torque_nm,
+            peak_tracking_error_m=peaks.error_m,
+        )
     return out
 
 
-def _ceiling_run(settings: SweepSettings, d_m: float) -> dict[str, Any]:
-    params = EnvParams.from_kwargs(settings.env_kwargs(d_m))
+def _ceiling_run(settings: SweepSettings, d_m: float) -> tuple[TimeOptimalPlan | None, dict[str, Any]]:
+    """TO-3r at ``d_m``, planned and run in the kinematic mode: the plan (None if there is none) and its run."""
+    params = EnvParams.from_kwargs(settings.env_kwargs(d_m, dynamics="kinematic"))
     try:
         caps = Caps.from_params(params, joint_speed_rad_s=None, joint_torque_nm=settings.torque_cap_nm)
         planner, result = env_ramp_aware_ceiling(params, caps, keep_excess=0.0)
     except NmGymError as exc:
-        return {"available": False, "reason": f"{type(exc).__name__}: {exc}"}
+        return None, {"available": False, "reason": f"{type(exc).__name__}: {exc}"}
     plan, info = result.fair  # the run that keeps the cap (re-planned under a scaled cap if needed)
     out = {
         k: float(info[k])
@@ -171,6 +251,26 @@ def _ceiling_run(settings: SweepSettings, d_m: float) -> dict[str, Any]:
         stops_at_p=planner.through_p and plan.end_rad >= planner.max_end_rad * (1.0 - 1e-9),
     )
     out["available"] = True
+    return plan, out
+
+
+def _ceiling_replay(settings: SweepSettings, d_m: float) -> dict[str, Any]:
+    """TO-3r in a physics mode: the kinematic ceiling's plan replayed under the drives.
+
+    The plan is kinematic (toppra on the inverse dynamics of the arm moving exactly along
+    its joint path); the replay commands the same path rates, read off the plan at the
+    reference's ``q*``. Besides the replay's figures: ``kinematic_distance_m`` (the kinematic
+    run's), ``distance_kept`` (the replay's distance over it) and the plan's own figures.
+    """
+    plan, kinematic = _ceiling_run(settings, d_m)
+    if plan is None:
+        return kinematic
+    out = _episode(settings.env_kwargs(d_m), lambda env: RampedTimeOptimalPolicy.from_env(plan, env))
+    out.update(
+        {k: kinematic[k] for k in ("planned_distance_m", "keeps_caps", "torque_scale", "fit_tries", "stops_at_p")}
+    )
+    out.update(kinematic_distance_m=kinematic["distance_m"], distance_kept=out["distance_m"] / kinematic["distance_m"])
+    out["available"] = True
     return out
 
 
@@ -182,9 +282,9 @@ def resolve_settings(settings: SweepSettings, log: Callable[[str], None] = print
     if settings.b_nm3 is None and "NM-3" in settings.cases:
         settings.b_nm3 = calibrate_nm_gain("NM-3")
         log(f"NM-3's b = {settings.b_nm3:.6g} (rad/s)/m^3 (calibrated on the study's task)")
-    if settings.torque_cap_nm is None and "TO-3r" in settings.cases:
+    if settings.torque_cap_nm is None and ("TO-3r" in settings.cases or settings.physics):
         settings.torque_cap_nm = cs1_peak_torque_nm()
-        log(f"TO-3r's cap = CS-1's peak torque = {settings.torque_cap_nm:.6g} N m")
+        log(f"the cap = CS-1's peak torque (kinematic) = {settings.torque_cap_nm:.6g} N m")
     if "CS-DLS" in settings.cases and "inverse_kinematics" not in EnvParams.field_names():
         settings.notes["CS-DLS"] = "the env has no inverse_kinematics argument yet"
     return settings
@@ -207,7 +307,7 @@ def run_case(settings: SweepSettings, case: str, d_m: float) -> dict[str, Any]:
             raise NmGymError(f"{case}'s b is not set (resolve_settings calibrates it)")
         out = _episode(settings.env_kwargs(d_m), lambda env: NaturalMotion.from_env(env, b))
     else:
-        out = _ceiling_run(settings, d_m)
+        out = _ceiling_replay(settings, d_m) if settings.physics else _ceiling_run(settings, d_m)[1]
         if not out["available"]:
             return out
     out["available"] = True
@@ -249,27 +349,128 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def sweep_figure_data(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """What :func:`plot_sweep` draws (for its digest): each run's d, case, peaks, distance and how it ended."""
-    keys = ("d_m", "case", "available", "end", "peak_joint_speed_rad_s", "distance_m")
+MM_PER_M = 1e3
+
+
+def _at(r: dict[str, Any]) -> str:
+    at = r.get("duration_s")
+    return "-" if at is None else f"{at:.2f}"
+
+
+def format_servo_table(rows: Sequence[dict[str, Any]], cap_nm: float) -> str:
+    """The servo sweep as a Markdown table: the kinematic sweep's columns and the drives' (the module docstring)."""
+    lines = [
+        "| d [m] | case | peak joint speed [rad/s] | peak joint torque [N m] | peak torque, gravity removed [N m] "
+        "| / cap | distance [m] | peak tracking error [mm] | drives saturated [s] | unstable "
+        "| closest wrist-axis distance [m] | end | at [s] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if not r.get("available"):
+            reason = r.get("reason", "")
+            lines.append(f"| {r['d_m']:g} | {r['case']} | - | - | - | - | - | - | - | - | - | not run: {reason} | - |")
+            continue
+        removed = r["peak_joint_torque_gravity_removed_nm"]
+        lines.append(
+            f"| {r['d_m']:g} | {r['case']} | {r['peak_joint_speed_rad_s']:.4g} | {r['peak_joint_torque_nm']:.4g} | "
+            f"{removed:.3g} | {removed / cap_nm:.2f} | {r['distance_m']:.4g} | "
+            f"{MM_PER_M * r['peak_tracking_error_m']:.3g} | {r['saturated_time_s']:.2f} | "
+            f"{'yes' if r['physics_unstable'] else 'no'} | {r['min_wrist_axis_distance_m']:.3g} | {r['end']} | {_at(r)} |"
+        )
+    return "\n".join(lines)
+
+
+def format_replay_table(rows: Sequence[dict[str, Any]]) -> str:
+    """TO-3r's kinematic plans replayed in the servo mode: the distance kept (Markdown; empty without TO-3r runs)."""
+    runs = [r for r in rows if r["case"] == "TO-3r" and r.get("available")]
+    if not runs:
+        return ""
+    lines = [
+        "| d [m] | kinematic distance [m] | servo distance [m] | kept | end | at [s] |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in runs:
+        lines.append(
+            f"| {r['d_m']:g} | {r['kinematic_distance_m']:.4g} | {r['distance_m']:.4g} | {r['distance_kept']:.3f} | "
+            f"{r['end']} | {_at(r)} |"
+        )
+    return "\n".join(lines)
+
+
+def _ds(values: Sequence[tuple[float, str]]) -> str:
+    return ", ".join(f"{d:g}{note}" for d, note in values) if values else "none"
+
+
+def format_servo_summary(rows: Sequence[dict[str, Any]], cap_nm: float) -> str:
+    """Per case, over the distances: where the drives saturated, the worst tracking, the cap, the early ends (Markdown)."""
+    lines = [
+        "| case | drives saturated at d [m] (for [s]) | largest peak tracking error [mm] (at d [m]) "
+        "| peak torque, gravity removed / cap | unstable at d [m] | ended early at d [m] (how) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for case in dict.fromkeys(r["case"] for r in rows):
+        runs = [r for r in rows if r["case"] == case and r.get("available")]
+        if not runs:
+            continue
+        worst = max(runs, key=lambda r: r["peak_tracking_error_m"])
+        ratios = [r["peak_joint_torque_gravity_removed_nm"] / cap_nm for r in runs]
+        saturated = [(r["d_m"], f" ({r['saturated_time_s']:.2f})") for r in runs if r["saturated_time_s"] > 0.0]
+        unstable = [(r["d_m"], "") for r in runs if r["physics_unstable"]]
+        early = [(r["d_m"], f" ({r['end']})") for r in runs if r["end"] != "completed"]
+        lines.append(
+            f"| {case} | {_ds(saturated)} | {MM_PER_M * worst['peak_tracking_error_m']:.3g} ({worst['d_m']:g}) | "
+            f"{min(ratios):.2f} to {max(ratios):.2f} | {_ds(unstable)} | {_ds(early)} |"
+        )
+    return "\n".join(lines)
+
+
+# The figure's panels, top to bottom: (run key, axis label, scale of the key's unit to the axis's).
+Panel = tuple[str, str, float]
+KINEMATIC_PANELS: tuple[Panel, ...] = (
+    ("peak_joint_speed_rad_s", "peak joint speed [rad/s]", 1.0),
+    ("distance_m", "distance [m]", 1.0),
+)
+SERVO_PANELS: tuple[Panel, ...] = (
+    ("peak_joint_speed_rad_s", "peak joint speed [rad/s]", 1.0),
+    ("peak_joint_torque_gravity_removed_nm", "peak torque,\ngravity removed [N m]", 1.0),
+    ("peak_tracking_error_m", "peak tracking error [mm]", MM_PER_M),
+    ("distance_m", "distance [m]", 1.0),
+)
+# The panel the cap is drawn in (the servo figure).
+CAP_KEY = "peak_joint_torque_gravity_removed_nm"
+
+
+def sweep_figure_data(
+    rows: Sequence[dict[str, Any]], panels: Sequence[Panel] = KINEMATIC_PANELS
+) -> list[dict[str, Any]]:
+    """What :func:`plot_sweep` draws (for its digest): each run's d, case, panels' values and how it ended."""
+    keys = ("d_m", "case", "available", "end", *(key for key, _, _ in panels))
     return [{k: r.get(k) for k in keys} for r in rows]
 
 
-def plot_sweep(rows: Sequence[dict[str, Any]], path: Path, metadata: dict[str, str | None] | None = None) -> None:
-    """Peak joint speed and distance against d (log axes); d = 0 in a separate, marked column.
+def plot_sweep(
+    rows: Sequence[dict[str, Any]],
+    path: Path,
+    metadata: dict[str, str | None] | None = None,
+    panels: Sequence[Panel] = KINEMATIC_PANELS,
+    cap_nm: float | None = None,
+) -> None:
+    """The panels' values against d (log axes); d = 0 in a separate, marked column.
 
-    ``metadata``: the PNG's text entries (:func:`nm_gym.baselines.results.png_metadata`).
+    ``metadata``: the PNG's text entries (:func:`nm_gym.baselines.results.png_metadata`);
+    ``cap_nm``: drawn as a dashed line in the :data:`CAP_KEY` panel, if there is one.
     """
     cases = list(dict.fromkeys(r["case"] for r in rows if r.get("available")))  # cases not run stay out of the legend
     d_ticks = sorted({r["d_m"] for r in rows if r["d_m"] > 0.0}, reverse=True)
-    fig = Figure(figsize=(8.0, 6.5))
-    axes = fig.subplots(2, 2, gridspec_kw={"width_ratios": [6, 1], "wspace": 0.05}, sharey="row")
-    panels = (("peak_joint_speed_rad_s", "peak joint speed [rad/s]"), ("distance_m", "distance [m]"))
-    for row_axes, (key, label) in zip(axes, panels, strict=True):
+    fig = Figure(figsize=(8.0, 0.5 + 3.0 * len(panels)))
+    axes = fig.subplots(
+        len(panels), 2, gridspec_kw={"width_ratios": [6, 1], "wspace": 0.05}, sharey="row", squeeze=False
+    )
+    for row_axes, (key, label, scale) in zip(axes, panels, strict=True):
         log_ax, zero_ax = row_axes
         for case in cases:
             runs = [r for r in rows if r["case"] == case and r.get("available")]
-            pos = [(r["d_m"], r[key], r["end"] == "completed") for r in runs if r["d_m"] > 0.0]
+            pos = [(r["d_m"], scale * r[key], r["end"] == "completed") for r in runs if r["d_m"] > 0.0]
             (line,) = log_ax.plot([p[0] for p in pos], [p[1] for p in pos], "-", label=case)
             colour = line.get_color()
             for d, v, ok in pos:
@@ -277,7 +478,11 @@ def plot_sweep(rows: Sequence[dict[str, Any]], path: Path, metadata: dict[str, s
             for r in runs:
                 if r["d_m"] == 0.0:
                     ok = r["end"] == "completed"
-                    zero_ax.plot(0.0, r[key], "o" if ok else "x", color=colour)
+                    zero_ax.plot(0.0, scale * r[key], "o" if ok else "x", color=colour)
+        if key == CAP_KEY and cap_nm is not None:
+            for ax in row_axes:
+                ax.axhline(cap_nm, color="k", ls="--", lw=1.0)
+            log_ax.text(d_ticks[0] if d_ticks else 1.0, cap_nm, " the cap", va="bottom", fontsize=8)
         log_ax.set_xscale("log")
         log_ax.set_yscale("log")
         log_ax.set_ylabel(label)
@@ -298,8 +503,8 @@ def plot_sweep(rows: Sequence[dict[str, Any]], path: Path, metadata: dict[str, s
         log_ax.spines["right"].set_visible(False)
         zero_ax.spines["left"].set_visible(False)
         zero_ax.tick_params(left=False)
-    axes[1][0].set_xlabel("closest approach of the path to P, d [m]")
-    axes[1][1].set_xlabel("d = 0\n(through P)")
+    axes[-1][0].set_xlabel("closest approach of the path to P, d [m]")
+    axes[-1][1].set_xlabel("d = 0\n(through P)")
     axes[0][0].legend(fontsize=8, loc="upper left")
     axes[0][0].set_title("o: ran its duration; x: ended on a limit flag", fontsize=9)
     fig.savefig(path, dpi=120, bbox_inches="tight", format="png", metadata=metadata)
@@ -334,15 +539,38 @@ SWEEP_DIGITS = 6
 NOISY_KEYS: dict[str, int] = {"max_tracking_error_m": 3, "min_abs_det_j": 3}
 ZERO_KEYS: dict[str, int] = {"min_wrist_axis_distance_m": 9}
 CEILING_DIGITS = 3
+# The servo sweep (singular_sweep_servo.json), measured the same way: every figure moves by
+# <= 1e-11 relative, so 6 digits as above. A command one float32 step off (1e-7 relative, a
+# rounding of the action another machine can flip) moves the peaks and distances by <= 3e-7,
+# the gravity-removed peak by up to 1e-4 (NM-1 at d = 0.003 m: the difference of the drives'
+# ~27 N m and the gravity term's): at 3 digits.
+SERVO_NOISY_KEYS: dict[str, int] = {**NOISY_KEYS, "peak_joint_torque_gravity_removed_nm": 3}
 # --d's bound: each distance is a ceiling search and four episodes (about a minute).
 MAX_DISTANCES = 50
 
 
+def physics_settings(settings: SweepSettings) -> dict[str, Any]:
+    """The servo's settings the sweep ran with (the env's defaults) and the drives' torque limits (N m, S1 ... W2)."""
+    params = EnvParams.from_kwargs(settings.env_kwargs(settings.d_m[0]))
+    return {
+        "servo_bandwidth_hz": params.servo_bandwidth_hz,
+        "physics_dt_s": params.physics_step_s,
+        "kp": params.kp,
+        "max_tracking_error_m": params.max_tracking_error_m,
+        "drive_torque_limits_nm": plant_model(params).actuator_forcerange[:, 1].tolist(),
+    }
+
+
 def sweep_document(settings: SweepSettings, rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """``singular_sweep.json``'s content, its noisy values rounded first (:data:`NOISY_KEYS`, :data:`CEILING_DIGITS`)."""
-    runs = [round_keys(r, NOISY_KEYS, ZERO_KEYS) for r in rows]
+    """The JSON file's content, its noisy values rounded first (:data:`NOISY_KEYS`, :data:`CEILING_DIGITS`)."""
+    noisy = SERVO_NOISY_KEYS if settings.physics else NOISY_KEYS
+    runs = [round_keys(r, noisy, ZERO_KEYS) for r in rows]
     runs = [round_keys(r, {k: CEILING_DIGITS for k in r}) if r["case"] == "TO-3r" else r for r in runs]
-    return {"settings": asdict(settings), "start_phase_rad": START_PHASE_RAD, "runs": runs}
+    saved = asdict(settings)
+    if not settings.physics:
+        del saved["dynamics"]  # singular_sweep.json predates the option: the kinematic file stays as it was
+        return {"settings": saved, "start_phase_rad": START_PHASE_RAD, "runs": runs}
+    return {"settings": saved, "start_phase_rad": START_PHASE_RAD, "physics": physics_settings(settings), "runs": runs}
 
 
 def sweep_markdown(doc: dict[str, Any]) -> str:
@@ -356,13 +584,57 @@ def sweep_markdown(doc: dict[str, Any]) -> str:
     )
 
 
+def servo_markdown(doc: dict[str, Any]) -> str:
+    """``singular_sweep_servo.md``, from the rounded document."""
+    s, ph = doc["settings"], doc["physics"]
+    cap = s["torque_cap_nm"]
+    limits = " ".join(f"{x:g}" for x in ph["drive_torque_limits_nm"])
+    replay = format_replay_table(doc["runs"])
+    replay_part = (
+        "\n\n## TO-3r: the kinematic plan under the servos\n\nTO-3r is planned kinematically (toppra on the "
+        "inverse dynamics of the arm moving exactly along its joint path, re-planned until its kinematic run keeps "
+        "the cap, as in the kinematic sweep); here that plan is replayed under the servos, its path rate read off "
+        "the plan at the reference's q*. How much of the kinematic run's distance the replay keeps:\n\n" + replay
+        if replay
+        else ""
+    )
+    return (
+        "# The singularity sweep in the servo mode\n\n"
+        "`python -m nm_gym.baselines.singular_sweep --dynamics velocity_servo` "
+        f"(start phase pi, {s['duration_s']:g} s, ramps {s['ramp_time_s']:g} s; MuJoCo integrates the arm under "
+        f"velocity servos of {ph['servo_bandwidth_hz']:g} Hz (kp {ph['kp']:g}/s, physics step {ph['physics_dt_s']:g} s) "
+        f"whose torques saturate at the PA-10's drive limits ({limits} N m, S1 ... W2); the env's joint speed and "
+        f"torque limits off, the singular, position and tracking-error ({ph['max_tracking_error_m']:g} m) ends on; "
+        f"NM-1 b = {s['b_nm1']}, NM-3 b = {s['b_nm3']} (rad/s)/m^3 (calibrated in the kinematic mode, as in "
+        f"the kinematic sweep); the cap {cap} N m (CS-1's peak torque in the kinematic mode); "
+        f"CS-DLS with the env's DLS defaults {_dls_defaults()}).\n\n"
+        "Peak joint torque: the drives' torques, gravity included. Peak torque, gravity removed: the drives' "
+        "torques less the model's gravity term at the simulated pose (the study's measured quantity), and its "
+        "ratio to the cap. Both peaks, and the peak tracking error (the simulated tip's distance to the path "
+        "point x_d(q*)), are over every physics step. Distance: the path's, radius times the reference's q*. "
+        "Drives saturated: the time a drive's torque command was past its limit. Unstable: MuJoCo found the "
+        "simulation unstable (the env's physics_unstable). End: as in the kinematic sweep; `singular` is the "
+        "reference's (the exact tracking loop the servos follow).\n\n"
+        f"{format_servo_table(doc['runs'], cap)}\n\n## Per case, over the distances\n\n"
+        f"{format_servo_summary(doc['runs'], cap)}{replay_part}\n"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m nm_gym.baselines.singular_sweep",
         description="CS, CS with DLS, NM-1, NM-3 and the ramp-aware time-optimal profile as the path's closest approach to P shrinks to 0.",
     )
     parser.add_argument(
-        "--out-dir", default="results", help="directory for singular_sweep.{json,md,png} (default results)"
+        "--out-dir",
+        default="results",
+        help="directory for singular_sweep.{json,md,png}, singular_sweep_servo.* with --dynamics velocity_servo (default results)",
+    )
+    parser.add_argument(
+        "--dynamics",
+        choices=DYNAMICS,
+        default="kinematic",
+        help="the env's dynamics: the kinematic loop, or MuJoCo's arm under velocity servos (TO-3r planned kinematically, replayed)",
     )
     parser.add_argument(
         "--d",
@@ -374,7 +646,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--ramp-time", type=float, default=EnvParams().ramp_time, help="ramp at each end (s)")
     parser.add_argument("--b-nm1", type=float, default=None, help="NM-1's b ((rad/s)/m^3; default: calibrated)")
     parser.add_argument("--b-nm3", type=float, default=None, help="NM-3's b ((rad/s)/m^3; default: calibrated)")
-    parser.add_argument("--cap", type=float, default=None, help="TO-3r's torque cap (N m; default: CS-1's peak)")
+    parser.add_argument(
+        "--cap",
+        type=float,
+        default=None,
+        help="TO-3r's torque cap, in the servo mode also the gravity-removed torque's (N m; default: CS-1's peak)",
+    )
     parser.add_argument(
         "--force", action="store_true", help="replace existing results in --out-dir that this run changes"
     )
@@ -395,6 +672,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             b_nm1=args.b_nm1,
             b_nm3=args.b_nm3,
             torque_cap_nm=args.cap,
+            dynamics=args.dynamics,
         )
         for d in settings.d_m:
             settings.env_kwargs(d)  # names a bad duration or ramp before any run
@@ -404,18 +682,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     resolve_settings(settings)
     n_runs = len(settings.d_m) * len(settings.cases)
     rows = run_sweep(settings, lambda pairs: progress_iter(pairs, total=n_runs, desc="sweep", unit="run"))
+    names = OUTPUT_NAMES_BY_DYNAMICS[settings.dynamics]
     results = ResultSet(out_dir)
-    doc = results.json(OUTPUT_NAMES[0], sweep_document(settings, rows), SWEEP_DIGITS)
-    results.text(OUTPUT_NAMES[1], sweep_markdown(doc))
-    results.figure(
-        OUTPUT_NAMES[2], sweep_figure_data(doc["runs"]), lambda path, meta: plot_sweep(doc["runs"], path, meta)
-    )
+    doc = results.json(names[0], sweep_document(settings, rows), SWEEP_DIGITS)
+    if settings.physics:
+        cap = doc["settings"]["torque_cap_nm"]
+        results.text(names[1], servo_markdown(doc))
+        data = {"runs": sweep_figure_data(doc["runs"], SERVO_PANELS), "cap_nm": cap}
+        results.figure(names[2], data, lambda path, meta: plot_sweep(doc["runs"], path, meta, SERVO_PANELS, cap))
+        table = format_servo_table(doc["runs"], cap)
+    else:
+        results.text(names[1], sweep_markdown(doc))
+        results.figure(names[2], sweep_figure_data(doc["runs"]), lambda path, meta: plot_sweep(doc["runs"], path, meta))
+        table = format_table(doc["runs"])
     try:
         results.refuse_changes(args.force)
         written = results.write()
     except NmGymError as exc:
         parser.error(str(exc))
-    print(format_table(doc["runs"]))
+    print(table)
     for path in results.paths:
         print(f"{'wrote' if path in written else 'unchanged'} {path}")
     print(f"wall time {time.perf_counter() - start:.1f} s")
