@@ -54,7 +54,7 @@ EXPECTED_SETS: dict[str, tuple[str, str]] = {
     PATH_FAMILY_ID: ("family", "nm-gym experiment --algo ppo --ship family"),
     MATCHED_TORQUE_SERVO_ID: (
         "matched_torque_servo",
-        f"nm-gym experiment --algo ars --env {MATCHED_TORQUE_SERVO_ID} --ship matched_torque_servo",
+        f"nm-gym experiment --algo ars --config '{{\"env_id\": \"{MATCHED_TORQUE_SERVO_ID}\"}}' --ship matched_torque_servo",
     ),
 }
 # Where the leaderboard's sensitivity file ships (as the message names it, the same on every machine).
@@ -69,6 +69,8 @@ CEILING_NAMES = {
     MATCHED_TORQUE_SERVO_ID: "time-optimal plan fitted to the servo runs (not a bound)",
 }
 CEILING_NAME = "time-optimal ceiling (ramp-aware, toppra)"
+# The command that writes a benchmark's references (the kinematic ones: nm-gym references).
+REFERENCES_COMMANDS = {MATCHED_TORQUE_SERVO_ID: "nm-gym references --servo"}
 
 
 @dataclass(frozen=True)
@@ -113,7 +115,7 @@ def scripted_rows(env_id: str) -> tuple[list[Row], float | None, list[str]]:
                 "-",
                 "-",
                 "",
-                "nm-gym references",
+                REFERENCES_COMMANDS.get(env_id, "nm-gym references"),
                 2.0,
             )
         )
