@@ -163,42 +163,32 @@ def shown_command(command: str) -> str:
     return re.sub(r" --out(?:=| )\S+", "", command)
 
 
+def _learned_row(method: str, doc: Mapping[str, Any], best: float | None, command: str) -> Row:
+    """The row of a results document with nm-gym experiment's statistics (a shipped set's, or a transfer's)."""
+    stats = doc["statistics"]
+    n_seeds, n_tasks = int(stats["n_seeds"]), int(stats["n_tasks"])
+    kept = sum(int(r["under_cap"]) for r in doc["rows"])
+    return Row(
+        method,
+        _ci(stats["score"]),
+        _ci(stats["mean_distance_m"]),
+        f"{kept}/{n_seeds * n_tasks}",
+        str(n_seeds),
+        _ci(stats["score"], scale=best) if best else "-",
+        command,
+        float(stats["score"]["iqm"]),
+    )
+
+
 def learned_rows(env_id: str, best: float | None, agents_dir: Path) -> tuple[list[Row], list[str]]:
     """The learned rows of a benchmark from the shipped results, and a note for each expected set that is missing."""
     rows, notes = [], []
     sets = {name: doc for name, doc in shipped_sets(agents_dir).items() if doc["env_id"] == env_id}
     for name, doc in sorted(sets.items()):
-        stats = doc["statistics"]
-        n_seeds, n_tasks = int(stats["n_seeds"]), int(stats["n_tasks"])
-        kept = sum(int(r["under_cap"]) for r in doc["rows"])
-        ratio = _ci(stats["score"], scale=best) if best else "-"
-        rows.append(
-            Row(
-                f"learned: {doc['algo'].upper()} (train/agents/{name})",
-                _ci(stats["score"]),
-                _ci(stats["mean_distance_m"]),
-                f"{kept}/{n_seeds * n_tasks}",
-                str(n_seeds),
-                ratio,
-                shown_command(doc["command"]),
-                float(stats["score"]["iqm"]),
-            )
-        )
+        rows.append(_learned_row(f"learned: {doc['algo'].upper()} (train/agents/{name})", doc, best, shown_command(doc["command"])))
     for name, doc in shipped_transfers(env_id, agents_dir).items():
-        stats = doc["statistics"]
-        n_seeds, n_tasks = int(stats["n_seeds"]), int(stats["n_tasks"])
-        rows.append(
-            Row(
-                f"learned: {doc['algo'].upper()} (train/agents/{name}, trained on {doc['trained_on']}, run unchanged)",
-                _ci(stats["score"]),
-                _ci(stats["mean_distance_m"]),
-                f"{sum(int(r['under_cap']) for r in doc['rows'])}/{n_seeds * n_tasks}",
-                str(n_seeds),
-                _ci(stats["score"], scale=best) if best else "-",
-                doc["command"],
-                float(stats["score"]["iqm"]),
-            )
-        )
+        method = f"learned: {doc['algo'].upper()} (train/agents/{name}, trained on {doc['trained_on']}, run unchanged)"
+        rows.append(_learned_row(method, doc, best, doc["command"]))
     expected, command = EXPECTED_SETS[env_id]
     if expected not in sets:
         notes.append(f"learned rows: missing (no shipped train/agents/{expected}/results.json; `{command}` creates it)")
