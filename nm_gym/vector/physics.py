@@ -15,7 +15,7 @@ policy, the features, the cost) over the rows while the arms are simulated one b
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -52,7 +52,7 @@ class PhysicsVectorEnv(gym.vector.SyncVectorEnv):
         """The sub-envs' torque caps (6, num_envs) (N m; ``inf`` where a sub-env has none), as the native vector env states them."""
         columns = []
         for env in self.envs:
-            limits = env.unwrapped.params.joint_torque_limits_nm
+            limits = cast(PA10CircleTrackingEnv, env.unwrapped).params.joint_torque_limits_nm
             columns.append(np.full(6, math.inf) if limits is None else np.asarray(limits, dtype=np.float64))
         return np.column_stack(columns)
 
