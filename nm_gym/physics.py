@@ -69,7 +69,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
-from operator import gt, mul
+from operator import gt, itemgetter, mul, ne
 from typing import Any
 
 import mujoco
@@ -98,6 +98,8 @@ _UNSTABLE_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADQVEL,
     mujoco.mjtWarning.mjWARN_BADQPOS,
 )
+# Their counts among all of MuJoCo's warning counters (data.warning.number).
+_unstable_warning_counts = itemgetter(*(int(w) for w in _UNSTABLE_WARNINGS))
 _FULL_STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
 # The sensors of pa10.xml that the physics modes read: the tip, then per joint its rate and its drive's torque.
 TIP_SENSOR = "tip_pos"
@@ -408,8 +410,34 @@ class PhysicsTracker:
         self._init_drive()
 
     def _bind(self) -> None:
-        # Live views of MuJoCo's warning counters, bound once (indexing data.warning costs ~1 us).
-        self._warning_stats = [self.data.warning[int(w)] for w in _UNSTABLE_WARNINGS]
+        # A live view of MuJoCo's warning counters, bound once: one tolist() of it reads them all, where
+        # each data.warning[i].number costs a binding call.
+        self._warning_numbers = self.data.warning.number
+        self._bind_samples()
+
+    def _bind_samples(self) -> None:
+        """Views of the step's buffers that every step reads, bound once per buffer (a numpy view costs a call).
+
+        Views do not survive pickling (each would unpickle as a copy of its own), so they are
+        dropped by ``__getstate__`` and rebound here.
+        """
+        if not self.n_steps:
+            return
+        nv = self.model.nv
+        samples = self._samples
+        # The samples' rates and torques as (2, N+1, 6): one np.abs fills both halves of
+        # _absolute, whose |qdot| and |tau| blocks are each contiguous (np.vdot then reads them
+        # without copying, in the same order as it read the columns of the samples).
+        self._rates_torques = samples[:, 3:].reshape(self.n_steps + 1, 2, nv).transpose(1, 0, 2)
+        if not np.shares_memory(self._rates_torques, samples):  # reshape copies where it cannot view
+            raise NmGymError("the samples' rates and torques could not be viewed as (2, N+1, 6)")
+        self._abs_qdot, self._abs_tau = self._absolute
+        self._latest_absolute = self._absolute[:, -1]
+        self._end_torque = samples[-1, 3 + nv :]
+        self._bind_drive()
+
+    def _bind_drive(self) -> None:
+        """The mode's own views of the step's buffers (the subclasses; see :meth:`_bind_samples`)."""
 
     def follow(self, reference: PathTracker, path: EllipsePath, params: EnvParams) -> PhysicsTracker:
         """Follow a new reference tracker along ``path`` with settings ``params`` (same plant); returns self.
@@ -435,8 +463,8 @@ class PhysicsTracker:
             self._q = np.zeros((n + 1, m.nv))
             self._states = np.zeros((1, n, self._nstate))
             self._scratch = np.zeros((n, m.nv))
-            self._absolute = np.zeros((n + 1, 2 * m.nv))
-        self._ends, self._s_ends = np.zeros((4, m.nv)), np.zeros(4)
+            self._absolute = np.zeros((2, n + 1, m.nv))  # |qdot| and |tau| at the samples
+        self._ends, self._s_ends = np.zeros((4, m.nv)), (0.0, 0.0, 0.0, 0.0)
         self._limits_list = self.torque_limits_nm.tolist()
         self._has_interval = False
         a, b = path.semi_axes_m
@@ -444,6 +472,7 @@ class PhysicsTracker:
         self._axes = np.vstack((a * path.rot_base_circle[:, 0], b * path.rot_base_circle[:, 1]))
         self.path_reference = path.reference_floats  # x_d (and its rate) in plain floats
         self._follow_drive()
+        self._bind_samples()
         return self
 
     # -- the interface the env reads ----------------------------------------------------------
@@ -483,7 +512,7 @@ class PhysicsTracker:
         self.tracking_error_m = math.dist(self.tip_position_m, (xd, yd, zd))
         self._gravity_last = self.gravity_torque_nm(q)
         torques = np.abs(tau - self._gravity_last if self._gravity_removed else tau).tolist()
-        self._fold([0.0] * n, torques, [0.0] * n + torques, self.tracking_error_m)
+        self._fold([0.0] * n, torques, [0.0] * n, torques, self.tracking_error_m)
         self._has_interval = False
 
     def start_interval(self) -> None:
@@ -508,44 +537,45 @@ class PhysicsTracker:
         if ref is None:
             raise NmGymError("the physics tracker has no reference yet; call follow() first")
         t0 = ref.time_s
-        s_ends, ends = self._s_ends, self._ends  # the reference's q*, q*' and [q; qdot] at both ends
-        s_ends[0], s_ends[1] = ref.q_star_rad, ref.q_star_dot_rad_s
+        ends = self._ends  # the reference's [q; qdot] at both ends (and its q*, q*' for interval_samples)
+        s0, sd0 = ref.q_star_rad, ref.q_star_dot_rad_s
         ends[0], ends[1] = ref.q_rad, ref.qdot_rad_s
         ref.advance(rate, duration_s, n_substeps)
-        s_ends[2], s_ends[3] = ref.q_star_rad, ref.q_star_dot_rad_s
+        self._s_ends = (s0, sd0, ref.q_star_rad, ref.q_star_dot_rad_s)
         ends[2], ends[3] = ref.q_rad, ref.qdot_rad_s
         before = self._warning_counts()
         q_end, qdot_end = self._simulate(ends)
-        nv, h, samples = self.model.nv, self.physics_dt_s, self._samples
-        absolute = np.abs(samples[:, 3:], out=self._absolute)  # rates, then torques
-        peaks = np.maximum.reduce(absolute, axis=0).tolist()
-        if self._warning_counts() != before or not max(peaks[:nv]) <= self.singular_speed:  # NaN fails the comparison
-            self._unstable(before, max(peaks[:nv]))
-        if any(map(gt, peaks[nv:], self._limits_list)):  # MuJoCo 3's implicit step past a saturated limit: report the limit
-            np.clip(samples[:, 3 + nv :], -self.torque_limits_nm, self.torque_limits_nm, out=samples[:, 3 + nv :])
-            absolute = np.abs(samples[:, 3:], out=self._absolute)
-            peaks = np.maximum.reduce(absolute, axis=0).tolist()
+        h, absolute = self.physics_dt_s, self._absolute
+        np.abs(self._rates_torques, out=absolute)
+        peak_speeds, peak_torques = np.maximum.reduce(absolute, axis=1).tolist()
+        if self._warning_counts() != before or not max(peak_speeds) <= self.singular_speed:  # NaN fails the comparison
+            self._unstable(before, max(peak_speeds))
+        if any(map(gt, peak_torques, self._limits_list)):  # MuJoCo 3's implicit step past a saturated limit: report the limit
+            torques = self._rates_torques[1]
+            np.clip(torques, -self.torque_limits_nm, self.torque_limits_nm, out=torques)
+            np.abs(self._rates_torques, out=absolute)
+            peak_speeds, peak_torques = np.maximum.reduce(absolute, axis=1).tolist()
         self._commit_state()
-        latest = absolute[-1].tolist()
-        power_end = sum(map(mul, latest[:nv], latest[nv:]))
-        measured = latest
+        latest_speeds, latest_torques = self._latest_absolute.tolist()
+        power_end = sum(map(mul, latest_speeds, latest_torques))
+        measured_torques = latest_torques
         if self._gravity_removed:  # the peaks (and so the limits and the cost) read tau - g(q) at every sample
             gravity = self._gravity_rows()
-            removed = np.abs(samples[:, 3 + nv :] - gravity)
-            peaks[nv:] = np.maximum.reduce(removed, axis=0).tolist()
-            measured = latest[:nv] + removed[-1].tolist()
+            removed = np.abs(self._rates_torques[1] - gravity)
+            peak_torques = np.maximum.reduce(removed, axis=0).tolist()
+            measured_torques = removed[-1].tolist()
             self._gravity_last = gravity[-1]
         # Work: trapezoids between the samples (sample 0 is the previous step's last).
         m = self.metrics
-        work = float(np.vdot(absolute[:, :nv], absolute[:, nv:]))  # sum over samples and joints of |qdot| |tau|
+        work = float(np.vdot(self._abs_qdot, self._abs_tau))  # sum over samples and joints of |qdot| |tau|
         m.work_j += h * (work - 0.5 * (self.power_w + power_end))
         self.power_w = power_end
         self._q_start = self.q_rad  # the step's start (commit_end replaces q_rad; it never writes into it)
-        self._commit_end(t0 + duration_s, q_end, qdot_end, samples[-1, 3 + nv :].copy())
+        self._commit_end(t0 + duration_s, q_end, qdot_end, self._end_torque.copy())
         self.q_star_rad, self.q_star_dot_rad_s = ref.q_star_rad, ref.q_star_dot_rad_s
         xd, yd, zd, _, _, _ = self.path_reference(ref.q_star_rad, 0.0)
         self.tracking_error_m = math.dist(self.tip_position_m, (xd, yd, zd))
-        self._fold(peaks[:nv], peaks[nv:], measured, self.tracking_error_m)
+        self._fold(peak_speeds, peak_torques, latest_speeds, measured_torques, self.tracking_error_m)
         # The samples of the step whose torque command passed a drive's limit (the drive applied its limit).
         self.torque_saturated = self._saturated_samples > 0
         self.saturated_time_s += h * self._saturated_samples
@@ -563,7 +593,7 @@ class PhysicsTracker:
         nv = self.model.nv
         samples = self._samples.copy()
         samples[-1, :3] = self.tip_position_m
-        q_star = position @ self._s_ends
+        q_star = position @ np.array(self._s_ends)
         desired = self._centre + np.cos(q_star)[:, None] * self._axes[0] + np.sin(q_star)[:, None] * self._axes[1]
         return IntervalSamples(
             self._interval_start_s + self.physics_dt_s * np.arange(self.n_steps + 1, dtype=np.float64),
@@ -647,10 +677,16 @@ class PhysicsTracker:
         raise PhysicsUnstableError(f"the simulated arm became unstable in the step from t = {self.time_s:.6g} s: {why}")
 
     def _warning_counts(self) -> tuple[int, int, int]:
-        bad_qacc, bad_qvel, bad_qpos = self._warning_stats
-        return bad_qacc.number, bad_qvel.number, bad_qpos.number
+        return _unstable_warning_counts(self._warning_numbers.tolist())
 
-    def _fold(self, joint_speeds: list[float], joint_torques: list[float], latest: list[float], error_m: float) -> None:
+    def _fold(
+        self,
+        joint_speeds: list[float],
+        joint_torques: list[float],
+        latest_speeds: list[float],
+        latest_torques: list[float],
+        error_m: float,
+    ) -> None:
         """Fold a step's per-joint peaks (absolute rates, torques), its latest sample's and its largest error."""
         m = self.metrics
         peak_speed, peak_torque = max(joint_speeds), max(joint_torques)
@@ -664,8 +700,7 @@ class PhysicsTracker:
         m.interval_peak_torques_nm = [p if p > v else v for v, p in zip(joint_torques, m.interval_peak_torques_nm)]
         if error_m > m.max_tracking_error_m:
             m.max_tracking_error_m = error_m
-        n = len(joint_speeds)
-        self._abs_speeds, self._abs_torques = latest[:n], latest[n:]
+        self._abs_speeds, self._abs_torques = latest_speeds, latest_torques
 
     def _commit_end(
         self, time_s: float, q: NDArray[np.float64], qdot: NDArray[np.float64], tau: NDArray[np.float64]
@@ -673,15 +708,16 @@ class PhysicsTracker:
         """The latest sample: the simulated pose in ``kin`` (det J, tip, wrist centre) and the attributes."""
         kin = self.kin
         kin._qpos[:] = q  # PA10Kinematics.set_qpos and jacobian for the 6R, inlined (this runs every step)
-        mujoco.mj_kinematics(kin.model, kin.data)
-        mujoco.mj_comPos(kin.model, kin.data)
-        mujoco.mj_jacSite(kin.model, kin.data, kin._jacp, kin._jacr, kin.site_id)
+        model, data = kin.model, kin.data
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_comPos(model, data)
+        mujoco.mj_jacSite(model, data, kin._jacp, kin._jacr, kin.site_id)
         # det J from LAPACK's LU (numpy.linalg.det's checks cost more than the factorisation here).
         lu, piv, _ = dgetrf(kin._jac)
         det = math.prod(lu.diagonal().tolist())
-        if sum(i != p for i, p in enumerate(piv.tolist())) % 2:
+        if sum(map(ne, range(kin.n), piv.tolist())) % 2:  # the pivots' swaps (0-based rows)
             det = -det
-        wx, wy, _ = kin.wrist_centre.tolist()
+        wx, wy, _ = kin._wrist_xpos.tolist()  # kin.wrist_centre, without the property's call
         wrist = math.hypot(wx, wy)
         m = self.metrics
         if abs(det) < m.min_abs_det_j:
@@ -690,7 +726,7 @@ class PhysicsTracker:
             m.min_wrist_axis_distance_m = wrist
         self.time_s, self.q_rad, self.qdot_rad_s, self.tau_nm = time_s, q, qdot, tau
         self.det_j, self.wrist_axis_distance_m = det, wrist
-        self.tip_position_m = tuple(kin.tip_position.tolist())
+        self.tip_position_m = tuple(kin._xpos.tolist())  # kin.tip_position
 
     def gravity_torque_nm(self, q_rad: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
         """The model's gravity term ``g(q)`` (6,) (N m) at a pose (default: the latest sample's), the plant's masses.
@@ -728,9 +764,20 @@ class PhysicsTracker:
             "reference_q_rad": self._reference().q_rad.copy(),
         }
 
+    # Views into data and into the step's buffers (:meth:`_bind`): dropped on pickling, rebound on unpickling.
+    _VIEWS: tuple[str, ...] = (
+        "_warning_numbers",
+        "_rates_torques",
+        "_abs_qdot",
+        "_abs_tau",
+        "_latest_absolute",
+        "_end_torque",
+    )
+
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        del state["_warning_stats"]  # views into data: rebound on unpickling
+        for name in self._VIEWS:
+            state.pop(name, None)  # the step's views exist once follow() made the buffers
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -758,6 +805,10 @@ class ServoTracker(PhysicsTracker):
         self._control_basis = mid_velocity + self._kp * mid_position
         self._controls = np.zeros((1, n, self.model.nu))
         self._clamped = np.zeros((n, self.model.nu), dtype=bool)
+        # kv and the limits repeated for each step: a ufunc on equal shapes skips broadcasting's set-up,
+        # which costs more than the arithmetic at this size.
+        self._kv_rows = np.tile(self._kv, (n, 1))
+        self._limit_rows = np.tile(self.torque_limits_nm, (n, 1))
 
     def _drive_torque(
         self,
@@ -773,23 +824,52 @@ class ServoTracker(PhysicsTracker):
     def _static_stiffness(self, q_rad: NDArray[np.float64]) -> NDArray[np.float64]:
         return np.diag(self._kv * self._kp)
 
-    def _simulate(self, ends: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    # The servo's views of the step's buffers (PhysicsTracker._bind_samples).
+    _VIEWS = (
+        *PhysicsTracker._VIEWS,
+        "_rollout_models",
+        "_rollout_datas",
+        "_state0",
+        "_control_rows",
+        "_sensor_rows",
+        "_qdot_before",
+        "_qdot_after",
+        "_qdot_end_sample",
+        "_forces",
+        "_applied",
+        "_start_torque",
+        "_end_state",
+        "_end_qpos",
+        "_end_qvel",
+    )
+
+    def _bind_drive(self) -> None:
         n, nv = self.n_steps, self.model.nv
-        np.matmul(self._control_basis, ends, out=self._controls[0])
-        samples, scratch = self._samples, self._scratch
+        self._rollout_models, self._rollout_datas = [self.model], [self.data]
+        self._state0 = self._state[None]
+        self._control_rows = self._controls[0]
+        samples = self._samples
+        self._sensor_rows = samples[None, :n]  # the rollout's sensors: rows 0 .. N-1
+        qdot, torque = samples[:, 3 : 3 + nv], samples[:, 3 + nv :]
+        self._qdot_before, self._qdot_after, self._qdot_end_sample = qdot[:-1], qdot[1:], qdot[-1]
+        self._forces, self._applied, self._start_torque = torque[:-1], torque[1:], torque[0]
+        self._end_state = self._states[0, -1]
+        self._end_qpos, self._end_qvel = self._end_state[self._qpos_cols], self._end_state[self._qvel_cols]
+
+    def _simulate(self, ends: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        self._control_basis.dot(ends, out=self._control_rows)  # the method: less call overhead than matmul
         self._rollout.rollout(
-            [self.model],
-            [self.data],
-            self._state[None],
+            self._rollout_models,
+            self._rollout_datas,
+            self._state0,
             self._controls,
             skip_checks=True,
-            nstep=n,
+            nstep=self.n_steps,
             state=self._states,
-            sensordata=samples[None, :n],
+            sensordata=self._sensor_rows,
         )
-        states = self._states[0]
-        qdot, torque = samples[:, 3 : 3 + nv], samples[:, 3 + nv :]
-        qdot[-1] = states[-1, self._qvel_cols]
+        q_end, qdot_end = self._end_qpos.copy(), self._end_qvel.copy()
+        self._qdot_end_sample[:] = qdot_end
         # The drives' torques: sample j >= 1 holds the torque of the step that ended there, as MuJoCo
         # applied it. The torque sensors read the force at each step's start, f = sat(kv (ctrl - kp q
         # - qdot)); implicitfast takes the servo's velocity term at the step's end, so it applied
@@ -797,20 +877,20 @@ class ServoTracker(PhysicsTracker):
         # drops the term where f saturated (the drive applied its limit; the caller clips what MuJoCo
         # 3 applied past it). (f alone would be a poor measure: kv h qacc is large beside the torque.)
         # Sample 0 is the previous step's last.
-        explicit = torque[:-1]
-        np.subtract(qdot[1:], qdot[:-1], out=scratch)
-        scratch *= self._kv
-        np.subtract(explicit, scratch, out=scratch)
+        forces, scratch = self._forces, self._scratch
         # A command past a drive's limit shows as a force at the limit exactly (MuJoCo's forcerange).
-        clamped = np.greater_equal(np.abs(explicit), self.torque_limits_nm, out=self._clamped)
+        clamped = np.greater_equal(np.abs(forces, out=scratch), self._limit_rows, out=self._clamped)
         self._saturated_samples = int(np.count_nonzero(clamped))
+        np.subtract(self._qdot_after, self._qdot_before, out=scratch)
+        np.multiply(scratch, self._kv_rows, out=scratch)
+        np.subtract(forces, scratch, out=scratch)
         if self._saturated_samples:
             self._saturated_samples = int(np.count_nonzero(clamped.any(axis=1)))
             if not self._clamped_keeps_damping:
-                scratch[clamped] = explicit[clamped]
-        torque[1:] = scratch
-        torque[0] = self.tau_nm
-        return states[-1, self._qpos_cols].copy(), qdot[-1].copy()
+                scratch[clamped] = forces[clamped]
+        self._applied[:] = scratch  # after the forces are read: the two overlap (rows 0 .. N-1, 1 .. N)
+        self._start_torque[:] = self.tau_nm
+        return q_end, qdot_end
 
     def _interval_q(self) -> NDArray[np.float64]:
         return np.vstack((self._q_start, self._end_poses()))
@@ -819,7 +899,7 @@ class ServoTracker(PhysicsTracker):
         return self._states[0][:, self._qpos_cols]
 
     def _commit_state(self) -> None:
-        self._state[:] = self._states[0, -1]  # the rollout's last state (data is its scratch)
+        self._state[:] = self._end_state  # the rollout's last state (data is its scratch)
 
     def __getstate__(self) -> dict:
         state = super().__getstate__()
