@@ -424,16 +424,12 @@ class PhysicsTracker:
         if not self.n_steps:
             return
         nv = self.model.nv
-        samples = self._samples
-        # The samples' rates and torques as (2, N+1, 6): one np.abs fills both halves of
-        # _absolute, whose |qdot| and |tau| blocks are each contiguous (np.vdot then reads them
-        # without copying, in the same order as it read the columns of the samples).
-        self._rates_torques = samples[:, 3:].reshape(self.n_steps + 1, 2, nv).transpose(1, 0, 2)
-        if not np.shares_memory(self._rates_torques, samples):  # reshape copies where it cannot view
-            raise NmGymError("the samples' rates and torques could not be viewed as (2, N+1, 6)")
+        self._qdot_samples, self._tau_samples = self._rates_torques
+        sensors = self._sensors[0]
+        self._sensor_qdot, self._sensor_tau = sensors[:, 3 : 3 + nv], sensors[:, 3 + nv :]
         self._abs_qdot, self._abs_tau = self._absolute
         self._latest_absolute = self._absolute[:, -1]
-        self._end_torque = samples[-1, 3 + nv :]
+        self._end_torque = self._tau_samples[-1]
         self._bind_drive()
 
     def _bind_drive(self) -> None:
@@ -458,12 +454,17 @@ class PhysicsTracker:
         if n != self.n_steps:
             self.n_steps = n
             self._bases = hermite_bases(np.linspace(0.0, 1.0, n + 1), params.control_dt)
-            # Row j: tip, joint rates, drive torques at t_j (rows 0 .. N-1 from MuJoCo's sensors, N the end).
-            self._samples = np.zeros((n + 1, m.nsensordata))
+            # MuJoCo's sensors at the start of each physics step (tip, joint rates, drive torques):
+            # (1, N, 15), the rollout's shape.
+            self._sensors = np.zeros((1, n, m.nsensordata))
+            # The joint rates and the drives' torques at the samples t_0 .. t_N, each a contiguous
+            # (N+1, 6) block: numpy's calls on a strided view of the sensors' rows cost about twice
+            # as much, and every step makes several. _absolute holds their absolute values.
+            self._rates_torques = np.zeros((2, n + 1, m.nv))
+            self._absolute = np.zeros((2, n + 1, m.nv))
             self._q = np.zeros((n + 1, m.nv))
             self._states = np.zeros((1, n, self._nstate))
             self._scratch = np.zeros((n, m.nv))
-            self._absolute = np.zeros((2, n + 1, m.nv))  # |qdot| and |tau| at the samples
         self._ends, self._s_ends = np.zeros((4, m.nv)), (0.0, 0.0, 0.0, 0.0)
         self._limits_list = self.torque_limits_nm.tolist()
         self._has_interval = False
@@ -551,8 +552,7 @@ class PhysicsTracker:
         if self._warning_counts() != before or not max(peak_speeds) <= self.singular_speed:  # NaN fails the comparison
             self._unstable(before, max(peak_speeds))
         if any(map(gt, peak_torques, self._limits_list)):  # MuJoCo 3's implicit step past a saturated limit: report the limit
-            torques = self._rates_torques[1]
-            np.clip(torques, -self.torque_limits_nm, self.torque_limits_nm, out=torques)
+            np.clip(self._tau_samples, -self.torque_limits_nm, self.torque_limits_nm, out=self._tau_samples)
             np.abs(self._rates_torques, out=absolute)
             peak_speeds, peak_torques = np.maximum.reduce(absolute, axis=1).tolist()
         self._commit_state()
@@ -561,7 +561,7 @@ class PhysicsTracker:
         measured_torques = latest_torques
         if self._gravity_removed:  # the peaks (and so the limits and the cost) read tau - g(q) at every sample
             gravity = self._gravity_rows()
-            removed = np.abs(self._rates_torques[1] - gravity)
+            removed = np.abs(self._tau_samples - gravity)
             peak_torques = np.maximum.reduce(removed, axis=0).tolist()
             measured_torques = removed[-1].tolist()
             self._gravity_last = gravity[-1]
@@ -590,20 +590,18 @@ class PhysicsTracker:
         if not self._has_interval:
             return None
         position, velocity, _ = self._bases
-        nv = self.model.nv
-        samples = self._samples.copy()
-        samples[-1, :3] = self.tip_position_m
+        tips = np.vstack((self._sensors[0, :, :3], self.tip_position_m))  # the end's from _commit_end
         q_star = position @ np.array(self._s_ends)
         desired = self._centre + np.cos(q_star)[:, None] * self._axes[0] + np.sin(q_star)[:, None] * self._axes[1]
         return IntervalSamples(
             self._interval_start_s + self.physics_dt_s * np.arange(self.n_steps + 1, dtype=np.float64),
             self._interval_q(),
-            samples[:, 3 : 3 + nv],
-            samples[:, 3 + nv :],
+            self._qdot_samples.copy(),
+            self._tau_samples.copy(),
             position @ self._ends,
             velocity @ self._ends,
             q_star,
-            np.linalg.norm(samples[:, :3] - desired, axis=1),
+            np.linalg.norm(tips - desired, axis=1),
         )
 
     # -- per mode -----------------------------------------------------------------------------
@@ -616,10 +614,11 @@ class PhysicsTracker:
     def _simulate(self, ends: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Step the plant over the interval whose reference has the end values ``ends = [q0; v0; q1; v1]`` (4, 6).
 
-        Fills the samples: ``_q`` (N+1, 6) and ``_samples`` (N+1, 15) rows 0 .. N-1 (tip,
-        rates, the drives' saturated torques) and the end row's rates and torques; the end
-        row's tip is the caller's. Returns the end state ``q, qdot``; leaves ``data`` at the
-        end and ``_state`` at the start (:meth:`_commit_state` moves it).
+        Fills ``_sensors`` (MuJoCo's at each physics step's start: the tips of samples 0 .. N-1),
+        ``_rates_torques`` (the rates and the drives' saturated torques at samples 0 .. N) and
+        (computed torque) ``_q`` (N+1, 6); the end sample's tip is the caller's. Returns the end
+        state ``q, qdot``; leaves ``data`` at the end and ``_state`` at the start
+        (:meth:`_commit_state` moves it).
         """
         raise NotImplementedError
 
@@ -767,7 +766,10 @@ class PhysicsTracker:
     # Views into data and into the step's buffers (:meth:`_bind`): dropped on pickling, rebound on unpickling.
     _VIEWS: tuple[str, ...] = (
         "_warning_numbers",
-        "_rates_torques",
+        "_qdot_samples",
+        "_tau_samples",
+        "_sensor_qdot",
+        "_sensor_tau",
         "_abs_qdot",
         "_abs_tau",
         "_latest_absolute",
@@ -831,28 +833,20 @@ class ServoTracker(PhysicsTracker):
         "_rollout_datas",
         "_state0",
         "_control_rows",
-        "_sensor_rows",
         "_qdot_before",
         "_qdot_after",
-        "_qdot_end_sample",
-        "_forces",
         "_applied",
-        "_start_torque",
         "_end_state",
         "_end_qpos",
         "_end_qvel",
     )
 
     def _bind_drive(self) -> None:
-        n, nv = self.n_steps, self.model.nv
         self._rollout_models, self._rollout_datas = [self.model], [self.data]
         self._state0 = self._state[None]
         self._control_rows = self._controls[0]
-        samples = self._samples
-        self._sensor_rows = samples[None, :n]  # the rollout's sensors: rows 0 .. N-1
-        qdot, torque = samples[:, 3 : 3 + nv], samples[:, 3 + nv :]
-        self._qdot_before, self._qdot_after, self._qdot_end_sample = qdot[:-1], qdot[1:], qdot[-1]
-        self._forces, self._applied, self._start_torque = torque[:-1], torque[1:], torque[0]
+        self._qdot_before, self._qdot_after = self._qdot_samples[:-1], self._qdot_samples[1:]
+        self._applied = self._tau_samples[1:]
         self._end_state = self._states[0, -1]
         self._end_qpos, self._end_qvel = self._end_state[self._qpos_cols], self._end_state[self._qvel_cols]
 
@@ -866,10 +860,12 @@ class ServoTracker(PhysicsTracker):
             skip_checks=True,
             nstep=self.n_steps,
             state=self._states,
-            sensordata=self._sensor_rows,
+            sensordata=self._sensors,
         )
         q_end, qdot_end = self._end_qpos.copy(), self._end_qvel.copy()
-        self._qdot_end_sample[:] = qdot_end
+        rates = self._qdot_samples
+        rates[:-1] = self._sensor_qdot
+        rates[-1] = qdot_end
         # The drives' torques: sample j >= 1 holds the torque of the step that ended there, as MuJoCo
         # applied it. The torque sensors read the force at each step's start, f = sat(kv (ctrl - kp q
         # - qdot)); implicitfast takes the servo's velocity term at the step's end, so it applied
@@ -877,19 +873,18 @@ class ServoTracker(PhysicsTracker):
         # drops the term where f saturated (the drive applied its limit; the caller clips what MuJoCo
         # 3 applied past it). (f alone would be a poor measure: kv h qacc is large beside the torque.)
         # Sample 0 is the previous step's last.
-        forces, scratch = self._forces, self._scratch
+        forces, scratch, applied = self._sensor_tau, self._scratch, self._applied
         # A command past a drive's limit shows as a force at the limit exactly (MuJoCo's forcerange).
         clamped = np.greater_equal(np.abs(forces, out=scratch), self._limit_rows, out=self._clamped)
         self._saturated_samples = int(np.count_nonzero(clamped))
         np.subtract(self._qdot_after, self._qdot_before, out=scratch)
         np.multiply(scratch, self._kv_rows, out=scratch)
-        np.subtract(forces, scratch, out=scratch)
+        np.subtract(forces, scratch, out=applied)
         if self._saturated_samples:
             self._saturated_samples = int(np.count_nonzero(clamped.any(axis=1)))
             if not self._clamped_keeps_damping:
-                scratch[clamped] = forces[clamped]
-        self._applied[:] = scratch  # after the forces are read: the two overlap (rows 0 .. N-1, 1 .. N)
-        self._start_torque[:] = self.tau_nm
+                applied[clamped] = forces[clamped]
+        self._tau_samples[0] = self.tau_nm
         return q_end, qdot_end
 
     def _interval_q(self) -> NDArray[np.float64]:
@@ -951,7 +946,7 @@ class ComputedTorqueTracker(PhysicsTracker):
         c, cm = self._controller, self.controller_model
         cpos, cvel, cacc, cforce = c.qpos, c.qvel, c.qacc, c.qfrc_inverse
         qpos, qvel, ctrl, sensors = d.qpos, d.qvel, d.ctrl, d.sensordata
-        samples, q = self._samples, self._q
+        recorded, q = self._sensors[0], self._q
         # Sample j: the state at t_j and the torque held from t_j (decided there, as a digital controller does);
         # MuJoCo saturates it (the motors' ctrlrange is the drives' limit) and its torque sensors read it.
         for j in range(n):
@@ -961,15 +956,16 @@ class ComputedTorqueTracker(PhysicsTracker):
             mujoco.mj_inverse(cm, c)
             ctrl[:] = cforce
             mujoco.mj_step(m, d)
-            samples[j] = sensors  # the sensors at the state before the step: tip, rates, the torque applied
+            recorded[j] = sensors  # the sensors at the state before the step: tip, rates, the torque applied
         q[n] = qpos
         q_end, qdot_end = qpos.copy(), qvel.copy()
-        nv = m.nv
+        rates, torques = self._qdot_samples, self._tau_samples
+        rates[:n], torques[:n] = self._sensor_qdot, self._sensor_tau
         # A command past a drive's limit: MuJoCo applied the limit (the motors' ctrlrange), exactly.
-        clamped = np.abs(samples[:n, 3 + nv :]) >= self.torque_limits_nm
+        clamped = np.abs(torques[:n]) >= self.torque_limits_nm
         self._saturated_samples = int(np.count_nonzero(clamped.any(axis=1)))
-        samples[n, 3 : 3 + nv] = qdot_end
-        samples[n, 3 + nv :] = np.clip(
+        rates[n] = qdot_end
+        torques[n] = np.clip(
             self._drive_torque(q_end, qdot_end, ref_q[n], ref_v[n], ref_a[n]),
             -self.torque_limits_nm,
             self.torque_limits_nm,
