@@ -69,7 +69,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
-from operator import gt, mul
+from operator import gt, itemgetter, mul, ne
 from typing import Any
 
 import mujoco
@@ -98,6 +98,8 @@ _UNSTABLE_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADQVEL,
     mujoco.mjtWarning.mjWARN_BADQPOS,
 )
+# Their counts among all of MuJoCo's warning counters (data.warning.number).
+_unstable_warning_counts = itemgetter(*(int(w) for w in _UNSTABLE_WARNINGS))
 _FULL_STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
 # The sensors of pa10.xml that the physics modes read: the tip, then per joint its rate and its drive's torque.
 TIP_SENSOR = "tip_pos"
@@ -408,8 +410,30 @@ class PhysicsTracker:
         self._init_drive()
 
     def _bind(self) -> None:
-        # Live views of MuJoCo's warning counters, bound once (indexing data.warning costs ~1 us).
-        self._warning_stats = [self.data.warning[int(w)] for w in _UNSTABLE_WARNINGS]
+        # A live view of MuJoCo's warning counters, bound once: one tolist() of it reads them all, where
+        # each data.warning[i].number costs a binding call.
+        self._warning_numbers = self.data.warning.number
+        self._bind_samples()
+
+    def _bind_samples(self) -> None:
+        """Views of the step's buffers that every step reads, bound once per buffer (a numpy view costs a call).
+
+        Views do not survive pickling (each would unpickle as a copy of its own), so they are
+        dropped by ``__getstate__`` and rebound here.
+        """
+        if not self.n_steps:
+            return
+        nv = self.model.nv
+        self._qdot_samples, self._tau_samples = self._rates_torques
+        sensors = self._sensors[0]
+        self._sensor_qdot, self._sensor_tau = sensors[:, 3 : 3 + nv], sensors[:, 3 + nv :]
+        self._abs_qdot, self._abs_tau = self._absolute
+        self._latest_absolute = self._absolute[:, -1]
+        self._end_torque = self._tau_samples[-1]
+        self._bind_drive()
+
+    def _bind_drive(self) -> None:
+        """The mode's own views of the step's buffers (the subclasses; see :meth:`_bind_samples`)."""
 
     def follow(self, reference: PathTracker, path: EllipsePath, params: EnvParams) -> PhysicsTracker:
         """Follow a new reference tracker along ``path`` with settings ``params`` (same plant); returns self.
@@ -430,13 +454,18 @@ class PhysicsTracker:
         if n != self.n_steps:
             self.n_steps = n
             self._bases = hermite_bases(np.linspace(0.0, 1.0, n + 1), params.control_dt)
-            # Row j: tip, joint rates, drive torques at t_j (rows 0 .. N-1 from MuJoCo's sensors, N the end).
-            self._samples = np.zeros((n + 1, m.nsensordata))
+            # MuJoCo's sensors at the start of each physics step (tip, joint rates, drive torques):
+            # (1, N, 15), the rollout's shape.
+            self._sensors = np.zeros((1, n, m.nsensordata))
+            # The joint rates and the drives' torques at the samples t_0 .. t_N, each a contiguous
+            # (N+1, 6) block: numpy's calls on a strided view of the sensors' rows cost about twice
+            # as much, and every step makes several. _absolute holds their absolute values.
+            self._rates_torques = np.zeros((2, n + 1, m.nv))
+            self._absolute = np.zeros((2, n + 1, m.nv))
             self._q = np.zeros((n + 1, m.nv))
             self._states = np.zeros((1, n, self._nstate))
             self._scratch = np.zeros((n, m.nv))
-            self._absolute = np.zeros((n + 1, 2 * m.nv))
-        self._ends, self._s_ends = np.zeros((4, m.nv)), np.zeros(4)
+        self._ends, self._s_ends = np.zeros((4, m.nv)), (0.0, 0.0, 0.0, 0.0)
         self._limits_list = self.torque_limits_nm.tolist()
         self._has_interval = False
         a, b = path.semi_axes_m
@@ -444,6 +473,7 @@ class PhysicsTracker:
         self._axes = np.vstack((a * path.rot_base_circle[:, 0], b * path.rot_base_circle[:, 1]))
         self.path_reference = path.reference_floats  # x_d (and its rate) in plain floats
         self._follow_drive()
+        self._bind_samples()
         return self
 
     # -- the interface the env reads ----------------------------------------------------------
@@ -483,7 +513,7 @@ class PhysicsTracker:
         self.tracking_error_m = math.dist(self.tip_position_m, (xd, yd, zd))
         self._gravity_last = self.gravity_torque_nm(q)
         torques = np.abs(tau - self._gravity_last if self._gravity_removed else tau).tolist()
-        self._fold([0.0] * n, torques, [0.0] * n + torques, self.tracking_error_m)
+        self._fold([0.0] * n, torques, [0.0] * n, torques, self.tracking_error_m)
         self._has_interval = False
 
     def start_interval(self) -> None:
@@ -508,44 +538,44 @@ class PhysicsTracker:
         if ref is None:
             raise NmGymError("the physics tracker has no reference yet; call follow() first")
         t0 = ref.time_s
-        s_ends, ends = self._s_ends, self._ends  # the reference's q*, q*' and [q; qdot] at both ends
-        s_ends[0], s_ends[1] = ref.q_star_rad, ref.q_star_dot_rad_s
+        ends = self._ends  # the reference's [q; qdot] at both ends (and its q*, q*' for interval_samples)
+        s0, sd0 = ref.q_star_rad, ref.q_star_dot_rad_s
         ends[0], ends[1] = ref.q_rad, ref.qdot_rad_s
         ref.advance(rate, duration_s, n_substeps)
-        s_ends[2], s_ends[3] = ref.q_star_rad, ref.q_star_dot_rad_s
+        self._s_ends = (s0, sd0, ref.q_star_rad, ref.q_star_dot_rad_s)
         ends[2], ends[3] = ref.q_rad, ref.qdot_rad_s
         before = self._warning_counts()
         q_end, qdot_end = self._simulate(ends)
-        nv, h, samples = self.model.nv, self.physics_dt_s, self._samples
-        absolute = np.abs(samples[:, 3:], out=self._absolute)  # rates, then torques
-        peaks = np.maximum.reduce(absolute, axis=0).tolist()
-        if self._warning_counts() != before or not max(peaks[:nv]) <= self.singular_speed:  # NaN fails the comparison
-            self._unstable(before, max(peaks[:nv]))
-        if any(map(gt, peaks[nv:], self._limits_list)):  # MuJoCo 3's implicit step past a saturated limit: report the limit
-            np.clip(samples[:, 3 + nv :], -self.torque_limits_nm, self.torque_limits_nm, out=samples[:, 3 + nv :])
-            absolute = np.abs(samples[:, 3:], out=self._absolute)
-            peaks = np.maximum.reduce(absolute, axis=0).tolist()
+        h, absolute = self.physics_dt_s, self._absolute
+        np.abs(self._rates_torques, out=absolute)
+        peak_speeds, peak_torques = np.maximum.reduce(absolute, axis=1).tolist()
+        if self._warning_counts() != before or not max(peak_speeds) <= self.singular_speed:  # NaN fails the comparison
+            self._unstable(before, max(peak_speeds))
+        if any(map(gt, peak_torques, self._limits_list)):  # MuJoCo 3's implicit step past a saturated limit: report the limit
+            np.clip(self._tau_samples, -self.torque_limits_nm, self.torque_limits_nm, out=self._tau_samples)
+            np.abs(self._rates_torques, out=absolute)
+            peak_speeds, peak_torques = np.maximum.reduce(absolute, axis=1).tolist()
         self._commit_state()
-        latest = absolute[-1].tolist()
-        power_end = sum(map(mul, latest[:nv], latest[nv:]))
-        measured = latest
+        latest_speeds, latest_torques = self._latest_absolute.tolist()
+        power_end = sum(map(mul, latest_speeds, latest_torques))
+        measured_torques = latest_torques
         if self._gravity_removed:  # the peaks (and so the limits and the cost) read tau - g(q) at every sample
             gravity = self._gravity_rows()
-            removed = np.abs(samples[:, 3 + nv :] - gravity)
-            peaks[nv:] = np.maximum.reduce(removed, axis=0).tolist()
-            measured = latest[:nv] + removed[-1].tolist()
+            removed = np.abs(self._tau_samples - gravity)
+            peak_torques = np.maximum.reduce(removed, axis=0).tolist()
+            measured_torques = removed[-1].tolist()
             self._gravity_last = gravity[-1]
         # Work: trapezoids between the samples (sample 0 is the previous step's last).
         m = self.metrics
-        work = float(np.vdot(absolute[:, :nv], absolute[:, nv:]))  # sum over samples and joints of |qdot| |tau|
+        work = float(np.vdot(self._abs_qdot, self._abs_tau))  # sum over samples and joints of |qdot| |tau|
         m.work_j += h * (work - 0.5 * (self.power_w + power_end))
         self.power_w = power_end
         self._q_start = self.q_rad  # the step's start (commit_end replaces q_rad; it never writes into it)
-        self._commit_end(t0 + duration_s, q_end, qdot_end, samples[-1, 3 + nv :].copy())
+        self._commit_end(t0 + duration_s, q_end, qdot_end, self._end_torque.copy())
         self.q_star_rad, self.q_star_dot_rad_s = ref.q_star_rad, ref.q_star_dot_rad_s
         xd, yd, zd, _, _, _ = self.path_reference(ref.q_star_rad, 0.0)
         self.tracking_error_m = math.dist(self.tip_position_m, (xd, yd, zd))
-        self._fold(peaks[:nv], peaks[nv:], measured, self.tracking_error_m)
+        self._fold(peak_speeds, peak_torques, latest_speeds, measured_torques, self.tracking_error_m)
         # The samples of the step whose torque command passed a drive's limit (the drive applied its limit).
         self.torque_saturated = self._saturated_samples > 0
         self.saturated_time_s += h * self._saturated_samples
@@ -560,20 +590,18 @@ class PhysicsTracker:
         if not self._has_interval:
             return None
         position, velocity, _ = self._bases
-        nv = self.model.nv
-        samples = self._samples.copy()
-        samples[-1, :3] = self.tip_position_m
-        q_star = position @ self._s_ends
+        tips = np.vstack((self._sensors[0, :, :3], self.tip_position_m))  # the end's from _commit_end
+        q_star = position @ np.array(self._s_ends)
         desired = self._centre + np.cos(q_star)[:, None] * self._axes[0] + np.sin(q_star)[:, None] * self._axes[1]
         return IntervalSamples(
             self._interval_start_s + self.physics_dt_s * np.arange(self.n_steps + 1, dtype=np.float64),
             self._interval_q(),
-            samples[:, 3 : 3 + nv],
-            samples[:, 3 + nv :],
+            self._qdot_samples.copy(),
+            self._tau_samples.copy(),
             position @ self._ends,
             velocity @ self._ends,
             q_star,
-            np.linalg.norm(samples[:, :3] - desired, axis=1),
+            np.linalg.norm(tips - desired, axis=1),
         )
 
     # -- per mode -----------------------------------------------------------------------------
@@ -586,10 +614,11 @@ class PhysicsTracker:
     def _simulate(self, ends: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Step the plant over the interval whose reference has the end values ``ends = [q0; v0; q1; v1]`` (4, 6).
 
-        Fills the samples: ``_q`` (N+1, 6) and ``_samples`` (N+1, 15) rows 0 .. N-1 (tip,
-        rates, the drives' saturated torques) and the end row's rates and torques; the end
-        row's tip is the caller's. Returns the end state ``q, qdot``; leaves ``data`` at the
-        end and ``_state`` at the start (:meth:`_commit_state` moves it).
+        Fills ``_sensors`` (MuJoCo's at each physics step's start: the tips of samples 0 .. N-1),
+        ``_rates_torques`` (the rates and the drives' saturated torques at samples 0 .. N) and
+        (computed torque) ``_q`` (N+1, 6); the end sample's tip is the caller's. Returns the end
+        state ``q, qdot``; leaves ``data`` at the end and ``_state`` at the start
+        (:meth:`_commit_state` moves it).
         """
         raise NotImplementedError
 
@@ -647,10 +676,16 @@ class PhysicsTracker:
         raise PhysicsUnstableError(f"the simulated arm became unstable in the step from t = {self.time_s:.6g} s: {why}")
 
     def _warning_counts(self) -> tuple[int, int, int]:
-        bad_qacc, bad_qvel, bad_qpos = self._warning_stats
-        return bad_qacc.number, bad_qvel.number, bad_qpos.number
+        return _unstable_warning_counts(self._warning_numbers.tolist())
 
-    def _fold(self, joint_speeds: list[float], joint_torques: list[float], latest: list[float], error_m: float) -> None:
+    def _fold(
+        self,
+        joint_speeds: list[float],
+        joint_torques: list[float],
+        latest_speeds: list[float],
+        latest_torques: list[float],
+        error_m: float,
+    ) -> None:
         """Fold a step's per-joint peaks (absolute rates, torques), its latest sample's and its largest error."""
         m = self.metrics
         peak_speed, peak_torque = max(joint_speeds), max(joint_torques)
@@ -664,8 +699,7 @@ class PhysicsTracker:
         m.interval_peak_torques_nm = [p if p > v else v for v, p in zip(joint_torques, m.interval_peak_torques_nm)]
         if error_m > m.max_tracking_error_m:
             m.max_tracking_error_m = error_m
-        n = len(joint_speeds)
-        self._abs_speeds, self._abs_torques = latest[:n], latest[n:]
+        self._abs_speeds, self._abs_torques = latest_speeds, latest_torques
 
     def _commit_end(
         self, time_s: float, q: NDArray[np.float64], qdot: NDArray[np.float64], tau: NDArray[np.float64]
@@ -673,15 +707,16 @@ class PhysicsTracker:
         """The latest sample: the simulated pose in ``kin`` (det J, tip, wrist centre) and the attributes."""
         kin = self.kin
         kin._qpos[:] = q  # PA10Kinematics.set_qpos and jacobian for the 6R, inlined (this runs every step)
-        mujoco.mj_kinematics(kin.model, kin.data)
-        mujoco.mj_comPos(kin.model, kin.data)
-        mujoco.mj_jacSite(kin.model, kin.data, kin._jacp, kin._jacr, kin.site_id)
+        model, data = kin.model, kin.data
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_comPos(model, data)
+        mujoco.mj_jacSite(model, data, kin._jacp, kin._jacr, kin.site_id)
         # det J from LAPACK's LU (numpy.linalg.det's checks cost more than the factorisation here).
         lu, piv, _ = dgetrf(kin._jac)
         det = math.prod(lu.diagonal().tolist())
-        if sum(i != p for i, p in enumerate(piv.tolist())) % 2:
+        if sum(map(ne, range(kin.n), piv.tolist())) % 2:  # the pivots' swaps (0-based rows)
             det = -det
-        wx, wy, _ = kin.wrist_centre.tolist()
+        wx, wy, _ = kin._wrist_xpos.tolist()  # kin.wrist_centre, without the property's call
         wrist = math.hypot(wx, wy)
         m = self.metrics
         if abs(det) < m.min_abs_det_j:
@@ -690,7 +725,7 @@ class PhysicsTracker:
             m.min_wrist_axis_distance_m = wrist
         self.time_s, self.q_rad, self.qdot_rad_s, self.tau_nm = time_s, q, qdot, tau
         self.det_j, self.wrist_axis_distance_m = det, wrist
-        self.tip_position_m = tuple(kin.tip_position.tolist())
+        self.tip_position_m = tuple(kin._xpos.tolist())  # kin.tip_position
 
     def gravity_torque_nm(self, q_rad: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
         """The model's gravity term ``g(q)`` (6,) (N m) at a pose (default: the latest sample's), the plant's masses.
@@ -728,9 +763,23 @@ class PhysicsTracker:
             "reference_q_rad": self._reference().q_rad.copy(),
         }
 
+    # Views into data and into the step's buffers (:meth:`_bind`): dropped on pickling, rebound on unpickling.
+    _VIEWS: tuple[str, ...] = (
+        "_warning_numbers",
+        "_qdot_samples",
+        "_tau_samples",
+        "_sensor_qdot",
+        "_sensor_tau",
+        "_abs_qdot",
+        "_abs_tau",
+        "_latest_absolute",
+        "_end_torque",
+    )
+
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        del state["_warning_stats"]  # views into data: rebound on unpickling
+        for name in self._VIEWS:
+            state.pop(name, None)  # the step's views exist once follow() made the buffers
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -758,6 +807,10 @@ class ServoTracker(PhysicsTracker):
         self._control_basis = mid_velocity + self._kp * mid_position
         self._controls = np.zeros((1, n, self.model.nu))
         self._clamped = np.zeros((n, self.model.nu), dtype=bool)
+        # kv and the limits repeated for each step: a ufunc on equal shapes skips broadcasting's set-up,
+        # which costs more than the arithmetic at this size.
+        self._kv_rows = np.tile(self._kv, (n, 1))
+        self._limit_rows = np.tile(self.torque_limits_nm, (n, 1))
 
     def _drive_torque(
         self,
@@ -773,23 +826,46 @@ class ServoTracker(PhysicsTracker):
     def _static_stiffness(self, q_rad: NDArray[np.float64]) -> NDArray[np.float64]:
         return np.diag(self._kv * self._kp)
 
+    # The servo's views of the step's buffers (PhysicsTracker._bind_samples).
+    _VIEWS = (
+        *PhysicsTracker._VIEWS,
+        "_rollout_models",
+        "_rollout_datas",
+        "_state0",
+        "_control_rows",
+        "_qdot_before",
+        "_qdot_after",
+        "_applied",
+        "_end_state",
+        "_end_qpos",
+        "_end_qvel",
+    )
+
+    def _bind_drive(self) -> None:
+        self._rollout_models, self._rollout_datas = [self.model], [self.data]
+        self._state0 = self._state[None]
+        self._control_rows = self._controls[0]
+        self._qdot_before, self._qdot_after = self._qdot_samples[:-1], self._qdot_samples[1:]
+        self._applied = self._tau_samples[1:]
+        self._end_state = self._states[0, -1]
+        self._end_qpos, self._end_qvel = self._end_state[self._qpos_cols], self._end_state[self._qvel_cols]
+
     def _simulate(self, ends: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        n, nv = self.n_steps, self.model.nv
-        np.matmul(self._control_basis, ends, out=self._controls[0])
-        samples, scratch = self._samples, self._scratch
+        self._control_basis.dot(ends, out=self._control_rows)  # the method: less call overhead than matmul
         self._rollout.rollout(
-            [self.model],
-            [self.data],
-            self._state[None],
+            self._rollout_models,
+            self._rollout_datas,
+            self._state0,
             self._controls,
             skip_checks=True,
-            nstep=n,
+            nstep=self.n_steps,
             state=self._states,
-            sensordata=samples[None, :n],
+            sensordata=self._sensors,
         )
-        states = self._states[0]
-        qdot, torque = samples[:, 3 : 3 + nv], samples[:, 3 + nv :]
-        qdot[-1] = states[-1, self._qvel_cols]
+        q_end, qdot_end = self._end_qpos.copy(), self._end_qvel.copy()
+        rates = self._qdot_samples
+        rates[:-1] = self._sensor_qdot
+        rates[-1] = qdot_end
         # The drives' torques: sample j >= 1 holds the torque of the step that ended there, as MuJoCo
         # applied it. The torque sensors read the force at each step's start, f = sat(kv (ctrl - kp q
         # - qdot)); implicitfast takes the servo's velocity term at the step's end, so it applied
@@ -797,20 +873,19 @@ class ServoTracker(PhysicsTracker):
         # drops the term where f saturated (the drive applied its limit; the caller clips what MuJoCo
         # 3 applied past it). (f alone would be a poor measure: kv h qacc is large beside the torque.)
         # Sample 0 is the previous step's last.
-        explicit = torque[:-1]
-        np.subtract(qdot[1:], qdot[:-1], out=scratch)
-        scratch *= self._kv
-        np.subtract(explicit, scratch, out=scratch)
+        forces, scratch, applied = self._sensor_tau, self._scratch, self._applied
         # A command past a drive's limit shows as a force at the limit exactly (MuJoCo's forcerange).
-        clamped = np.greater_equal(np.abs(explicit), self.torque_limits_nm, out=self._clamped)
+        clamped = np.greater_equal(np.abs(forces, out=scratch), self._limit_rows, out=self._clamped)
         self._saturated_samples = int(np.count_nonzero(clamped))
+        np.subtract(self._qdot_after, self._qdot_before, out=scratch)
+        np.multiply(scratch, self._kv_rows, out=scratch)
+        np.subtract(forces, scratch, out=applied)
         if self._saturated_samples:
             self._saturated_samples = int(np.count_nonzero(clamped.any(axis=1)))
             if not self._clamped_keeps_damping:
-                scratch[clamped] = explicit[clamped]
-        torque[1:] = scratch
-        torque[0] = self.tau_nm
-        return states[-1, self._qpos_cols].copy(), qdot[-1].copy()
+                applied[clamped] = forces[clamped]
+        self._tau_samples[0] = self.tau_nm
+        return q_end, qdot_end
 
     def _interval_q(self) -> NDArray[np.float64]:
         return np.vstack((self._q_start, self._end_poses()))
@@ -819,7 +894,7 @@ class ServoTracker(PhysicsTracker):
         return self._states[0][:, self._qpos_cols]
 
     def _commit_state(self) -> None:
-        self._state[:] = self._states[0, -1]  # the rollout's last state (data is its scratch)
+        self._state[:] = self._end_state  # the rollout's last state (data is its scratch)
 
     def __getstate__(self) -> dict:
         state = super().__getstate__()
@@ -871,7 +946,7 @@ class ComputedTorqueTracker(PhysicsTracker):
         c, cm = self._controller, self.controller_model
         cpos, cvel, cacc, cforce = c.qpos, c.qvel, c.qacc, c.qfrc_inverse
         qpos, qvel, ctrl, sensors = d.qpos, d.qvel, d.ctrl, d.sensordata
-        samples, q = self._samples, self._q
+        recorded, q = self._sensors[0], self._q
         # Sample j: the state at t_j and the torque held from t_j (decided there, as a digital controller does);
         # MuJoCo saturates it (the motors' ctrlrange is the drives' limit) and its torque sensors read it.
         for j in range(n):
@@ -881,15 +956,16 @@ class ComputedTorqueTracker(PhysicsTracker):
             mujoco.mj_inverse(cm, c)
             ctrl[:] = cforce
             mujoco.mj_step(m, d)
-            samples[j] = sensors  # the sensors at the state before the step: tip, rates, the torque applied
+            recorded[j] = sensors  # the sensors at the state before the step: tip, rates, the torque applied
         q[n] = qpos
         q_end, qdot_end = qpos.copy(), qvel.copy()
-        nv = m.nv
+        rates, torques = self._qdot_samples, self._tau_samples
+        rates[:n], torques[:n] = self._sensor_qdot, self._sensor_tau
         # A command past a drive's limit: MuJoCo applied the limit (the motors' ctrlrange), exactly.
-        clamped = np.abs(samples[:n, 3 + nv :]) >= self.torque_limits_nm
+        clamped = np.abs(torques[:n]) >= self.torque_limits_nm
         self._saturated_samples = int(np.count_nonzero(clamped.any(axis=1)))
-        samples[n, 3 : 3 + nv] = qdot_end
-        samples[n, 3 + nv :] = np.clip(
+        rates[n] = qdot_end
+        torques[n] = np.clip(
             self._drive_torque(q_end, qdot_end, ref_q[n], ref_v[n], ref_a[n]),
             -self.torque_limits_nm,
             self.torque_limits_nm,
