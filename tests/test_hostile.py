@@ -135,6 +135,17 @@ CASES: dict[str, list[tuple[list[str], str]]] = {
         (["--out", "/proc/no/such.json"], "/proc/no/such.json"),
         (["--out", "{tmp}/s.json", "--env", "nm_gym/PA10CircleTracking-v1"], "PA10CircleTracking-v1"),
     ],
+    "modes": [
+        (["--out", "/proc/no/such"], "/proc/no/such"),
+        (["--bogus"], "--bogus"),
+    ],
+    "transfer": [
+        (["--set", "nope", "--env", "nm_gym/PA10MatchedTorqueServo-v1", "--out", "{tmp}/t.json"], "nope"),
+        (["--set", "matched_torque", "--env", "nm_gym/PA10CircleTracking-v1"], "PA10CircleTracking-v1"),
+        (["--set", "matched_torque", "--env", "nm_gym/PA10MatchedTorque-v1", "--out", "{tmp}/t.json"], "was trained on"),
+        (["--set", "matched_torque", "--env", "nm_gym/PA10MatchedTorqueServo-v1", "--out", "/proc/no/such.json"], "/proc/no/such.json"),
+        (["--set", "matched_torque", "--env", "nm_gym/PA10MatchedTorqueServo-v1", "--reps", "0"], "--reps"),
+    ],
 }
 
 
