@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from nm_gym.benchmarks import MATCHED_TORQUE_ID, PATH_FAMILY_ID
+from nm_gym.benchmarks import MATCHED_TORQUE_ID, MATCHED_TORQUE_SERVO_ID, PATH_FAMILY_ID
 from nm_gym.errors import NmGymError
 from nm_gym.evaluation import score_policy
 from nm_gym.train import sensitivity
@@ -60,7 +60,9 @@ def _shipped(env_id: str) -> list[tuple[str, dict]]:
     return [(name, doc) for name, doc in shipped_sets().items() if doc["env_id"] == env_id]
 
 
-@pytest.mark.parametrize("env_id", [MATCHED_TORQUE_ID, pytest.param(PATH_FAMILY_ID, marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "env_id", [MATCHED_TORQUE_ID, MATCHED_TORQUE_SERVO_ID, pytest.param(PATH_FAMILY_ID, marks=pytest.mark.slow)]
+)
 def test_every_shipped_seed_reruns_to_its_row_within_its_measured_sensitivity(env_id: str) -> None:
     """A shipped seed's rerun on this machine matches its results row within the set's measured spread.
 
@@ -81,7 +83,7 @@ def test_every_shipped_seed_reruns_to_its_row_within_its_measured_sensitivity(en
         tolerance = max(group["distance_rel_spread_max"], RESULTS_RESOLUTION)
         rows = (
             doc["rows"]
-            if env_id == MATCHED_TORQUE_ID
+            if env_id != PATH_FAMILY_ID
             else [r for r in doc["rows"] if r["seed"] == doc["default_seed"]["seed"]]
         )
         for row in rows:
