@@ -188,7 +188,7 @@ class _PhysicsPeaks:
         if samples is None or info["physics_unstable"]:
             return
         # Sample 0 is the previous step's last (folded then, or the reset's).
-        gravity = np.array([tracker.gravity_torque_nm(q) for q in samples.q_rad[1:]])
+        gravity = tracker.interval_gravity_nm()
         self.torque_nm = max(self.torque_nm, float(np.abs(samples.tau_nm[1:] - gravity).max()))
         self.error_m = max(self.error_m, float(samples.tracking_error_m[1:].max()))
 

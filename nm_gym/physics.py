@@ -636,12 +636,16 @@ class PhysicsTracker:
 
     def _gravity_rows(self) -> NDArray[np.float64]:
         """The gravity term (N+1, 6) (N m) at the step's samples: the start's from the previous step, the rest computed."""
-        poses = self._end_poses()
-        rows = np.empty((len(poses) + 1, self.model.nv))
-        rows[0] = self._gravity_last
-        for j, q in enumerate(poses, start=1):
-            rows[j] = self.gravity_torque_nm(q)
-        return rows
+        return np.vstack((self._gravity_last, self.interval_gravity_nm()))
+
+    def interval_gravity_nm(self) -> NDArray[np.float64]:
+        """The model's gravity term (N, 6) (N m) at the latest step's samples 1 .. N (sample 0 is the previous step's last).
+
+        ``interval_samples().tau_nm[1:]`` less this is the drives' torque "with gravity removed" at
+        every physics sample: what ``torque_measure="gravity_removed"`` reads, for a caller that
+        keeps the drives' measure and wants both (the study's figures, the singularity sweep).
+        """
+        return np.array([self.gravity_torque_nm(q) for q in self._end_poses()]).reshape(-1, self.model.nv)
 
     def _drive_torque(
         self,

@@ -171,7 +171,7 @@ def run_case(
         samples = tracker.interval_samples()
         if samples is None:
             return
-        gravity = np.array([tracker.gravity_torque_nm(q) for q in samples.q_rad[1:]])
+        gravity = tracker.interval_gravity_nm()
         np.maximum(peak_gravity_removed, np.abs(samples.tau_nm[1:] - gravity).max(axis=0), out=peak_gravity_removed)
         if dense:
             chunks.append(
