@@ -849,18 +849,23 @@ def build_documents(
             )
         else:
             doc_settings["search"] = "null: the black-box search runs on the matched-torque task only (about 5 minutes per task)"
-        doc = {
-            "format": REFERENCES_FORMAT,
-            "name": name,
-            "benchmark": DOCUMENT_BENCHMARK[name],
-            "command": command,
-            "provenance": provenance(),
-            "settings": doc_settings,
-            "summary": summary(entries),
-            "tasks": entries,
-        }
-        docs[name] = check_document(json.loads(json.dumps(doc)), f"the {name} document")
+        docs[name] = make_document(name, command, doc_settings, entries)
     return docs
+
+
+def make_document(name: str, command: str, settings: Mapping[str, Any], entries: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """A references document of its entries (JSON-ready), checked against :func:`nm_gym.references.check_document`."""
+    doc = {
+        "format": REFERENCES_FORMAT,
+        "name": name,
+        "benchmark": DOCUMENT_BENCHMARK[name],
+        "command": command,
+        "provenance": provenance(),
+        "settings": dict(settings),
+        "summary": summary(entries),
+        "tasks": list(entries),
+    }
+    return check_document(json.loads(json.dumps(doc)), f"the {name} document")
 
 
 def format_summary(docs: Mapping[str, Mapping[str, Any]]) -> str:
@@ -926,17 +931,7 @@ def servo_document(settings: ReferenceSettings, command: str, *, progress: bool 
         "cap_rounding": f"CS-1's peak gravity-removed torque in the servo mode rounded up at {CAP_SIGNIFICANT_DIGITS} significant digits (nm_gym.benchmarks.matched_torque_cap_nm)",
         "search": f"CEM over PhaseModulatedNMPower warm-started at the task's power law, {settings.search_fourier} Fourier terms, {settings.search_budget} episodes, in the task's env",
     }
-    doc = {
-        "format": REFERENCES_FORMAT,
-        "name": SERVO_DOCUMENT,
-        "benchmark": MATCHED_TORQUE_SERVO_ID,
-        "command": command,
-        "provenance": provenance(),
-        "settings": doc_settings,
-        "summary": summary(entries),
-        "tasks": entries,
-    }
-    return check_document(json.loads(json.dumps(doc)), f"the {SERVO_DOCUMENT} document")
+    return make_document(SERVO_DOCUMENT, command, doc_settings, entries)
 
 
 # -- the command line ----------------------------------------------------------------------------
@@ -965,7 +960,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--servo",
         action="store_true",
-        help=f"write {SERVO_DOCUMENT}.json only (the servo benchmark's task, {MATCHED_TORQUE_SERVO_ID}; about 10 minutes)",
+        help=f"write {SERVO_DOCUMENT}.json only (the servo benchmark's task, {MATCHED_TORQUE_SERVO_ID}; 27 minutes on a shared 2-core machine, most of it the search)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser

@@ -54,7 +54,7 @@ EXPECTED_SETS: dict[str, tuple[str, str]] = {
     PATH_FAMILY_ID: ("family", "nm-gym experiment --algo ppo --ship family"),
     MATCHED_TORQUE_SERVO_ID: (
         "matched_torque_servo",
-        f"nm-gym experiment --algo ars --config '{{\"env_id\": \"{MATCHED_TORQUE_SERVO_ID}\"}}' --ship matched_torque_servo",
+        f"nm-gym experiment --algo ars --seeds 32-39 --config '{{\"env_id\": \"{MATCHED_TORQUE_SERVO_ID}\", \"total_timesteps\": 400000}}' --ship matched_torque_servo",
     ),
 }
 # Where the leaderboard's sensitivity file ships (as the message names it, the same on every machine).
