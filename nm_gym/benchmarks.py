@@ -40,7 +40,7 @@ from nm_gym.envs.circle_tracking import LIMIT_FLAGS, PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError
 from nm_gym.params import EnvParams
 from nm_gym.score import normalized_score
-from nm_gym.tasks import TASK_REWARD_KWARGS
+from nm_gym.tasks import PHYSICS_TASK_FIELDS, TASK_REWARD_KWARGS
 
 CONFIGURABLE_ENV_ID = "nm_gym/PA10CircleTracking-v1"
 MATCHED_TORQUE_ID = "nm_gym/PA10MatchedTorque-v1"
@@ -121,7 +121,7 @@ def matched_torque_kwargs(document: str = "matched_torque") -> dict[str, Any]:
     entry = matched_torque_entry(document)
     task = entry["task"]
     kwargs: dict[str, Any] = {**TASK_REWARD_KWARGS, "joint_torque_limits": float(task["torque_cap_nm"])}
-    kwargs.update({k: task[k] for k in SERVO_PHYSICS if k in task})
+    kwargs.update({k: task[k] for k in PHYSICS_TASK_FIELDS if k in task})  # a physics task's (to_dict has them there only)
     ceiling = references.ceiling_m(entry)
     if ceiling is not None:
         kwargs["score_ceiling_m"] = ceiling
@@ -151,7 +151,7 @@ def matched_torque_params(document: str = "matched_torque", **kwargs: Any) -> En
     ``document`` :data:`SERVO_DOCUMENT`: ``nm_gym/PA10MatchedTorqueServo-v1``'s.
     """
     benchmark = matched_torque_kwargs(document)
-    env_id = MATCHED_TORQUE_SERVO_ID if document == SERVO_DOCUMENT else MATCHED_TORQUE_ID
+    (env_id,) = (i for i, documents in BENCHMARK_REFERENCES.items() if documents == (document,))
     changed = sorted(k for k, v in kwargs.items() if k not in RENDER_ARGUMENTS and benchmark.get(k, _DEFAULTS.get(k)) != v)
     if changed and "score_ceiling_m" not in changed:
         warnings.warn(f"{env_id} with {changed} changed is not the benchmark task: no score is reported", stacklevel=3)
