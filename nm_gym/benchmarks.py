@@ -103,6 +103,30 @@ def matched_torque_cap_nm(peak_torque_nm: float) -> float:
     return round_up(peak_torque_nm, CAP_SIGNIFICANT_DIGITS)
 
 
+# The family's set its reported (test) results are on; its other is validation.
+REPORTED_TASK_SET = "test"
+
+
+def reported_document(env_id: str, task_set: str | None = None) -> str:
+    """The references document of a benchmark's reported tasks: a one-task id's own, or the family's
+    ``task_set`` (default :data:`REPORTED_TASK_SET`).
+
+    Raises:
+        NmGymError: not a benchmark id, a task set the id does not have, or a task set for a one-task id.
+    """
+    if env_id not in BENCHMARK_REFERENCES:
+        raise NmGymError(f"env_id must be a benchmark id {list(BENCHMARK_IDS)}, got {env_id!r}")
+    documents = BENCHMARK_REFERENCES[env_id]
+    if len(documents) == 1:
+        if task_set is not None:
+            raise NmGymError(f"{env_id} is one task; task_set is the family's, got {task_set!r}")
+        return documents[0]
+    chosen = REPORTED_TASK_SET if task_set is None else task_set
+    if chosen not in documents:
+        raise NmGymError(f"task_set must be one of {list(documents)}, got {task_set!r}")
+    return chosen
+
+
 def matched_torque_entry(document: str = "matched_torque") -> dict[str, Any]:
     """The shipped references entry of a matched-torque task (its ``task`` holds the cap): ``document``
     ``"matched_torque"`` or :data:`SERVO_DOCUMENT`."""

@@ -46,10 +46,10 @@ from numpy.typing import NDArray
 from nm_gym import MissingExtraError, references
 from nm_gym.benchmarks import (
     BENCHMARK_IDS,
-    BENCHMARK_REFERENCES,
     MATCHED_TORQUE_ID,
     PATH_FAMILY_ID,
     STUDY_CS_RATE_RAD_S,
+    reported_document,
 )
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 from nm_gym.errors import NmGymError
@@ -196,17 +196,8 @@ def _end(metrics: EpisodeMetrics) -> str:
 
 def _benchmark_tasks(env_id: str, task_set: str | None) -> tuple[list[dict[str, Any]], str | None]:
     """The references entries of the tasks a score runs, and the task set (None for the matched-torque task)."""
-    if env_id not in BENCHMARK_IDS:
-        raise NmGymError(f"env_id must be a benchmark id {list(BENCHMARK_IDS)}, got {env_id!r}")
-    if env_id != PATH_FAMILY_ID:  # a matched-torque benchmark: one task, one document
-        if task_set is not None:
-            raise NmGymError(f"{env_id} is one task; task_set is the family's, got {task_set!r}")
-        (document,) = BENCHMARK_REFERENCES[env_id]
-        return references.entries(document), None
-    chosen = "test" if task_set is None else task_set
-    if chosen not in TASK_SETS:
-        raise NmGymError(f"task_set must be one of {list(TASK_SETS)}, got {task_set!r}")
-    return references.entries(chosen), chosen
+    document = reported_document(env_id, task_set)
+    return references.entries(document), (document if env_id == PATH_FAMILY_ID else None)
 
 
 def _task_result(index: int, entry: dict[str, Any], metrics: EpisodeMetrics, env_id: str) -> TaskResult:

@@ -57,7 +57,12 @@ from rliable import library as rly
 from rliable import metrics
 
 from nm_gym import references
-from nm_gym.benchmarks import BENCHMARK_REFERENCES, MATCHED_TORQUE_ID, MATCHED_TORQUE_SERVO_ID, PATH_FAMILY_ID
+from nm_gym.benchmarks import (
+    MATCHED_TORQUE_ID,
+    MATCHED_TORQUE_SERVO_ID,
+    PATH_FAMILY_ID,
+    reported_document,
+)
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 from nm_gym.errors import NmGymError
 from nm_gym.evaluation import score_policy
@@ -336,9 +341,7 @@ def interval(matrix: np.ndarray, statistic: str, reps: int) -> dict[str, Any]:
 
 def reference_scores(env_id: str, task_set: str | None) -> list[dict[str, Any]]:
     """Per reported task: NM-3's score and the strongest scripted rule's (name, score), from the shipped references."""
-    name = BENCHMARK_REFERENCES[env_id][0] if env_id != PATH_FAMILY_ID else str(task_set)
-    if name not in BENCHMARK_REFERENCES[env_id]:
-        raise NmGymError(f"{env_id} has no references set {name!r}")
+    name = reported_document(env_id, task_set)
     out = []
     for entry in references.entries(name):
         ceiling = references.ceiling_m(entry)

@@ -29,10 +29,10 @@ from typing import Any
 from nm_gym import references
 from nm_gym.benchmarks import (
     BENCHMARK_IDS,
-    BENCHMARK_REFERENCES,
     MATCHED_TORQUE_ID,
     MATCHED_TORQUE_SERVO_ID,
     PATH_FAMILY_ID,
+    reported_document,
 )
 from nm_gym.errors import NmGymError
 from nm_gym.score import normalized_score
@@ -87,11 +87,6 @@ class Row:
     sort_key: float
 
 
-def _reference_set(env_id: str) -> str:
-    """The references document a benchmark's table reports: its one task's, or the family's test set."""
-    return "test" if env_id == PATH_FAMILY_ID else BENCHMARK_REFERENCES[env_id][0]
-
-
 def _score_options(env_id: str) -> str:
     """``nm-gym score``'s options that choose the table's tasks (none for the default benchmark)."""
     if env_id == MATCHED_TORQUE_ID:
@@ -101,7 +96,7 @@ def _score_options(env_id: str) -> str:
 
 def scripted_rows(env_id: str) -> tuple[list[Row], float | None, list[str]]:
     """The scripted rows of a benchmark, the strongest scripted score (the ceiling's aside) and notes on missing references."""
-    entries = references.entries(_reference_set(env_id))
+    entries = references.entries(reported_document(env_id))
     ceilings = [references.ceiling_m(e) for e in entries]
     task_set = _score_options(env_id)
     rows, notes, best = [], [], None

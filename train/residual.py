@@ -43,10 +43,10 @@ from numpy.typing import ArrayLike, NDArray
 from nm_gym.baselines.calibrate import initial_k_guess
 from nm_gym.benchmarks import (
     BENCHMARK_IDS,
-    BENCHMARK_REFERENCES,
     PATH_FAMILY_ID,
     STUDY_CS_RATE_RAD_S,
     matched_torque_entry,
+    reported_document,
 )
 from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, OBS_INDEX
 from nm_gym.envs.path_tracking import OBS_INDEX as FAMILY_OBS_INDEX
@@ -236,9 +236,9 @@ def matched_torque_task(env_id: str) -> Task:
 
 def _document(env_id: str) -> str:
     """The references document of a one-task benchmark id."""
-    if env_id == PATH_FAMILY_ID or env_id not in BENCHMARK_REFERENCES:
+    if env_id == PATH_FAMILY_ID:
         raise NmGymError(f"env_id must be a one-task benchmark id, got {env_id!r}")
-    return BENCHMARK_REFERENCES[env_id][0]
+    return reported_document(env_id)
 
 
 def resolve_base(config: TrainConfig) -> TrainConfig:

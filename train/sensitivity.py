@@ -33,10 +33,11 @@ from typing import Any
 from nm_gym import references
 from nm_gym.benchmarks import (
     BENCHMARK_IDS,
-    BENCHMARK_REFERENCES,
     MATCHED_TORQUE_ID,
     MATCHED_TORQUE_SERVO_ID,
     PATH_FAMILY_ID,
+    REPORTED_TASK_SET,
+    reported_document,
 )
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 from nm_gym.errors import NmGymError
@@ -67,7 +68,7 @@ RULES: dict[str, tuple[tuple[str, str], ...]] = {
 }
 RULES[MATCHED_TORQUE_SERVO_ID] = RULES[MATCHED_TORQUE_ID]
 # The family's reported tasks (the learned rows are test-set results).
-FAMILY_TASK_SET = "test"
+FAMILY_TASK_SET = REPORTED_TASK_SET
 
 
 def shipped_sets(agents_dir: Path = AGENTS_DIR) -> dict[str, dict[str, Any]]:
@@ -93,11 +94,6 @@ def shipped_sets(agents_dir: Path = AGENTS_DIR) -> dict[str, dict[str, Any]]:
     return out
 
 
-def _document(env_id: str) -> str:
-    """The references document of a benchmark's reported tasks (the family's test set)."""
-    return FAMILY_TASK_SET if env_id == PATH_FAMILY_ID else BENCHMARK_REFERENCES[env_id][0]
-
-
 def _end(metrics: EpisodeMetrics) -> str:
     return next((flag for flag in LIMIT_FLAGS if getattr(metrics, flag)), "completed")
 
@@ -114,7 +110,7 @@ def measure_run(payload: Mapping[str, Any], job: Mapping[str, Any]) -> dict[str,
     kwargs: dict[str, Any] = {"task_set": FAMILY_TASK_SET} if family else {}
     nominal_env = make_benchmark_env(env_id, **kwargs)
     noisy_env = make_benchmark_env(env_id, initial_qpos_noise_deg=noise, **kwargs)
-    entries = references.entries(_document(env_id))[: int(payload["max_tasks"]) or None]
+    entries = references.entries(reported_document(env_id))[: int(payload["max_tasks"]) or None]
     agent = load_agent(job["agent"]) if job["kind"] == "agent" else None
     tasks = []
     try:
@@ -147,7 +143,7 @@ def jobs(env_ids: Sequence[str], agents_dir: Path) -> list[dict[str, Any]]:
     """Every run to measure: each available scripted rule of each benchmark, each shipped seed."""
     out: list[dict[str, Any]] = []
     for env_id in env_ids:
-        entries = references.entries(_document(env_id))
+        entries = references.entries(reported_document(env_id))
         for rule, key in RULES[env_id]:
             if all(entry.get(key) for entry in entries):
                 out.append({"env_id": env_id, "kind": "rule", "name": rule, "rule": rule})
