@@ -88,6 +88,7 @@ from nm_gym.benchmarks import (
     SERVO_DOCUMENT,
     SERVO_PHYSICS,
     STUDY_CS_RATE_RAD_S,
+    WORKSPACE_ID,
     cs1_peak_torque_nm,
     matched_torque_cap_nm,
 )
@@ -107,7 +108,7 @@ from nm_gym.progress import progress_bar
 from nm_gym.references import REFERENCES_FORMAT, check_document, load_document
 from nm_gym.rollout import EpisodeMetrics, Policy, make_env, rollout
 from nm_gym.score import normalized_score
-from nm_gym.tasks import Task, load_task_set
+from nm_gym.tasks import WORKSPACE_TASK_SETS, Task, load_task_set
 
 # A run keeps the limits only this far (relative) below every cap and joint speed limit. A
 # deterministic episode's peaks move by ~3e-13 relative between machines
@@ -124,9 +125,12 @@ DOCUMENT_BENCHMARK: dict[str, str] = {
     "validation": PATH_FAMILY_ID,
     "test": PATH_FAMILY_ID,
     SERVO_DOCUMENT: MATCHED_TORQUE_SERVO_ID,
+    **{name: WORKSPACE_ID for name in WORKSPACE_TASK_SETS},
 }
 # The documents the kinematic pipeline writes together (the study's task defines p* for the others).
 REFERENCE_SETS: tuple[str, ...] = ("matched_torque", "validation", "test")
+# The workspace family's documents (--workspace): their NM-p* takes p* from the study's task's rules, run again.
+WORKSPACE_REFERENCE_SETS: tuple[str, ...] = WORKSPACE_TASK_SETS
 # --search-budget's bounds: at least one generation; at most ~4 hours of episodes.
 MAX_SEARCH_BUDGET = 100_000
 CACHE_FORMAT = "nm-gym references cache 1"
@@ -654,12 +658,17 @@ class TaskSets:
     tasks: dict[str, tuple[Task, ...]]
 
     @classmethod
-    def benchmark(cls) -> TaskSets:
-        """The benchmark's tasks: CS-1's peak measured here (one episode), the held-out sets loaded."""
+    def benchmark(cls, sets: Sequence[str] = REFERENCE_SETS) -> TaskSets:
+        """The benchmark's tasks: CS-1's peak measured here (one episode), the study's task and the held-out ``sets`` loaded."""
         peak = cs1_peak_torque_nm()
         tasks: dict[str, tuple[Task, ...]] = {"matched_torque": (Task(torque_cap_nm=matched_torque_cap_nm(peak)),)}
-        tasks.update({name: tuple(load_task_set(name)) for name in ("validation", "test")})
+        tasks.update({name: tuple(load_task_set(name)) for name in sets if name != "matched_torque"})
         return cls(peak, tasks)
+
+    @property
+    def written(self) -> tuple[str, ...]:
+        """The documents of these tasks (the study's only where it is one of them: a workspace run takes only its p*)."""
+        return tuple(self.tasks) if len(self.tasks) == 1 or set(self.tasks) >= set(REFERENCE_SETS) else tuple(n for n in self.tasks if n != "matched_torque")
 
     @property
     def study_task(self) -> Task:
@@ -681,10 +690,12 @@ def compute_parts(
     ceilings (long and independent) last; with ``jobs > 1`` in that many worker processes.
     """
     study = task_sets.study_task
-    unique = list({t.key(): t for name in REFERENCE_SETS for t in task_sets.tasks[name]}.values())
-    results: dict[str, dict[str, dict[str, Any]]] = {t.key(): {} for t in unique}
+    written = task_sets.written
+    with_study = "matched_torque" in written  # else the study's rules run for p* only
+    unique = list({t.key(): t for name in written for t in task_sets.tasks[name]}.values())
+    results: dict[str, dict[str, dict[str, Any]]] = {t.key(): {} for t in [study, *unique]}
     state: dict[str, Any] = {"study_done": False, "p_star": None, "power_law": None}
-    names = {t.key(): f"{name} {i}" for name in REFERENCE_SETS for i, t in enumerate(task_sets.tasks[name])}
+    names = {t.key(): f"{name} {i}" for name in task_sets.tasks for i, t in enumerate(task_sets.tasks[name])}
 
     def cached(job: Job) -> dict[str, dict[str, Any]] | None:
         out = {}
@@ -706,7 +717,7 @@ def compute_parts(
             state.update(study_done=True, power_law=entry, p_star=None if entry is None else float(entry["p"]))
 
     study_rules = Job("rules", study, f"{names[study.key()]} rules", is_study=True)
-    waiting = [Job("search", study, f"{names[study.key()]} search")]  # these need p* first
+    waiting = [Job("search", study, f"{names[study.key()]} search")] if with_study else []  # these need p* first
     waiting += [Job("rules", t, f"{names[t.key()]} rules") for t in unique if t != study]
     ceilings = [Job("ceiling", t, f"{names[t.key()]} ceiling") for t in unique]
     pending: list[Job] = []
@@ -838,7 +849,7 @@ def build_documents(
         "ceiling": "ramp-aware time-optimal plan (toppra) under the cap, the PA-10's joint speed limits and the ramps, re-planned under caps scaled by (1 + ceiling_fit_rtol)^-j until its run keeps them, replayed in the task's env",
     }
     docs: dict[str, dict[str, Any]] = {}
-    for name in REFERENCE_SETS:
+    for name in task_sets.written:
         entries = [task_entry(t, parts[t.key()]) for t in task_sets.tasks[name]]
         doc_settings = dict(common)
         if name == "matched_torque":
@@ -962,6 +973,11 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help=f"write {SERVO_DOCUMENT}.json only (the servo benchmark's task, {MATCHED_TORQUE_SERVO_ID}; 27 minutes on a shared 2-core machine, most of it the search)",
     )
+    parser.add_argument(
+        "--workspace",
+        action="store_true",
+        help=f"write {', '.join(f'{n}.json' for n in WORKSPACE_REFERENCE_SETS)} only (the held-out tasks of {WORKSPACE_ID}; the study task's rules run again for p*)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
@@ -970,9 +986,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``nm-gym references``: compute and write the three documents; exit 2 on a bad argument or an existing output."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.servo and args.workspace:
+        parser.error("give --servo or --workspace, not both")
+    written = (SERVO_DOCUMENT,) if args.servo else WORKSPACE_REFERENCE_SETS if args.workspace else REFERENCE_SETS
     try:
         out = check_output_dir("--out", args.out)
-        for name in (SERVO_DOCUMENT,) if args.servo else REFERENCE_SETS:
+        for name in written:
             refuse_existing("--out", out / f"{name}.json", args.force)
         cache_path = check_output_file("--cache", args.cache) if args.cache is not None else out / DEFAULT_CACHE_NAME
         settings = ReferenceSettings(search_budget=args.search_budget)
@@ -985,10 +1004,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(format_summary({SERVO_DOCUMENT: doc}))
         print(f"wrote {out / f'{SERVO_DOCUMENT}.json'} ({time.perf_counter() - start:.0f} s)")
         return 0
-    task_sets = TaskSets.benchmark()
+    task_sets = TaskSets.benchmark(("matched_torque", *written))
     cache = PartCache(cache_path)
     parts = compute_parts(task_sets, settings, cache, jobs=args.jobs, progress=not args.no_progress)
-    docs = build_documents(task_sets, settings, parts, f"nm-gym references --search-budget {settings.search_budget}")
+    command = "nm-gym references --workspace" if args.workspace else f"nm-gym references --search-budget {settings.search_budget}"
+    docs = build_documents(task_sets, settings, parts, command)
     for name, doc in docs.items():
         write_results(out / f"{name}.json", doc, REFERENCES_DIGITS)
     if args.cache is None:

@@ -46,12 +46,16 @@ CONFIGURABLE_ENV_ID = "nm_gym/PA10CircleTracking-v1"
 MATCHED_TORQUE_ID = "nm_gym/PA10MatchedTorque-v1"
 PATH_FAMILY_ID = "nm_gym/PA10PathFamily-v1"
 MATCHED_TORQUE_SERVO_ID = "nm_gym/PA10MatchedTorqueServo-v1"
-BENCHMARK_IDS: tuple[str, ...] = (MATCHED_TORQUE_ID, PATH_FAMILY_ID, MATCHED_TORQUE_SERVO_ID)
-# The references document of each benchmark's reported tasks.
+WORKSPACE_ID = "nm_gym/PA10Workspace-v1"
+BENCHMARK_IDS: tuple[str, ...] = (MATCHED_TORQUE_ID, PATH_FAMILY_ID, MATCHED_TORQUE_SERVO_ID, WORKSPACE_ID)
+# The ids that draw a new task every episode (their held-out sets: validation, then test).
+FAMILY_IDS: tuple[str, ...] = (PATH_FAMILY_ID, WORKSPACE_ID)
+# The references document of each benchmark's reported tasks (a family's: validation, then test).
 BENCHMARK_REFERENCES: dict[str, tuple[str, ...]] = {
     MATCHED_TORQUE_ID: ("matched_torque",),
     PATH_FAMILY_ID: ("validation", "test"),
     MATCHED_TORQUE_SERVO_ID: ("matched_torque_servo",),
+    WORKSPACE_ID: ("workspace_validation", "workspace_test"),
 }
 # The servo benchmark's physics: the velocity servos of the study's real-robot runs, the cap on the
 # drives' torque less gravity (the study's measured torque, and the kinematic cap's quantity).
@@ -107,9 +111,23 @@ def matched_torque_cap_nm(peak_torque_nm: float) -> float:
 REPORTED_TASK_SET = "test"
 
 
+def validation_set(env_id: str) -> str:
+    """A family id's validation set (checkpoints and tuning are chosen on it), or :class:`NmGymError`."""
+    if env_id not in FAMILY_IDS:
+        raise NmGymError(f"{env_id!r} is not a task family {list(FAMILY_IDS)}: it has no validation set")
+    return BENCHMARK_REFERENCES[env_id][0]
+
+
+def test_set(env_id: str) -> str:
+    """A family id's test set (its reported results), or :class:`NmGymError`."""
+    if env_id not in FAMILY_IDS:
+        raise NmGymError(f"{env_id!r} is not a task family {list(FAMILY_IDS)}: it has no test set")
+    return BENCHMARK_REFERENCES[env_id][1]
+
+
 def reported_document(env_id: str, task_set: str | None = None) -> str:
     """The references document of a benchmark's reported tasks: a one-task id's own, or the family's
-    ``task_set`` (default :data:`REPORTED_TASK_SET`).
+    ``task_set`` (default its test set, :func:`test_set`).
 
     Raises:
         NmGymError: not a benchmark id, a task set the id does not have, or a task set for a one-task id.
@@ -121,7 +139,7 @@ def reported_document(env_id: str, task_set: str | None = None) -> str:
         if task_set is not None:
             raise NmGymError(f"{env_id} is one task; task_set is the family's, got {task_set!r}")
         return documents[0]
-    chosen = REPORTED_TASK_SET if task_set is None else task_set
+    chosen = documents[1] if task_set is None else task_set
     if chosen not in documents:
         raise NmGymError(f"task_set must be one of {list(documents)}, got {task_set!r}")
     return chosen

@@ -125,6 +125,8 @@ RENDER_MODES: tuple[str | None, ...] = (None, "rgb_array")
 MIN_ELLIPSE_RATIO, MAX_ELLIPSE_RATIO = 0.1, 10.0
 # |start_phase_rad| bound (Radians): one lap either way; the path is periodic.
 MAX_START_PHASE_RAD = 2.0 * math.pi
+# |plane_tilt_rad| bound (Radians): the path plane's rotation about x_a; beyond it the same plane seen from below.
+MAX_PLANE_TILT_RAD = 0.5 * math.pi
 # What crossing a joint speed or torque limit does: end the episode, or only cost (Safety-Gymnasium style).
 LIMIT_MODES: tuple[str, ...] = ("terminate", "cost")
 
@@ -239,6 +241,7 @@ class EnvParams:
     ellipse_ratio: float = _kind("physics", 1.0)
     singular_distance_m: float | None = _kind("physics", None)
     start_phase_rad: float = _kind("physics", 0.0)
+    plane_tilt_rad: float = _kind("physics", 0.0)
     duration: float = _kind("physics", DEFAULT_DURATION_S)
     ramp_time: float = _kind("physics", DEFAULT_RAMP_TIME_S)
     ramp: bool = _kind("physics", True)
@@ -321,6 +324,9 @@ class EnvParams:
         put("start_phase_rad", _real("start_phase_rad", self.start_phase_rad))
         if abs(self.start_phase_rad) > MAX_START_PHASE_RAD:
             raise NmGymError(f"start_phase_rad must be in [-2 pi, 2 pi] rad, got {self.start_phase_rad!r}")
+        put("plane_tilt_rad", _real("plane_tilt_rad", self.plane_tilt_rad))
+        if abs(self.plane_tilt_rad) > MAX_PLANE_TILT_RAD:
+            raise NmGymError(f"plane_tilt_rad must be in [-pi/2, pi/2] rad, got {self.plane_tilt_rad!r}")
         if not isinstance(self.limit_mode, str) or self.limit_mode not in LIMIT_MODES:
             raise NmGymError(f"limit_mode must be one of {list(LIMIT_MODES)}, got {self.limit_mode!r}")
         if not isinstance(self.inverse_kinematics, str) or self.inverse_kinematics not in IK_MODES:

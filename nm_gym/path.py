@@ -17,7 +17,9 @@ nearest the shoulder singularity P is the start point, 0.0702 m from P. The tip
 orientation is held at its initial value. :class:`EllipsePath` keeps the frame and the
 vertex: semi-axis ``radius`` along ``x_a``, ``ellipse_ratio * radius`` along ``y_a``.
 ``singular_distance_m`` moves either along ``x_a`` so that its closest approach to P (its
-point at ``q* = 0``) is that distance (0: the path passes through P).
+point at ``q* = 0``) is that distance (0: the path passes through P). ``plane_tilt_rad``
+rotates the plane about ``x_a`` (the vertex and P stay where they are, and so does the
+closest approach): a path that climbs or falls as it leaves P's side.
 """
 
 from __future__ import annotations
@@ -36,6 +38,8 @@ from nm_gym.kinematics import PA10Kinematics, solve_ik
 
 # Below this horizontal distance from the S1 axis (Metres) x_a is undefined.
 _MIN_AXIS_DISTANCE_M = 1e-9
+# The largest rotation of a path's plane about x_a (Radians): beyond it the plane is a tilted one seen from the other side.
+MAX_PLANE_TILT_RAD = 0.5 * math.pi
 # The period of a closed path in q* (Radians).
 PERIOD_RAD = 2.0 * math.pi
 # Shapes of the env's path_shape argument.
@@ -218,6 +222,7 @@ class EllipsePath(TipPath):
         radius_m: float,
         ellipse_ratio: float = 1.0,
         singular_distance_m: float | None = None,
+        plane_tilt_rad: float = 0.0,
     ) -> EllipsePath:
         """The study's path from the initial tip and wrist centre (base frame).
 
@@ -229,15 +234,24 @@ class EllipsePath(TipPath):
             singular_distance_m: closest approach of the path to P (Metres, >= 0); None:
                 the study's, the initial wrist centre's distance to the S1 axis (0.0702 m
                 at the study's pose), with the path through the initial tip.
+            plane_tilt_rad: the path plane's rotation about ``x_a`` (Radians, in [-pi/2,
+                pi/2]; positive lifts ``y_a`` towards base ``+z``): ``y_a = cos t y_h + sin
+                t z``, ``z_a = x_a x y_a``, with ``y_h`` the horizontal ``z x x_a``. The
+                vertex and P stay on the ``x_a`` line, so the closest approach to P is
+                unchanged (the horizontal distance of a point of the tilted path to P only
+                grows with its distance along the path from the vertex). 0: the study's
+                horizontal plane, its frame exactly as before.
 
         Raises:
-            NmGymError: a bad radius, ratio or distance, or the wrist centre on the S1
+            NmGymError: a bad radius, ratio, distance or tilt, or the wrist centre on the S1
                 axis (x_a undefined).
         """
         if isinstance(radius_m, bool) or not isinstance(radius_m, (int, float, np.number)) or not np.isfinite(radius_m) or radius_m <= 0.0:
             raise NmGymError(f"radius must be a positive finite number of metres, got {radius_m!r}")
         if singular_distance_m is not None and not (math.isfinite(singular_distance_m) and singular_distance_m >= 0.0):
             raise NmGymError(f"singular_distance_m must be a finite distance >= 0 m (or None), got {singular_distance_m!r}")
+        if isinstance(plane_tilt_rad, bool) or not isinstance(plane_tilt_rad, (int, float, np.number)) or not abs(plane_tilt_rad) <= MAX_PLANE_TILT_RAD:
+            raise NmGymError(f"plane_tilt_rad must be a number of radians in [-pi/2, pi/2], got {plane_tilt_rad!r}")
         tip = np.array(tip_m, dtype=np.float64)
         wrist = np.array(wrist_centre_m, dtype=np.float64)
         towards_axis = -wrist[:2]
@@ -249,6 +263,9 @@ class EllipsePath(TipPath):
         x_a = np.array([towards_axis[0] / dist, towards_axis[1] / dist, 0.0])
         z_a = np.array([0.0, 0.0, 1.0])
         y_a = np.cross(z_a, x_a)
+        if plane_tilt_rad != 0.0:  # rotate the plane about x_a (at 0 the frame is the study's, bit for bit)
+            c, s = math.cos(plane_tilt_rad), math.sin(plane_tilt_rad)
+            y_a, z_a = c * y_a + s * z_a, c * z_a - s * y_a
         rot = np.column_stack((x_a, y_a, z_a))
         # The wrist centre keeps its offset from the tip (orientation is held), so it meets
         # the S1 axis when the tip is `dist` further along x_a.
@@ -264,6 +281,7 @@ class EllipsePath(TipPath):
         radius_m: float,
         ellipse_ratio: float = 1.0,
         singular_distance_m: float | None = None,
+        plane_tilt_rad: float = 0.0,
     ) -> EllipsePath:
         """The study's path from a joint pose (active joints, Radians): tip, wrist centre
         and tip orientation by forward kinematics, then :meth:`from_initial_pose`.
@@ -272,7 +290,13 @@ class EllipsePath(TipPath):
         """
         kin.set_qpos(np.asarray(q_active_rad, dtype=np.float64))
         return cls.from_initial_pose(
-            kin.tip_position.copy(), kin.wrist_centre.copy(), kin.tip_rotation.copy(), radius_m, ellipse_ratio, singular_distance_m
+            kin.tip_position.copy(),
+            kin.wrist_centre.copy(),
+            kin.tip_rotation.copy(),
+            radius_m,
+            ellipse_ratio,
+            singular_distance_m,
+            plane_tilt_rad,
         )
 
     # -- the interface --------------------------------------------------------------------------
@@ -360,6 +384,7 @@ def make_path(
     radius_m: float,
     ellipse_ratio: float = 1.0,
     singular_distance_m: float | None = None,
+    plane_tilt_rad: float = 0.0,
 ) -> EllipsePath:
     """The env's path of a shape (:data:`PATH_SHAPES`) from a joint pose (its frame and P).
 
@@ -367,9 +392,9 @@ def make_path(
         NmGymError: an unknown shape, or the arguments of :meth:`EllipsePath.from_joint_angles`.
     """
     if shape == "circle":
-        return CirclePath.from_joint_angles(kin, q_active_rad, radius_m, 1.0, singular_distance_m)
+        return CirclePath.from_joint_angles(kin, q_active_rad, radius_m, 1.0, singular_distance_m, plane_tilt_rad)
     if shape == "ellipse":
-        return EllipsePath.from_joint_angles(kin, q_active_rad, radius_m, ellipse_ratio, singular_distance_m)
+        return EllipsePath.from_joint_angles(kin, q_active_rad, radius_m, ellipse_ratio, singular_distance_m, plane_tilt_rad)
     raise NmGymError(f"path_shape must be one of {list(PATH_SHAPES)}, got {shape!r}")
 
 

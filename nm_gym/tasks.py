@@ -38,17 +38,24 @@ from typing import Any
 
 import numpy as np
 
-from nm_gym.envs.circle_tracking import check_geometry
+from nm_gym.envs.circle_tracking import check_geometry, geometry_path
 from nm_gym.errors import NmGymError, check_finite, check_positive
 from nm_gym.outputs import atomic_write_text, check_output_file, refuse_existing
+from nm_gym.model import ACTIVE_JOINT_NAMES, HOME_QPOS_DEG
 from nm_gym.params import DEFAULT_CONTROL_DT_S, DEFAULT_DURATION_S, DEFAULT_RADIUS_M, DEFAULT_RAMP_TIME_S, EnvParams
 
 PATH_SHAPES: tuple[str, ...] = ("circle", "ellipse")
-TASK_SETS: tuple[str, ...] = ("validation", "test")
+# The held-out sets: the path family's (nm_gym/PA10PathFamily-v1), then the workspace family's
+# (nm_gym/PA10Workspace-v1), each a validation and a test set.
+FAMILY_TASK_SETS: tuple[str, ...] = ("validation", "test")
+WORKSPACE_TASK_SETS: tuple[str, ...] = ("workspace_validation", "workspace_test")
+TASK_SETS: tuple[str, ...] = (*FAMILY_TASK_SETS, *WORKSPACE_TASK_SETS)
 # Format version of the task-set files (bump when a Task field changes meaning).
 TASK_SET_FORMAT = 1
-# How often TaskDistribution.sample redraws a task the env rejects before it gives up.
-MAX_TASK_DRAWS = 20
+# How often TaskDistribution.sample redraws a task the env rejects before it gives up (about half
+# of the workspace family's draws are rejected: a pose from which the path needs a joint past its
+# limit, mostly E1 folding as the wrist centre nears the S1 axis; 60 draws all fail 1 time in 1e18).
+MAX_TASK_DRAWS = 60
 
 # The reward of a task's env (and of nm_gym/PA10MatchedTorque-v1, the study's task): the distance
 # alone (1/m), and crossing the cap ends the episode and costs 5 m (about twice CS-1's distance:
@@ -76,6 +83,11 @@ _STUDY_VALUES: dict[str, Any] = {
 # key) at these values, so that the documents and keys of every kinematic task stay as written.
 _PHYSICS_DEFAULTS: dict[str, str] = {"dynamics": "kinematic", "torque_measure": "drive"}
 PHYSICS_TASK_FIELDS: tuple[str, ...] = tuple(_PHYSICS_DEFAULTS)
+# The workspace fields (where the arm starts, how the path's plane is turned) and their defaults,
+# the study's home pose and horizontal plane: left out of to_dict() there, for the same reason.
+_WORKSPACE_DEFAULTS: dict[str, Any] = {"initial_qpos_deg": None, "plane_tilt_rad": 0.0}
+WORKSPACE_TASK_FIELDS: tuple[str, ...] = tuple(_WORKSPACE_DEFAULTS)
+_OMITTED_AT_DEFAULT: dict[str, Any] = {**_WORKSPACE_DEFAULTS, **_PHYSICS_DEFAULTS}
 
 _real, _positive = check_finite, check_positive
 
@@ -97,6 +109,14 @@ class Task:
         duration_s: episode length (Seconds), a whole number of the env's control steps.
         ramp_time_s: the quintic start/stop blend at each end (Seconds), at most half
             the duration.
+        initial_qpos_deg: the arm's reference pose, S1..W2 (Degrees, 7 angles, S3 = 0):
+            the path's frame, P and the held tip orientation come from it, and the arm
+            starts on its IK branch (:class:`~nm_gym.path.EllipsePath`); ``None``: the
+            study's home pose (:data:`nm_gym.model.HOME_QPOS_DEG`; that pose given
+            explicitly is stored as ``None``, so equal tasks have equal keys).
+        plane_tilt_rad: the path plane's rotation about ``x_a`` (Radians, in [-pi/2,
+            pi/2]; 0: the study's horizontal plane). Together with the pose, the path's
+            centre (:attr:`path_centre_m`) and plane.
         dynamics: how the arm moves, the env's ``dynamics`` (``"kinematic"``, the default, or
             a physics mode, :mod:`nm_gym.physics`).
         torque_measure: the torque the cap bounds, the env's ``torque_measure`` (``"drive"``
@@ -115,6 +135,8 @@ class Task:
     start_phase_rad: float = 0.0
     duration_s: float = DEFAULT_DURATION_S
     ramp_time_s: float = DEFAULT_RAMP_TIME_S
+    initial_qpos_deg: tuple[float, ...] | None = None
+    plane_tilt_rad: float = 0.0
     dynamics: str = _PHYSICS_DEFAULTS["dynamics"]
     torque_measure: str = _PHYSICS_DEFAULTS["torque_measure"]
 
@@ -135,6 +157,13 @@ class Task:
         put("start_phase_rad", _real("start_phase_rad", self.start_phase_rad))
         put("duration_s", _positive("duration_s", self.duration_s))
         put("ramp_time_s", _real("ramp_time_s", self.ramp_time_s))
+        if self.initial_qpos_deg is not None:
+            pose = self.initial_qpos_deg
+            if isinstance(pose, (str, bytes, Mapping)) or not isinstance(pose, (Sequence, np.ndarray)) or len(pose) != len(HOME_QPOS_DEG):
+                raise NmGymError(f"initial_qpos_deg must hold {len(HOME_QPOS_DEG)} angles (S1..W2, degrees) or be None, got {pose!r}")
+            angles = tuple(_real(f"initial_qpos_deg[{i}]", a) for i, a in enumerate(pose))
+            put("initial_qpos_deg", None if angles == tuple(HOME_QPOS_DEG) else angles)
+        put("plane_tilt_rad", _real("plane_tilt_rad", self.plane_tilt_rad))
         _check_against_env(self)
 
     # -- the env's view -------------------------------------------------------------------------
@@ -144,7 +173,8 @@ class Task:
         ``radius``, ``duration``, ``ramp_time``, ``joint_torque_limits`` (the cap) and the
         matched-torque reward :data:`TASK_REWARD_KWARGS` always; the path arguments
         ``path_shape``, ``ellipse_ratio``, ``singular_distance_m`` and ``start_phase_rad``
-        where they differ from the study's (the env's defaults); ``dynamics`` and
+        where they differ from the study's (the env's defaults); ``initial_qpos_deg`` and
+        ``plane_tilt_rad`` away from the home pose and the horizontal plane; ``dynamics`` and
         ``torque_measure`` where they differ from the kinematic defaults.
         """
         kwargs: dict[str, Any] = {
@@ -161,6 +191,10 @@ class Task:
             "start_phase_rad": self.start_phase_rad,
         }
         kwargs.update({k: v for k, v in own.items() if v != _STUDY_VALUES[k]})
+        if self.initial_qpos_deg is not None:
+            kwargs["initial_qpos_deg"] = list(self.initial_qpos_deg)
+        if self.plane_tilt_rad != 0.0:
+            kwargs["plane_tilt_rad"] = self.plane_tilt_rad
         kwargs.update({k: getattr(self, k) for k, v in _PHYSICS_DEFAULTS.items() if getattr(self, k) != v})
         return kwargs
 
@@ -170,12 +204,20 @@ class Task:
         return self.radius_m, self.radius_m * self.ellipse_ratio
 
     # -- JSON -----------------------------------------------------------------------------------
+    @property
+    def path_centre_m(self) -> tuple[float, float, float]:
+        """The path's centre in the base frame (Metres), from the pose's kinematics (the env's path)."""
+        centre = geometry_path(EnvParams.from_kwargs(self.env_kwargs())).centre_m
+        return float(centre[0]), float(centre[1]), float(centre[2])
+
     def to_dict(self) -> dict[str, Any]:
-        """Every field, JSON-ready (read back by :meth:`from_dict`); the physics fields only away from their kinematic defaults."""
+        """Every field, JSON-ready (read back by :meth:`from_dict`); the workspace and physics fields only away from their defaults."""
         out = dataclasses.asdict(self)
-        for name, default in _PHYSICS_DEFAULTS.items():
+        for name, default in _OMITTED_AT_DEFAULT.items():
             if out[name] == default:
                 del out[name]
+        if out.get("initial_qpos_deg") is not None:
+            out["initial_qpos_deg"] = list(out["initial_qpos_deg"])
         return out
 
     @classmethod
@@ -193,7 +235,10 @@ class Task:
             raise NmGymError(f"unknown task fields {unknown}; known: {sorted(names)}")
         if "torque_cap_nm" not in data:
             raise NmGymError(f"a task needs torque_cap_nm (N m), got {dict(data)!r}")
-        return cls(**data)
+        fields = dict(data)
+        if isinstance(fields.get("initial_qpos_deg"), list):
+            fields["initial_qpos_deg"] = tuple(fields["initial_qpos_deg"])
+        return cls(**fields)
 
     def key(self) -> str:
         """A canonical JSON string of the fields (equal tasks, equal keys)."""
@@ -238,7 +283,17 @@ class TaskDistribution:
 
     An absolute cap keeps a draw cheap (a cap relative to CS's peak would need a CS run per
     task) and independent of the baselines; the per-task references
-    (``python -m nm_gym.baselines.task_references``) say how hard each cap is.
+    (``nm-gym references``) say how hard each cap is.
+
+    **Over the workspace** (:data:`WORKSPACE_DISTRIBUTION`, the distribution of
+    ``nm_gym/PA10Workspace-v1``): ``pose_deg`` draws the arm's reference pose (a task's
+    ``initial_qpos_deg``), per active joint S1, S2, E1, E2, W1, W2 a ``(low, high)`` range of
+    magnitudes in degrees, and ``pose_sides`` says which of them take a random sign (the
+    shoulder's and the wrist's two sides: S2 and W1 with their signs drawn, ``pose_sides``
+    ``(False, True, False, False, True, False)``); ``plane_tilt_rad`` draws the path plane's
+    rotation about ``x_a``. With both ``None`` (the defaults above) a draw takes the same
+    eight numbers from the generator as before, so the family's sets redraw as committed; with
+    them, seven more numbers follow (six angles' magnitudes and the tilt) and two signs.
 
     Raises:
         NmGymError: a range that is not ``(low, high)`` with ``low <= high`` inside its
@@ -253,6 +308,9 @@ class TaskDistribution:
     duration_s: tuple[float, float] = (40.0, 80.0)
     ramp_time_s: tuple[float, float] = (10.0, 20.0)
     torque_cap_nm: tuple[float, float] = (0.5, 1.5)
+    pose_deg: tuple[tuple[float, float], ...] | None = None
+    pose_sides: tuple[bool, ...] = (False, True, False, False, True, False)
+    plane_tilt_rad: tuple[float, float] | None = None
     # Rounding of the drawn duration and ramp (Seconds); the duration's must be a whole
     # number of the env's control step.
     duration_step_s: float = field(default=1.0)
@@ -268,6 +326,20 @@ class TaskDistribution:
             object.__setattr__(self, name, _range(name, getattr(self, name), low=low))
         for name in ("duration_step_s", "ramp_step_s"):
             object.__setattr__(self, name, _positive(name, getattr(self, name)))
+        if self.pose_deg is not None:
+            pose = self.pose_deg
+            if isinstance(pose, (str, bytes, Mapping)) or not isinstance(pose, (Sequence, np.ndarray)) or len(pose) != len(ACTIVE_JOINT_NAMES):
+                raise NmGymError(f"pose_deg must hold {len(ACTIVE_JOINT_NAMES)} (low, high) ranges ({', '.join(ACTIVE_JOINT_NAMES)}, degrees) or be None, got {pose!r}")
+            object.__setattr__(self, "pose_deg", tuple(_range(f"pose_deg[{name}]", r, low=-360.0) for name, r in zip(ACTIVE_JOINT_NAMES, pose)))
+        sides = self.pose_sides
+        if isinstance(sides, (str, bytes)) or not isinstance(sides, (Sequence, np.ndarray)) or len(sides) != len(ACTIVE_JOINT_NAMES) or not all(isinstance(b, (bool, np.bool_)) for b in sides):
+            raise NmGymError(f"pose_sides must hold {len(ACTIVE_JOINT_NAMES)} bools ({', '.join(ACTIVE_JOINT_NAMES)}), got {sides!r}")
+        object.__setattr__(self, "pose_sides", tuple(bool(b) for b in sides))
+        if self.plane_tilt_rad is not None:
+            tilt = _range("plane_tilt_rad", self.plane_tilt_rad, low=-0.5 * math.pi)
+            if tilt[1] > 0.5 * math.pi:
+                raise NmGymError(f"plane_tilt_rad must lie in [-pi/2, pi/2], got {self.plane_tilt_rad!r}")
+            object.__setattr__(self, "plane_tilt_rad", tilt)
         steps = self.duration_step_s / DEFAULT_CONTROL_DT_S
         if abs(steps - round(steps)) > 1e-9 * steps:
             raise NmGymError(f"duration_step_s must be a whole number of control steps ({DEFAULT_CONTROL_DT_S} s), got {self.duration_step_s!r}")
@@ -293,6 +365,18 @@ class TaskDistribution:
         """The raw fields of one draw (always the same number of rng calls)."""
         u = rng.uniform(size=8)
         lerp = lambda rng_pair, x: rng_pair[0] + x * (rng_pair[1] - rng_pair[0])  # noqa: E731
+        workspace: dict[str, Any] = {}
+        if self.pose_deg is not None or self.plane_tilt_rad is not None:  # seven more numbers and two signs, always
+            w = rng.uniform(size=7)
+            signs = rng.integers(0, 2, size=len(ACTIVE_JOINT_NAMES))
+            if self.pose_deg is not None:
+                active = [
+                    (-1.0 if side and sign else 1.0) * lerp(r, x) for r, x, side, sign in zip(self.pose_deg, w[:6], self.pose_sides, signs)
+                ]
+                pose = [round(float(a), 3) for a in active]
+                workspace["initial_qpos_deg"] = (pose[0], pose[1], 0.0, *pose[2:])
+            if self.plane_tilt_rad is not None:
+                workspace["plane_tilt_rad"] = round(float(lerp(self.plane_tilt_rad, w[6])), 6)
         ellipse = bool(u[0] < self.ellipse_probability)
         d_lo, d_hi = self.singular_distance_m
         duration = max(self.duration_step_s, round(lerp(self.duration_s, u[5]) / self.duration_step_s) * self.duration_step_s)
@@ -306,6 +390,7 @@ class TaskDistribution:
             "duration_s": float(round(duration, 9)),
             "ramp_time_s": float(round(min(ramp, 0.5 * duration), 9)),
             "torque_cap_nm": round(float(lerp(self.torque_cap_nm, u[7])), 6),
+            **workspace,
         }
 
     def contains(self, task: Task) -> bool:
@@ -321,11 +406,30 @@ class TaskDistribution:
             and inside(self.duration_s, task.duration_s)
             and inside((self.ramp_time_s[0], min(self.ramp_time_s[1], 0.5 * task.duration_s)), task.ramp_time_s)
             and inside(self.torque_cap_nm, task.torque_cap_nm)
+            and self._contains_pose(task)
+            and (task.plane_tilt_rad == 0.0 if self.plane_tilt_rad is None else inside(self.plane_tilt_rad, task.plane_tilt_rad))
         )
 
+    def _contains_pose(self, task: Task) -> bool:
+        """Whether the task's reference pose is one this distribution draws (the home pose without ``pose_deg``)."""
+        if self.pose_deg is None:
+            return task.initial_qpos_deg is None
+        pose = task.initial_qpos_deg if task.initial_qpos_deg is not None else HOME_QPOS_DEG
+        active = [a for name, a in zip(("S1", "S2", "S3", "E1", "E2", "W1", "W2"), pose) if name != "S3"]
+        for (lo, hi), side, angle in zip(self.pose_deg, self.pose_sides, active):
+            magnitude = abs(angle) if side else angle
+            if not lo - 1e-9 <= magnitude <= hi + 1e-9:
+                return False
+        return True
+
     def to_dict(self) -> dict[str, Any]:
-        """Every field, JSON-ready (pairs as lists)."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        """Every field, JSON-ready (pairs as lists); the workspace fields only where a pose or a tilt is drawn (so the path family's dict is as written)."""
+        listed = lambda v: [listed(x) for x in v] if isinstance(v, tuple) else v  # noqa: E731
+        out = {k: listed(v) for k, v in dataclasses.asdict(self).items()}
+        if self.pose_deg is None and self.plane_tilt_rad is None:
+            for name in ("pose_deg", "pose_sides", "plane_tilt_rad"):
+                del out[name]
+        return out
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> TaskDistribution:
@@ -334,13 +438,37 @@ class TaskDistribution:
         unknown = sorted(set(data) - names)
         if unknown:
             raise NmGymError(f"unknown TaskDistribution fields {unknown}; known: {sorted(names)}")
-        fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        tupled = lambda v: tuple(tupled(x) for x in v) if isinstance(v, list) else v  # noqa: E731
+        fields: dict[str, Any] = {k: tupled(v) for k, v in data.items()}
         return cls(**fields)
 
 
+# The workspace family's distribution (nm_gym/PA10Workspace-v1): the path family's ranges, and the
+# arm's reference pose and the path plane's tilt. Magnitudes per active joint (Degrees; S2 and W1
+# with a random sign, the shoulder's and the wrist's two sides): S1 -90..90 (the base turns the whole
+# task), |S2| 15..60, E1 40..95 (bent: a straighter elbow puts the wrist centre low, and the path's
+# approach to the S1 axis then folds E1 past its 137 deg limit), E2 -60..60, |W1| 20..100 (off the
+# wrist singularity W1 = 0), W2 -90..90; the tilt -0.5..0.5 rad. The home pose (15, -37, 80, 15,
+# -45, -15) lies inside. A draw the env rejects is redrawn (about one in two is).
+WORKSPACE_DISTRIBUTION = TaskDistribution(
+    pose_deg=((-90.0, 90.0), (15.0, 60.0), (40.0, 95.0), (-60.0, 60.0), (20.0, 100.0), (-90.0, 90.0)),
+    plane_tilt_rad=(-0.5, 0.5),
+)
+
 # -- held-out sets -------------------------------------------------------------------------------
-# The seeds the committed sets were drawn with (python -m nm_gym.tasks --set NAME).
-TASK_SET_SEEDS: dict[str, int] = {"validation": 20_261_213, "test": 31_121_962}
+# The seeds the committed sets were drawn with (python -m nm_gym.tasks --set NAME), and each set's distribution.
+TASK_SET_SEEDS: dict[str, int] = {
+    "validation": 20_261_213,
+    "test": 31_121_962,
+    "workspace_validation": 20_261_217,
+    "workspace_test": 17_122_026,
+}
+TASK_SET_DISTRIBUTIONS: dict[str, TaskDistribution] = {
+    "validation": TaskDistribution(),
+    "test": TaskDistribution(),
+    "workspace_validation": WORKSPACE_DISTRIBUTION,
+    "workspace_test": WORKSPACE_DISTRIBUTION,
+}
 TASK_SET_SIZE = 24
 # The largest set the command draws (a new task takes ~17 ms to validate).
 MAX_TASK_SET_SIZE = 10_000
@@ -400,6 +528,15 @@ def task_set_stats(tasks: Sequence[Task]) -> dict[str, Any]:
         chosen = [t for t in tasks if t.path_shape == "ellipse"] if name == "ellipse_ratio" else tasks  # of ellipses only
         values = [getattr(t, name) for t in chosen if getattr(t, name) is not None]
         out[name] = (min(values), max(values)) if values else None
+    if any(t.initial_qpos_deg is not None or t.plane_tilt_rad != 0.0 for t in tasks):
+        tilts = [t.plane_tilt_rad for t in tasks]
+        out["plane_tilt_rad"] = (min(tilts), max(tilts))
+        poses = np.array([t.initial_qpos_deg if t.initial_qpos_deg is not None else HOME_QPOS_DEG for t in tasks])
+        for j, name in enumerate(("S1", "S2", "S3", "E1", "E2", "W1", "W2")):
+            if name != "S3":
+                out[f"pose_{name}_deg"] = (float(poses[:, j].min()), float(poses[:, j].max()))
+        out["n_negative_S2"] = int(np.sum(poses[:, 1] < 0.0))
+        out["n_negative_W1"] = int(np.sum(poses[:, 5] < 0.0))
     return out
 
 
@@ -431,7 +568,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         out = check_output_file("--out", args.out)
         refuse_existing("--out", out, args.force)
-        dist = TaskDistribution()
+        dist = TASK_SET_DISTRIBUTIONS[args.name]
         seed = TASK_SET_SEEDS[args.name]
         tasks = draw_task_set(args.n, seed, dist)
     except NmGymError as exc:

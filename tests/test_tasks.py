@@ -14,10 +14,13 @@ from nm_gym.envs import circle_tracking
 from nm_gym.envs.circle_tracking import PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError, UnreachablePathError
 from nm_gym.params import EnvParams
+from nm_gym.model import HOME_QPOS_DEG
 from nm_gym.tasks import (
     TASK_REWARD_KWARGS,
+    TASK_SET_DISTRIBUTIONS,
     TASK_SET_SEEDS,
     TASK_SETS,
+    WORKSPACE_DISTRIBUTION,
     Task,
     TaskDistribution,
     draw_task_set,
@@ -291,14 +294,59 @@ def test_unknown_task_set_is_rejected(tmp_path) -> None:
 @needs_path_args
 @pytest.mark.slow
 def test_held_out_sets_are_the_seeded_draws_inside_the_distribution() -> None:
-    dist = TaskDistribution()
     loaded = {name: load_task_set(name) for name in TASK_SETS}
     for name, tasks in loaded.items():
+        dist = TASK_SET_DISTRIBUTIONS[name]
         assert len(tasks) >= 20
         assert all(dist.contains(t) for t in tasks)
         assert tasks == draw_task_set(len(tasks), TASK_SET_SEEDS[name], dist)
     keys = [{t.key() for t in tasks} for tasks in loaded.values()]
-    assert not keys[0] & keys[1]
+    assert all(not a & b for i, a in enumerate(keys) for b in keys[i + 1 :])  # no task in two sets
+
+
+@needs_path_args
+def test_workspace_sets_vary_the_pose_and_plane_and_the_family_draws_neither() -> None:
+    workspace = load_task_set("workspace_test")
+    assert all(t.initial_qpos_deg is not None for t in workspace)
+    assert len({t.initial_qpos_deg for t in workspace}) == len(workspace)
+    assert min(t.plane_tilt_rad for t in workspace) < -0.2 and max(t.plane_tilt_rad for t in workspace) > 0.2
+    assert {a[5] < 0.0 for a in (t.initial_qpos_deg for t in workspace)} == {True, False}  # both wrist sides
+    assert {a[1] < 0.0 for a in (t.initial_qpos_deg for t in workspace)} == {True, False}  # both shoulder sides
+    assert all(WORKSPACE_DISTRIBUTION.contains(t) for t in load_task_set("test"))  # the home pose and the plane lie inside its ranges
+    assert not any(TaskDistribution().contains(t) for t in workspace)
+    for t in workspace[:3]:  # the path lies where the pose puts it: its closest approach is the task's
+        env = PA10CircleTrackingEnv(**t.env_kwargs())
+        assert env.path.closest_approach_m == pytest.approx(t.singular_distance_m, abs=1e-12)
+        assert tuple(env.path.centre_m) == pytest.approx(t.path_centre_m, abs=1e-15)
+        env.close()
+
+
+def test_workspace_fields_are_validated_and_left_out_at_their_defaults() -> None:
+    home = Task(torque_cap_nm=1.0, initial_qpos_deg=HOME_QPOS_DEG)
+    assert home.initial_qpos_deg is None and home == Task(torque_cap_nm=1.0)  # the home pose is stored as None
+    assert "initial_qpos_deg" not in home.to_dict() and "plane_tilt_rad" not in home.to_dict()
+    tilted = Task(torque_cap_nm=1.0, plane_tilt_rad=0.3)
+    assert tilted.env_kwargs()["plane_tilt_rad"] == 0.3 and Task.from_dict(tilted.to_dict()) == tilted
+    for bad in ((1.0, 2.0), "abc", (0.0,) * 6 + (float("nan"),)):
+        with pytest.raises(NmGymError, match="initial_qpos_deg"):
+            Task(torque_cap_nm=1.0, initial_qpos_deg=bad)
+    with pytest.raises(NmGymError, match="plane_tilt_rad"):
+        Task(torque_cap_nm=1.0, plane_tilt_rad=2.0)
+    with pytest.raises(NmGymError, match="S3"):
+        Task(torque_cap_nm=1.0, initial_qpos_deg=(15.0, -37.0, 5.0, 80.0, 15.0, -45.0, -15.0))
+    for bad_dist in ({"pose_deg": ((0, 1),) * 5}, {"pose_sides": (True,) * 5}, {"plane_tilt_rad": (-2.0, 0.0)}, {"pose_deg": ((2, 1),) * 6}):
+        with pytest.raises(NmGymError):
+            TaskDistribution(**bad_dist)
+    assert TaskDistribution.from_dict(WORKSPACE_DISTRIBUTION.to_dict()) == WORKSPACE_DISTRIBUTION
+    assert "pose_deg" not in TaskDistribution().to_dict()  # the family's dict is as its sets wrote it
+
+
+def test_a_workspace_draw_takes_the_family_draw_s_numbers_first() -> None:
+    family = TaskDistribution()._draw(np.random.default_rng(5))
+    workspace = WORKSPACE_DISTRIBUTION._draw(np.random.default_rng(5))
+    assert {k: workspace[k] for k in family} == family
+    assert set(workspace) - set(family) == {"initial_qpos_deg", "plane_tilt_rad"}
+    assert workspace["initial_qpos_deg"][2] == 0.0
 
 
 @needs_path_args

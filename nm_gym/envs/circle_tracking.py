@@ -126,7 +126,7 @@ _MODEL_FIELDS = ("gravity", "viscous_friction", "armature", *PhysicsTracker.PLAN
 # The path, nominal start pose and det J's sign there of recent settings, keyed by the fields
 # they depend on (the kinematics and the joint ranges are the same in every model variant):
 # building an env for settings seen before skips the IK and the lap check (~17 ms).
-_GEOMETRY_FIELDS = ("path_shape", "radius", "ellipse_ratio", "singular_distance_m", "start_phase_rad", "initial_qpos_deg")
+_GEOMETRY_FIELDS = ("path_shape", "radius", "ellipse_ratio", "singular_distance_m", "start_phase_rad", "plane_tilt_rad", "initial_qpos_deg")
 _MAX_CACHED_GEOMETRIES = 4096
 _geometry_cache: OrderedDict[tuple[Any, ...], tuple[EllipsePath, NDArray[np.float64], float]] = OrderedDict()
 
@@ -312,6 +312,7 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     | ellipse_ratio | 1 | | physics | the ellipse's semi-axis along y_a over radius, 0.1 to 10; must be 1 for a circle |
     | singular_distance_m | None | m | physics | closest approach of the path to P (of the wrist centre to the S1 axis), >= 0 (0: through P); None: the study's, 0.0702 m (Starting state) |
     | start_phase_rad | 0 | rad | physics | q* at the start, -2 pi to 2 pi; 0 is the point nearest P (the study's start) |
+    | plane_tilt_rad | 0 | rad | physics | the path plane's rotation about x_a, -pi/2 to pi/2 (positive lifts y_a towards +z); the vertex, P and the closest approach stay (:meth:`nm_gym.path.EllipsePath.from_initial_pose`); 0: the study's horizontal plane |
     | duration | 60 | s | physics | episode length |
     | ramp_time | 15 | s | physics | quintic start/stop blend at each end |
     | ramp | True | | physics | apply the blend (False: the command is used as is) |
@@ -406,7 +407,8 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
       (the physics modes: velocity servos or computed-torque control simulated by MuJoCo),
       ``physics_dt``, ``servo_bandwidth_hz``, ``torque_pd_frequency_hz``, ``model_error`` and
       ``model_error_seed``, ``torque_measure`` (the default, ``"kinematic"``, is the motion above to the last
-      digit; the model gained actuators and sensors, which the kinematic mode does not use).
+      digit; the model gained actuators and sensors, which the kinematic mode does not use);
+      ``plane_tilt_rad`` (the path plane rotated about x_a; 0, the default, is the study's plane bit for bit).
     * v0: initial release.
     """
 
@@ -420,6 +422,7 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         ellipse_ratio: float = _D.ellipse_ratio,
         singular_distance_m: float | None = _D.singular_distance_m,
         start_phase_rad: float = _D.start_phase_rad,
+        plane_tilt_rad: float = _D.plane_tilt_rad,
         duration: float = _D.duration,
         ramp_time: float = _D.ramp_time,
         ramp: bool = _D.ramp,
@@ -610,13 +613,13 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     def _path_arguments(self) -> str:
         """The arguments that set the path and its start, for error messages."""
         p = self.params
-        names = ("path_shape", "radius", "ellipse_ratio", "singular_distance_m", "start_phase_rad", "initial_qpos_deg")
+        names = ("path_shape", "radius", "ellipse_ratio", "singular_distance_m", "start_phase_rad", "plane_tilt_rad", "initial_qpos_deg")
         return ", ".join(f"{n}={getattr(p, n)!r}" for n in names)
 
     def _make_path(self, q_ref: NDArray[np.float64]) -> EllipsePath:
         """The path of a reference pose (active joints, Radians): its frame, P, and the shift to ``singular_distance_m``."""
         p = self.params
-        return make_path(self.kin, q_ref, p.path_shape, p.radius, p.ellipse_ratio, p.singular_distance_m)
+        return make_path(self.kin, q_ref, p.path_shape, p.radius, p.ellipse_ratio, p.singular_distance_m, p.plane_tilt_rad)
 
     def _start_pose(self, q_ref: NDArray[np.float64], path: EllipsePath) -> NDArray[np.float64]:
         """The start pose (active joints, Radians): ``q_ref`` itself for the study's path and
@@ -944,3 +947,12 @@ def check_geometry(params: EnvParams) -> None:
         _checker.append(PA10CircleTrackingEnv())
     env = _checker[0]
     env.configure(params.replace(**{name: getattr(env.params, name) for name in _MODEL_FIELDS}))
+
+
+def geometry_path(params: EnvParams) -> EllipsePath:
+    """The path an env of ``params`` follows (base frame), after :func:`check_geometry`'s checks (cached)."""
+    check_geometry(params)
+    geometry = _geometry_cache.get(_geometry_key(params))
+    if geometry is None:  # evicted meanwhile (a full cache): the checker env holds it now
+        return _checker[0].path
+    return geometry[0]
