@@ -15,7 +15,14 @@ import importlib.util
 
 from gymnasium.envs.registration import register, registry
 
-from nm_gym.benchmarks import BENCHMARK_IDS, CONFIGURABLE_ENV_ID, MATCHED_TORQUE_ID, PATH_FAMILY_ID, registrations
+from nm_gym.benchmarks import (
+    BENCHMARK_IDS,
+    CONFIGURABLE_ENV_ID,
+    MATCHED_TORQUE_ID,
+    PATH_FAMILY_ID,
+    WORKSPACE_ID,
+    registrations,
+)
 from nm_gym.errors import NmGymError
 
 __version__ = "1.0.0"
@@ -80,6 +87,7 @@ __all__ = [
     "EXTRAS",
     "MATCHED_TORQUE_ID",
     "PATH_FAMILY_ID",
+    "WORKSPACE_ID",
     "MissingExtraError",
     "__version__",
     "missing_modules",

@@ -111,23 +111,21 @@ def matched_torque_cap_nm(peak_torque_nm: float) -> float:
 REPORTED_TASK_SET = "test"
 
 
-def validation_set(env_id: str) -> str:
-    """A family id's validation set (checkpoints and tuning are chosen on it), or :class:`NmGymError`."""
-    if env_id not in FAMILY_IDS:
-        raise NmGymError(f"{env_id!r} is not a task family {list(FAMILY_IDS)}: it has no validation set")
-    return BENCHMARK_REFERENCES[env_id][0]
+def held_out_sets(env_id: str) -> tuple[str, str]:
+    """A family id's held-out sets: validation (checkpoints and tuning are chosen on it), then test (its reported results).
 
-
-def test_set(env_id: str) -> str:
-    """A family id's test set (its reported results), or :class:`NmGymError`."""
+    Raises:
+        NmGymError: ``env_id`` is not a task family.
+    """
     if env_id not in FAMILY_IDS:
-        raise NmGymError(f"{env_id!r} is not a task family {list(FAMILY_IDS)}: it has no test set")
-    return BENCHMARK_REFERENCES[env_id][1]
+        raise NmGymError(f"{env_id!r} is not a task family {list(FAMILY_IDS)}: it has no held-out sets")
+    validation, test = BENCHMARK_REFERENCES[env_id]
+    return validation, test
 
 
 def reported_document(env_id: str, task_set: str | None = None) -> str:
     """The references document of a benchmark's reported tasks: a one-task id's own, or the family's
-    ``task_set`` (default its test set, :func:`test_set`).
+    ``task_set`` (default its test set, :func:`held_out_sets`).
 
     Raises:
         NmGymError: not a benchmark id, a task set the id does not have, or a task set for a one-task id.
@@ -244,5 +242,10 @@ def registrations() -> list[dict[str, Any]]:
             "id": PATH_FAMILY_ID,
             "entry_point": "nm_gym.envs.path_tracking:PA10PathTrackingEnv",
             "vector_entry_point": "nm_gym.vector:make_path_family_vector_env",
+        },
+        {
+            "id": WORKSPACE_ID,
+            "entry_point": "nm_gym.envs.path_tracking:make_workspace_env",
+            "vector_entry_point": "nm_gym.vector.family:make_workspace_vector_env",
         },
     ]

@@ -46,8 +46,8 @@ from numpy.typing import NDArray
 from nm_gym import MissingExtraError, references
 from nm_gym.benchmarks import (
     BENCHMARK_IDS,
+    FAMILY_IDS,
     MATCHED_TORQUE_ID,
-    PATH_FAMILY_ID,
     STUDY_CS_RATE_RAD_S,
     reported_document,
 )
@@ -197,7 +197,7 @@ def _end(metrics: EpisodeMetrics) -> str:
 def _benchmark_tasks(env_id: str, task_set: str | None) -> tuple[list[dict[str, Any]], str | None]:
     """The references entries of the tasks a score runs, and the task set (None for the matched-torque task)."""
     document = reported_document(env_id, task_set)
-    return references.entries(document), (document if env_id == PATH_FAMILY_ID else None)
+    return references.entries(document), (document if env_id in FAMILY_IDS else None)
 
 
 def _task_result(index: int, entry: dict[str, Any], metrics: EpisodeMetrics, env_id: str) -> TaskResult:
@@ -401,7 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
     which.add_argument("--policy", choices=SCRIPTED_POLICIES, help="a scripted rule with each task's reference numbers")
     which.add_argument("--agent", help="a shipped agent's name or an agent directory (needs the train extra)")
     parser.add_argument(
-        "--task-set", default=None, choices=TASK_SETS, help=f"{PATH_FAMILY_ID}: the held-out set (default test)"
+        "--task-set", default=None, choices=TASK_SETS, help=f"a task family ({', '.join(FAMILY_IDS)}): the held-out set (default its test set: test, workspace_test)"
     )
     parser.add_argument("--json", default="", help="also write the report to this JSON file")
     parser.add_argument("--force", action="store_true", help="replace an existing --json file")

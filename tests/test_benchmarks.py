@@ -22,6 +22,7 @@ from nm_gym.benchmarks import (
     SERVO_DOCUMENT,
     SERVO_PHYSICS,
     STUDY_CS_RATE_RAD_S,
+    WORKSPACE_ID,
     matched_torque_cap_nm,
     round_up,
 )
@@ -36,11 +37,12 @@ from nm_gym.tasks import Task, load_task_set
 
 
 def test_every_id_is_registered_and_makes_its_class() -> None:
-    assert set(BENCHMARK_IDS) == {MATCHED_TORQUE_ID, PATH_FAMILY_ID, MATCHED_TORQUE_SERVO_ID} and nm_gym.ENV_ID == CONFIGURABLE_ENV_ID
+    assert set(BENCHMARK_IDS) == {MATCHED_TORQUE_ID, PATH_FAMILY_ID, MATCHED_TORQUE_SERVO_ID, WORKSPACE_ID} and nm_gym.ENV_ID == CONFIGURABLE_ENV_ID
     assert isinstance(gym.make(CONFIGURABLE_ENV_ID).unwrapped, PA10CircleTrackingEnv)
     assert isinstance(gym.make(MATCHED_TORQUE_ID).unwrapped, PA10CircleTrackingEnv)
     assert isinstance(gym.make(MATCHED_TORQUE_SERVO_ID).unwrapped, PA10CircleTrackingEnv)
     assert isinstance(gym.make(PATH_FAMILY_ID).unwrapped, PA10PathTrackingEnv)
+    assert isinstance(gym.make(WORKSPACE_ID).unwrapped, PA10PathTrackingEnv)
     for old in ("nm_gym/PA10CircleTracking-v0", "nm_gym/PA10PathTracking-v0"):
         with pytest.raises(gym.error.Error):
             gym.make(old)

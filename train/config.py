@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from nm_gym.benchmarks import BENCHMARK_IDS, MATCHED_TORQUE_ID, PATH_FAMILY_ID
+from nm_gym.benchmarks import BENCHMARK_IDS, FAMILY_IDS, MATCHED_TORQUE_ID, PATH_FAMILY_ID
 from nm_gym.envs.circle_tracking import OBS_INDEX
 from nm_gym.errors import NmGymError
 
@@ -188,7 +188,7 @@ class TrainConfig:
         if len(set(self.drop_obs_fields)) != len(self.drop_obs_fields):
             raise NmGymError(f"drop_obs_fields names a field twice: {self.drop_obs_fields!r}")
         if self.nm_power_p is None:
-            if self.env_id == PATH_FAMILY_ID:
+            if self.env_id in FAMILY_IDS:
                 raise NmGymError(
                     f"nm_power_p none means the matched-torque task's NM-p*; {self.env_id} draws new tasks: give nm_power_p (the family recipe: 0.2)"
                 )

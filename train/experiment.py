@@ -58,9 +58,12 @@ from rliable import metrics
 
 from nm_gym import references
 from nm_gym.benchmarks import (
+    FAMILY_IDS,
     MATCHED_TORQUE_ID,
     MATCHED_TORQUE_SERVO_ID,
     PATH_FAMILY_ID,
+    WORKSPACE_ID,
+    held_out_sets,
     reported_document,
 )
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
@@ -96,6 +99,7 @@ BOOTSTRAP_SEED = 0
 STRONGEST_CANDIDATES: dict[str, tuple[str, ...]] = {
     MATCHED_TORQUE_ID: ("nm_p_star", "power_law", "search"),
     PATH_FAMILY_ID: ("power_law",),
+    WORKSPACE_ID: ("power_law",),
     MATCHED_TORQUE_SERVO_ID: ("nm_p_star", "power_law", "search"),
 }
 # The config fields each seed sets (the rest is the experiment's config).
@@ -271,10 +275,11 @@ def run_seed(payload: Mapping[str, Any], seed: int) -> dict[str, Any]:
     result = train(config)
     train_s = time.perf_counter() - t0
     run_dir = result.run_dir
-    family = config.env_id == PATH_FAMILY_ID
+    family = config.env_id in FAMILY_IDS
+    validation, test = held_out_sets(config.env_id) if family else (None, None)
     curve = []
     for steps, agent_dir in candidates(run_dir):
-        report = score_agent(agent_dir, config.env_id, "validation" if family else None, payload["max_tasks"])
+        report = score_agent(agent_dir, config.env_id, validation, payload["max_tasks"])
         curve.append(
             {
                 "timesteps": steps,
@@ -286,7 +291,7 @@ def run_seed(payload: Mapping[str, Any], seed: int) -> dict[str, Any]:
         )
     if family:
         chosen = choose_checkpoint(curve)
-        reported = score_agent(out / chosen["agent"], config.env_id, "test", payload["max_tasks"])
+        reported = score_agent(out / chosen["agent"], config.env_id, test, payload["max_tasks"])
         selection = {
             "criterion": chosen["score"],
             "validation_score": chosen["score"],
@@ -401,7 +406,7 @@ def default_seed(rows: Sequence[Mapping[str, Any]]) -> int:
 def summarise(rows: Sequence[Mapping[str, Any]], settings: ExperimentSettings, config: TrainConfig) -> dict[str, Any]:
     """The results document (JSON-ready)."""
     ordered = sorted(rows, key=lambda r: r["seed"])
-    family = config.env_id == PATH_FAMILY_ID
+    family = config.env_id in FAMILY_IDS
     return {
         "format": RESULTS_FORMAT,
         "kind": "nm-gym experiment",

@@ -29,9 +29,12 @@ from typing import Any
 from nm_gym import references
 from nm_gym.benchmarks import (
     BENCHMARK_IDS,
+    FAMILY_IDS,
     MATCHED_TORQUE_ID,
     MATCHED_TORQUE_SERVO_ID,
     PATH_FAMILY_ID,
+    WORKSPACE_ID,
+    held_out_sets,
     reported_document,
 )
 from nm_gym.errors import NmGymError
@@ -56,12 +59,14 @@ EXPECTED_SETS: dict[str, tuple[str, str]] = {
         "matched_torque_servo",
         f"nm-gym experiment --algo ars --seeds 32-39 --config '{{\"env_id\": \"{MATCHED_TORQUE_SERVO_ID}\", \"total_timesteps\": 400000}}' --ship matched_torque_servo",
     ),
+    WORKSPACE_ID: ("workspace", f"nm-gym experiment --algo ppo --seeds 40-47 --config '{{\"env_id\": \"{WORKSPACE_ID}\"}}' --ship workspace"),
 }
 # Where the leaderboard's sensitivity file ships (as the message names it, the same on every machine).
 SHIPPED_SENSITIVITY = "train/agents/sensitivity.json"
 TITLES = {
     MATCHED_TORQUE_ID: "the study's circle under CS-1's peak torque",
     PATH_FAMILY_ID: "the task family, 24 held-out test tasks",
+    WORKSPACE_ID: "the family over the workspace (the arm's pose and the path's plane drawn too), 24 held-out test tasks",
     MATCHED_TORQUE_SERVO_ID: "the study's circle under velocity servos, at CS-1's peak gravity-removed torque there",
 }
 # The ceiling row's name: the kinematic benchmarks' plan is a bound; the servo's is fitted to its runs.
@@ -70,7 +75,7 @@ CEILING_NAMES = {
 }
 CEILING_NAME = "time-optimal ceiling (ramp-aware, toppra)"
 # The command that writes a benchmark's references (the kinematic ones: nm-gym references).
-REFERENCES_COMMANDS = {MATCHED_TORQUE_SERVO_ID: "nm-gym references --servo"}
+REFERENCES_COMMANDS = {MATCHED_TORQUE_SERVO_ID: "nm-gym references --servo", WORKSPACE_ID: "nm-gym references --workspace"}
 
 
 @dataclass(frozen=True)
@@ -91,7 +96,7 @@ def _score_options(env_id: str) -> str:
     """``nm-gym score``'s options that choose the table's tasks (none for the default benchmark)."""
     if env_id == MATCHED_TORQUE_ID:
         return ""
-    return f" --env {env_id}" + (" --task-set test" if env_id == PATH_FAMILY_ID else "")
+    return f" --env {env_id}" + (f" --task-set {held_out_sets(env_id)[1]}" if env_id in FAMILY_IDS else "")
 
 
 def scripted_rows(env_id: str) -> tuple[list[Row], float | None, list[str]]:
@@ -116,7 +121,7 @@ def scripted_rows(env_id: str) -> tuple[list[Row], float | None, list[str]]:
         )
     for key, name, policy in SCRIPTED:
         runs = [e.get(key) for e in entries]
-        if all(r is None for r in runs) and key == "search" and env_id == PATH_FAMILY_ID:
+        if all(r is None for r in runs) and key == "search" and env_id in FAMILY_IDS:
             continue  # the search is the matched-torque task's only
         if any(r is None for r in runs) or any(c is None for c in ceilings):
             notes.append(f"{name}: not in the shipped references of every task (nm-gym references regenerates them)")

@@ -43,7 +43,7 @@ from numpy.typing import ArrayLike, NDArray
 from nm_gym.baselines.calibrate import initial_k_guess
 from nm_gym.benchmarks import (
     BENCHMARK_IDS,
-    PATH_FAMILY_ID,
+    FAMILY_IDS,
     STUDY_CS_RATE_RAD_S,
     matched_torque_entry,
     reported_document,
@@ -236,7 +236,7 @@ def matched_torque_task(env_id: str) -> Task:
 
 def _document(env_id: str) -> str:
     """The references document of a one-task benchmark id."""
-    if env_id == PATH_FAMILY_ID:
+    if env_id in FAMILY_IDS:
         raise NmGymError(f"env_id must be a one-task benchmark id, got {env_id!r}")
     return reported_document(env_id)
 
@@ -329,7 +329,7 @@ class ResidualLaw:
         if config.nm_power_k is None:
             task_of = (
                 family_task_of_observation
-                if config.env_id == PATH_FAMILY_ID
+                if config.env_id in FAMILY_IDS
                 else (lambda obs: matched_torque_task(config.env_id))
             )
         return cls(

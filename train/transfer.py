@@ -21,7 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from nm_gym.benchmarks import BENCHMARK_IDS, PATH_FAMILY_ID
+from nm_gym.benchmarks import BENCHMARK_IDS, FAMILY_IDS
 from nm_gym.errors import NmGymError, int_argument
 from nm_gym.outputs import check_output_file, refuse_existing, results_unchanged, write_results
 from nm_gym.progress import progress_bar
@@ -55,7 +55,7 @@ def transfer(set_name: str, env_id: str, reps: int = DEFAULT_REPS, agents_dir: P
         raise NmGymError(f"--env must be a benchmark id {list(BENCHMARK_IDS)}, got {env_id!r}")
     if env_id == source["env_id"]:
         raise NmGymError(f"the set {set_name!r} was trained on {env_id}: its own results say how it does there")
-    if PATH_FAMILY_ID in (env_id, source["env_id"]):
+    if env_id in FAMILY_IDS or source["env_id"] in FAMILY_IDS:
         raise NmGymError(f"a transfer runs between one-task benchmarks (the family's observation differs), got {source['env_id']} -> {env_id}")
     rows = []
     with progress_bar(total=len(source["rows"]), desc=f"{set_name} on {env_id}", unit="seed", enabled=progress) as bar:

@@ -23,7 +23,7 @@ from nm_gym.envs.circle_tracking import OBSERVATION_FIELDS as BASE_OBSERVATION_F
 from nm_gym.envs.circle_tracking import PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError
 from nm_gym.params import EnvParams
-from nm_gym.tasks import TASK_SETS, Task, TaskDistribution, load_task_set
+from nm_gym.tasks import TASK_SETS, WORKSPACE_DISTRIBUTION, WORKSPACE_TASK_SETS, Task, TaskDistribution, load_task_set
 
 # (name, unit, bound) of the fields appended to the base env's 23.
 TASK_OBSERVATION_FIELDS: tuple[tuple[str, str, float], ...] = (
@@ -50,6 +50,8 @@ TASK_ENV_ARGUMENTS: tuple[str, ...] = (
     "ellipse_ratio",
     "singular_distance_m",
     "start_phase_rad",
+    "initial_qpos_deg",
+    "plane_tilt_rad",
 )
 # Tasks whose observation fields are kept (the geometry of each is cached by the base env's module).
 MAX_CACHED_TASKS = 4096
@@ -147,9 +149,13 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     | distribution | ``TaskDistribution()`` | the ranges tasks are drawn from (a ``TaskDistribution`` or its dict) |
     | task | None | a task (or its dict) used by every reset without options |
     | task_set | None | ``"validation"`` or ``"test"``: the held-out tasks (:mod:`nm_gym.tasks`), in order |
-    | ``**base_kwargs`` | | keyword arguments of the base env except the task's own (``radius``, ``duration``, ``ramp_time``, ``joint_torque_limits``, ``path_shape``, ``ellipse_ratio``, ``singular_distance_m``, ``start_phase_rad``: rejected) |
+    | ``**base_kwargs`` | | keyword arguments of the base env except the task's own (``radius``, ``duration``, ``ramp_time``, ``joint_torque_limits``, ``path_shape``, ``ellipse_ratio``, ``singular_distance_m``, ``start_phase_rad``, ``initial_qpos_deg``, ``plane_tilt_rad``: rejected) |
 
     ## Version history
+    * v1, later: a task's ``initial_qpos_deg`` (the arm's reference pose) and ``plane_tilt_rad``
+      (the path plane turned about x_a) are task fields, so a base argument no longer; the
+      workspace family ``nm_gym/PA10Workspace-v1`` (:func:`make_workspace_env`) draws them.
+      A task of the home pose and the horizontal plane runs as before.
     * v1: ``nm_gym/PA10PathFamily-v1``: ``task_set``, ``reset(options={"task_index": i})``,
       ``info["task_index"]`` and ``info["score"]``; a new task is set on the same physics
       (v0 built a base env per task). Episodes are v0's for the same task.
@@ -426,3 +432,22 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+def workspace_kwargs(kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """``nm_gym/PA10Workspace-v1``'s family env arguments of a caller's: the workspace distribution
+    unless a ``task``, a ``task_set`` or another ``distribution`` is given, and its own held-out
+    sets for ``task_set="validation"`` or ``"test"`` (``"workspace_validation"``, ``"workspace_test"``).
+    """
+    out = dict(kwargs)
+    aliases = dict(zip(("validation", "test"), WORKSPACE_TASK_SETS))
+    if out.get("task_set") in aliases:
+        out["task_set"] = aliases[out["task_set"]]
+    if out.get("task_set") is None and out.get("task") is None and out.get("distribution") is None:
+        out["distribution"] = WORKSPACE_DISTRIBUTION
+    return out
+
+
+def make_workspace_env(**kwargs: Any) -> PA10PathTrackingEnv:
+    """The entry point of ``nm_gym/PA10Workspace-v1``: the family env over the workspace (:func:`workspace_kwargs`)."""
+    return PA10PathTrackingEnv(**workspace_kwargs(kwargs))

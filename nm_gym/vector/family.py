@@ -50,9 +50,9 @@ from numpy.typing import NDArray
 
 from nm_gym.envs.path_tracking import OBS_INDEX as FAMILY_OBS_INDEX
 from nm_gym.envs.path_tracking import OBSERVATION_FIELDS as FAMILY_OBSERVATION_FIELDS
-from nm_gym.envs.path_tracking import TASK_OBSERVATION_FIELDS, PA10PathTrackingEnv
+from nm_gym.envs.path_tracking import TASK_OBSERVATION_FIELDS, PA10PathTrackingEnv, workspace_kwargs
 from nm_gym.errors import NmGymError
-from nm_gym.tasks import PHYSICS_TASK_FIELDS, Task, TaskDistribution
+from nm_gym.tasks import PHYSICS_TASK_FIELDS, WORKSPACE_TASK_FIELDS, Task, TaskDistribution
 from nm_gym.vector.env import PA10CircleTrackingVectorEnv, SubEnvTask
 
 FloatArray = NDArray[np.float64]
@@ -63,7 +63,10 @@ _RATIO_BOUND = FAMILY_OBSERVATION_FIELDS[_RATIO_COLUMN][2]
 # The fields of info["task"] (nm_gym.tasks.Task.to_dict), and those that are numbers.
 # The family's task fields (a task's info holds them; the physics fields stay at their kinematic
 # defaults in the vector env, which runs the kinematic mode only, and Task.to_dict leaves them out there).
-TASK_FIELDS: tuple[str, ...] = tuple(f for f in Task.__dataclass_fields__ if f not in PHYSICS_TASK_FIELDS)
+TASK_FIELDS: tuple[str, ...] = tuple(f for f in Task.__dataclass_fields__ if f not in (*PHYSICS_TASK_FIELDS, *WORKSPACE_TASK_FIELDS))
+# The workspace fields are in a task's dict only away from their defaults (the home pose, the
+# horizontal plane): in info["task"] where a sub-env's task has them, masked False elsewhere, as
+# SyncVectorEnv batches a key some sub-envs lack (the pose a list: an object array).
 _STR_FIELDS = frozenset({"path_shape"})
 _OPTIONAL_FIELDS = frozenset({"singular_distance_m"})  # None: the study's geometry
 _NO_TASK_INDEX = -1
@@ -115,6 +118,7 @@ class PA10PathFamilyVectorEnv(PA10CircleTrackingVectorEnv):
         self._task_numbers = {name: np.zeros(n) for name in TASK_FIELDS if name not in _STR_FIELDS}
         self._task_objects = {name: np.full(n, None, dtype=object) for name in (*_STR_FIELDS, *_OPTIONAL_FIELDS)}
         self._task_missing = np.zeros(n, dtype=bool)  # singular_distance_m is None
+        self._task_workspace: dict[str, NDArray[Any]] = {name: np.full(n, None, dtype=object) for name in WORKSPACE_TASK_FIELDS}
 
     def set_task(self, i: int, task: SubEnvTask) -> None:
         """Refused: the family sets every sub-env's task at its resets (``reset(options={"task": ...})`` pins one)."""
@@ -181,6 +185,8 @@ class PA10PathFamilyVectorEnv(PA10CircleTrackingVectorEnv):
             for name, column in self._task_objects.items():
                 column[i] = fields[name]
             self._task_missing[i] = fields["singular_distance_m"] is None
+            for name, column in self._task_workspace.items():
+                column[i] = fields.get(name)
 
     # -- observation and info -------------------------------------------------------------------
     def _float32(self, obs: FloatArray) -> NDArray[np.float32]:
@@ -209,6 +215,14 @@ class PA10PathFamilyVectorEnv(PA10CircleTrackingVectorEnv):
                 if not every:
                     value[~present] = 0.0
             task[name], task[f"_{name}"] = value, present.copy()
+        for name, column in self._task_workspace.items():
+            has = present & np.array([v is not None for v in column], dtype=bool)
+            if has.any():
+                first_has = column[int(np.argmax(has))]
+                value = np.full(self.num_envs, None, dtype=object) if isinstance(first_has, list) else np.zeros(self.num_envs)
+                for i in np.flatnonzero(has):
+                    value[i] = column[i]
+                task[name], task[f"_{name}"] = value, has
         infos["task"], infos["_task"] = task, present.copy()
         indexed = present & (self.task_index != _NO_TASK_INDEX)
         if indexed.any():
@@ -240,3 +254,8 @@ def make_path_family_vector_env(num_envs: int = 1, **kwargs: Any) -> PA10PathFam
     this with the caller's keyword arguments (``task_set``, ``accelerator``, the base env's ...).
     """
     return PA10PathFamilyVectorEnv(num_envs, **kwargs)
+
+
+def make_workspace_vector_env(num_envs: int = 1, **kwargs: Any) -> PA10PathFamilyVectorEnv:
+    """The ``vector_entry_point`` of ``nm_gym/PA10Workspace-v1``: the family's vector env with the workspace's arguments (:func:`~nm_gym.envs.path_tracking.workspace_kwargs`)."""
+    return PA10PathFamilyVectorEnv(num_envs, **workspace_kwargs(kwargs))

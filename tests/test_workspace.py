@@ -1,0 +1,86 @@
+"""``nm_gym/PA10Workspace-v1``: the task family over the workspace (the arm's pose and the path's plane drawn too)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.vector import SyncVectorEnv
+from test_vector_env import smooth
+from test_vector_family import lockstep
+
+import nm_gym  # noqa: F401 (registers the ids)
+from nm_gym.benchmarks import BENCHMARK_IDS, FAMILY_IDS, WORKSPACE_ID, held_out_sets, reported_document
+from nm_gym.envs.path_tracking import PA10PathTrackingEnv, make_workspace_env
+from nm_gym.errors import NmGymError
+from nm_gym.tasks import WORKSPACE_DISTRIBUTION, Task, load_task_set
+from nm_gym.vector.family import PA10PathFamilyVectorEnv, make_workspace_vector_env
+
+# Short workspace tasks (1 to 2 s): many new poses and planes in few steps.
+SHORT_WORKSPACE = dataclasses.replace(WORKSPACE_DISTRIBUTION, duration_s=(1.0, 2.0), ramp_time_s=(0.0, 0.5), duration_step_s=0.5)
+
+
+def test_the_id_is_a_family_benchmark_with_its_own_held_out_sets() -> None:
+    assert WORKSPACE_ID in BENCHMARK_IDS and WORKSPACE_ID in FAMILY_IDS
+    assert held_out_sets(WORKSPACE_ID) == ("workspace_validation", "workspace_test")
+    with pytest.raises(NmGymError, match="not a task family"):
+        held_out_sets("nm_gym/PA10MatchedTorque-v1")
+    assert reported_document(WORKSPACE_ID) == "workspace_test"
+    with pytest.raises(NmGymError, match="task_set"):
+        reported_document(WORKSPACE_ID, "test")  # the path family's set is not this benchmark's
+    env = gym.make(WORKSPACE_ID, task_set="test")  # the id's own test set under the short name
+    _, info = env.reset(seed=0)
+    assert info["task_index"] == 0 and Task.from_dict(info["task"]) == load_task_set("workspace_test")[0]
+    env.close()
+
+
+def test_drawn_tasks_vary_the_pose_and_the_plane() -> None:
+    env = make_workspace_env()
+    poses, tilts = set(), set()
+    for seed in range(4):
+        _, info = env.reset(seed=seed)
+        poses.add(tuple(info["task"]["initial_qpos_deg"]))
+        tilts.add(info["task"]["plane_tilt_rad"])
+        assert WORKSPACE_DISTRIBUTION.contains(Task.from_dict(info["task"]))
+    assert len(poses) == 4 and len(tilts) == 4
+    env.close()
+
+
+def test_the_pose_is_the_task_s_not_an_env_argument() -> None:
+    with pytest.raises(NmGymError, match="set by the task"):
+        PA10PathTrackingEnv(initial_qpos_deg=[20.0, -30.0, 0.0, 75.0, -10.0, -50.0, 20.0])
+    with pytest.raises(NmGymError, match="set by the task"):
+        make_workspace_env(plane_tilt_rad=0.2)
+
+
+def test_vector_env_matches_single_envs_through_autoresets_to_new_poses() -> None:
+    vec = make_workspace_vector_env(3, distribution=SHORT_WORKSPACE)
+    ref = SyncVectorEnv([lambda: make_workspace_env(distribution=SHORT_WORKSPACE) for _ in range(3)])
+    infos = lockstep(vec, ref, smooth(3, start=-0.6), 80, seed=9)
+    poses = [{tuple(info["task"]["initial_qpos_deg"][i]) for info in infos} for i in range(3)]
+    assert all(len(p) >= 2 for p in poses)
+    vec.close()
+    ref.close()
+
+
+def test_a_batch_of_home_pose_and_workspace_tasks_masks_the_fields_the_home_tasks_lack() -> None:
+    home = Task(torque_cap_nm=1.0, duration_s=2.0, ramp_time_s=0.5)
+    moved = dataclasses.replace(load_task_set("workspace_test")[0], duration_s=2.0, ramp_time_s=0.5)
+    vec = PA10PathFamilyVectorEnv(2)
+    singles = [PA10PathTrackingEnv(task=home), PA10PathTrackingEnv(task=moved)]
+    obs, info = vec.reset(seed=[1, 2], options={"task": [home, moved]})
+    expected = [env.reset(seed=s) for env, s in zip(singles, (1, 2))]
+    task = info["task"]
+    assert task["_initial_qpos_deg"].tolist() == [False, True] and task["_plane_tilt_rad"].tolist() == [False, True]
+    assert list(task["initial_qpos_deg"][1]) == list(moved.initial_qpos_deg) and task["initial_qpos_deg"][0] is None
+    assert task["plane_tilt_rad"][1] == moved.plane_tilt_rad
+    for k in range(6):
+        for i, (o, _) in enumerate(expected):
+            np.testing.assert_allclose(obs[i], o, rtol=1e-6, atol=1e-9, err_msg=f"step {k}, sub-env {i}")
+        a = np.full((2, 1), -0.95, dtype=np.float32)  # slow: no cap crossed, no autoreset
+        obs, _, terminated, *_ = vec.step(a)
+        assert not terminated.any()
+        expected = [env.step(a[i])[::4] for i, env in enumerate(singles)]
+    vec.close()
