@@ -30,6 +30,7 @@ CASES: dict[str, list[tuple[list[str], str]]] = {
         (["--policy", "nm3", "--env", "nm_gym/PA10CircleTracking-v1"], "PA10CircleTracking-v1"),
         (["--policy", "nm3", "--env", "module:Env"], "module:Env"),
         (["--policy", "nm3", "--task-set", "test"], "task_set"),
+        (["--policy", "nm3", "--env", nm_gym.PATH_FAMILY_ID, "--task-set", "workspace_test"], "workspace_test"),
         (["--policy", "search", "--env", nm_gym.PATH_FAMILY_ID], "search"),
         (["--policy", "nm3", "--json", "/proc/no/such.json"], "/proc/no/such.json"),
         (["--policy", "nm3", "--json", "{tmp}"], "is a directory"),
@@ -57,6 +58,7 @@ CASES: dict[str, list[tuple[list[str], str]]] = {
         (["--out", "{tmp}/r", "--jobs", "0"], "--jobs"),
         (["--out", "{tmp}/r", "--search-budget", HUGE], HUGE),
         (["--out", "{tmp}/r", "--search-budget", "lots"], "'lots'"),
+        (["--out", "{tmp}/r", "--servo", "--workspace"], "--workspace"),
     ],
     "evaluate": [
         (["--policy", "nm", "--b", "nan"], "nan"),
