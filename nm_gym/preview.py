@@ -91,8 +91,10 @@ _COARSE_IK_TOL_M = 1e-9
 # The sample density's delta (closest approach over the speed at q* = 0) is at least this:
 # nearer P the demand's peak is narrower than the table resolves.
 MIN_DELTA = 1e-3
-# After one lap the joints must be back at the start pose within this (Radians).
-PERIODIC_TOL_RAD = 1e-9
+# After one lap the continuation's joints must be back at the start pose within this (Radians):
+# its Newton tolerance (1e-9 m) times J^-1 near P leaves a few 1e-9 rad; a lap that does not
+# return is off by a large angle (another branch, or a joint a full turn on).
+PERIODIC_TOL_RAD = 1e-6
 # Newton's method on all the samples at once: the tolerance on the tip's position (Metres) and
 # orientation (Radians) error, the iterations allowed, and how far a sample may move from its
 # interpolated start (Radians) before it counts as another branch: the start is within 5e-4 rad

@@ -140,11 +140,11 @@ def test_the_table_is_periodic_in_q_star(name: str, tables) -> None:
 def test_a_lap_whose_joints_do_not_return_is_refused(monkeypatch: pytest.MonkeyPatch, tables, kin: PA10Kinematics) -> None:
     """The check can fail: a continuation that ends a lap off the start pose has no one-lap table.
 
-    A drift of 1e-6 rad (the samples' Newton solutions are IK's and would hide it), and a wrist that
+    A drift of 1e-4 rad (the samples' Newton solutions are IK's and would hide it), and a wrist that
     winds once (W2 2 pi on: the next lap would start there).
     """
     path, q0, table = tables["study"]
-    for joint, drift, shown in ((0, 1e-6, "1e-06"), (5, PERIOD_RAD, "6.28")):
+    for joint, drift, shown in ((0, 1e-4, "0.0001"), (5, PERIOD_RAD, "6.28")):
 
         def drifting(*args, joint=joint, drift=drift, **kwargs):
             rows = joint_path(*args, **kwargs)

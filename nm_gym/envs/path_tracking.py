@@ -19,10 +19,12 @@ from numpy.typing import ArrayLike, NDArray
 
 from nm_gym import references
 from nm_gym.benchmarks import RENDER_ARGUMENTS
+from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, PA10CircleTrackingEnv
 from nm_gym.envs.circle_tracking import OBSERVATION_FIELDS as BASE_OBSERVATION_FIELDS
-from nm_gym.envs.circle_tracking import PA10CircleTrackingEnv
-from nm_gym.errors import NmGymError
+from nm_gym.errors import NmGymError, check_bool
+from nm_gym.kinematics import PA10Kinematics
 from nm_gym.params import EnvParams
+from nm_gym.preview import PREVIEW_OFFSETS_RAD, PreviewTable, build_table
 from nm_gym.tasks import TASK_SETS, Task, TaskDistribution, load_task_set
 
 # (name, unit, bound) of the fields appended to the base env's 23.
@@ -40,6 +42,31 @@ OBS_INDEX: dict[str, int] = {name: i for i, (name, _, _) in enumerate(OBSERVATIO
 _RATIO_INDEX = OBS_INDEX["peak_torque_over_cap"]
 _RATIO_BOUND = OBSERVATION_FIELDS[_RATIO_INDEX][2]
 
+# (name, unit, bound, divisor) of each previewed quantity (nm_gym.preview.PREVIEW_QUANTITIES, in
+# order): the observation holds the quantity over the divisor (det J and adj(J) t* scaled as the
+# base env's det_j_scaled).
+PREVIEW_QUANTITY_FIELDS: tuple[tuple[str, str, float, float], ...] = (
+    ("preview_det_j_scaled", f"det J / {DET_J_SCALE_M3} m^3", 1e4, DET_J_SCALE_M3),
+    ("preview_curvature", "1/m", 1e6, 1.0),
+    ("preview_demand_inv", "rad/rad", 1e6, 1.0),
+    ("preview_demand_adj_scaled", f"{DET_J_SCALE_M3} m^3 rad/rad", 1e4, DET_J_SCALE_M3),
+)
+# (name, unit, bound) of the fields preview=True appends to the 30: the quantities at each offset
+# of PREVIEW_OFFSETS_RAD in turn (suffix 1 .. 4), then the cap's margin now.
+PREVIEW_OBSERVATION_FIELDS: tuple[tuple[str, str, float], ...] = (
+    *(
+        (f"{name}_{k}", unit, bound)
+        for k in range(1, len(PREVIEW_OFFSETS_RAD) + 1)
+        for name, unit, bound, _ in PREVIEW_QUANTITY_FIELDS
+    ),
+    ("cap_margin", "1", 1e6),
+)
+OBSERVATION_FIELDS_WITH_PREVIEW: tuple[tuple[str, str, float], ...] = (*OBSERVATION_FIELDS, *PREVIEW_OBSERVATION_FIELDS)
+OBS_INDEX_WITH_PREVIEW: dict[str, int] = {name: i for i, (name, _, _) in enumerate(OBSERVATION_FIELDS_WITH_PREVIEW)}
+_PREVIEW_OFFSETS = np.array(PREVIEW_OFFSETS_RAD)
+_PREVIEW_DIVISORS = np.array([divisor for *_, divisor in PREVIEW_QUANTITY_FIELDS])
+_PREVIEW_HIGH = np.array([bound for _, _, bound in PREVIEW_OBSERVATION_FIELDS], dtype=np.float32).astype(np.float64)
+
 # The base env's arguments a task sets; the others pass through this env's keyword arguments.
 TASK_ENV_ARGUMENTS: tuple[str, ...] = (
     "radius",
@@ -53,10 +80,39 @@ TASK_ENV_ARGUMENTS: tuple[str, ...] = (
 )
 # Tasks whose observation fields are kept (the geometry of each is cached by the base env's module).
 MAX_CACHED_TASKS = 4096
+# Tasks whose preview tables are kept (about 30 kB each; a drawn task is seldom met twice, a
+# held-out set has 24).
+MAX_CACHED_TABLES = 64
 # What a reset to a new task may take (Milliseconds); python -m nm_gym.envs.path_tracking says whether it holds.
 NEW_TASK_RESET_BUDGET_MS = 50.0
 # Samples of one lap for the measured closest approach to P of a task of the study's geometry.
 _CLOSEST_APPROACH_SAMPLES = 2001
+
+
+def preview_observation(quantities: NDArray[np.float64], torque_over_cap: ArrayLike) -> NDArray[np.float64]:
+    """The preview fields (..., 17) of :data:`PREVIEW_OBSERVATION_FIELDS`, float64, inside their bounds.
+
+    The one formula of the single env and the vector env (:mod:`nm_gym.vector.family`).
+
+    Args:
+        quantities: (..., K, 4) the :data:`~nm_gym.preview.PREVIEW_QUANTITIES` at the K
+            offsets ahead (:meth:`~nm_gym.preview.PreviewTable.at`).
+        torque_over_cap: (...) ``max_j abs(tau_j) / cap`` now.
+
+    Returns:
+        For each offset in turn its four quantities (over their divisors), then the cap's
+        margin ``1 - torque_over_cap``; clipped into the Box, NaN (a diverging torque) as 0, as
+        the base env clips its fields.
+    """
+    lead = quantities.shape[:-2]
+    out = np.empty((*lead, len(PREVIEW_OBSERVATION_FIELDS)))
+    out[..., :-1] = (quantities / _PREVIEW_DIVISORS).reshape(*lead, -1)
+    out[..., -1] = np.subtract(1.0, torque_over_cap)
+    np.minimum(out, _PREVIEW_HIGH, out=out)
+    np.maximum(out, -_PREVIEW_HIGH, out=out)
+    if np.isnan(out).any():
+        out = np.nan_to_num(out)
+    return out
 
 
 def closest_approach_m(path: Any, n: int = _CLOSEST_APPROACH_SAMPLES) -> float:
@@ -107,6 +163,32 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     Fields 23 and 25-29 are constant within an episode. The base env's bounds hold for
     0-22 (its ``laps`` bound raised to the longest duration the distribution draws).
 
+    With ``preview=True``, ``Box(-high, high, (47,), float32)``: the 30 fields, then what a
+    planner uses, previewed ahead (:mod:`nm_gym.preview`): for each offset ``delta_k`` of
+    :data:`~nm_gym.preview.PREVIEW_OFFSETS_RAD` in turn (0.1, 0.25, 0.5, 1.0 rad of path angle,
+    ``k = 1 .. 4``; ahead means towards larger ``q*``) the task's quantities at ``q* + delta_k``,
+    then the cap's margin now. Names, units and bounds: :data:`PREVIEW_OBSERVATION_FIELDS`
+    (indices by name: :data:`OBS_INDEX_WITH_PREVIEW`, or the env's ``obs_index``):
+
+    | indices | field | unit | source |
+    |---|---|---|---|
+    | 30, 34, 38, 42 | ``preview_det_j_scaled_k``: det J at ``q* + delta_k`` / DET_J_SCALE_M3 (signed) | det J / 0.01 m^3 | ``env.preview_table.at(q* + delta_k)[:, 0]`` |
+    | 31, 35, 39, 43 | ``preview_curvature_k``: the path's curvature there | 1/m | ``[:, 1]`` |
+    | 32, 36, 40, 44 | ``preview_demand_inv_k``: ``max_j abs((J^-1 t*)_j)``, joint rate per unit path rate | rad/rad | ``[:, 2]`` |
+    | 33, 37, 41, 45 | ``preview_demand_adj_scaled_k``: ``max_j abs((adj(J) t*)_j)`` / DET_J_SCALE_M3, natural motion's joint rate per unit gain | 0.01 m^3 rad/rad | ``[:, 3]`` |
+    | 46 | ``cap_margin``: ``1 - max_j abs(tau_j) / cap``, tau the torque now | 1 | ``1 - max(abs(info["joint_torque_nm"])) / task.torque_cap_nm`` |
+
+    The quantities come from the task's table along one lap of its path (joint poses by IK
+    continuation from the episode's start, interpolated linearly between 257 samples, at most
+    0.15 % off exact IK on the drawn tasks), built once per task and cached (with
+    ``initial_qpos_noise_deg`` once per reset, since each perturbed start has a path of its
+    own). ``cap_margin`` is the instantaneous counterpart of field 24 (the running peak): the
+    torque of the latest sample, the one the cap bounds (with ``torque_measure=
+    "gravity_removed"`` in the physics modes, ``info["joint_torque_gravity_removed_nm"]``);
+    below 0 past the cap. A task through P (``singular_distance_m=0``) has no table: det J
+    changes sign at P, so ``reset`` refuses it with ``NmGymError`` naming the task. Every
+    field is clipped into its bound (NaN as 0), so no observation holds inf or NaN.
+
     ## Rewards
     The base env's reward with a task's matched-torque weights (:data:`nm_gym.tasks.TASK_REWARD_KWARGS`):
     the distance travelled (1 per metre), and crossing the cap ends the episode and costs
@@ -136,7 +218,8 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     state for that task. A task is validated when it is built
     (:class:`~nm_gym.tasks.Task`), so a bad pinned task raises ``NmGymError`` in ``reset``
     before any step. A reset to a new task costs about 17 ms (the IK to its start and the
-    lap check; ``python -m nm_gym.envs.path_tracking`` times it), a task met before 0.2 ms.
+    lap check; ``python -m nm_gym.envs.path_tracking`` times it), a task met before 0.2 ms;
+    ``preview=True`` adds its table, about 10 ms (``--preview`` times it).
 
     ## Episode end
     The base env's (duration, or a limit flagged in ``info``); ``truncated`` is never set.
@@ -147,12 +230,16 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     | distribution | ``TaskDistribution()`` | the ranges tasks are drawn from (a ``TaskDistribution`` or its dict) |
     | task | None | a task (or its dict) used by every reset without options |
     | task_set | None | ``"validation"`` or ``"test"``: the held-out tasks (:mod:`nm_gym.tasks`), in order |
+    | preview | False | a bool: append the preview of the path ahead and the cap's margin (47 fields, Observation space); False: the 30 fields |
     | ``**base_kwargs`` | | keyword arguments of the base env except the task's own (``radius``, ``duration``, ``ramp_time``, ``joint_torque_limits``, ``path_shape``, ``ellipse_ratio``, ``singular_distance_m``, ``start_phase_rad``: rejected) |
 
     ## Version history
     * v1: ``nm_gym/PA10PathFamily-v1``: ``task_set``, ``reset(options={"task_index": i})``,
       ``info["task_index"]`` and ``info["score"]``; a new task is set on the same physics
-      (v0 built a base env per task). Episodes are v0's for the same task.
+      (v0 built a base env per task). Episodes are v0's for the same task. Later the
+      ``preview`` argument (the 47-field observation with the path ahead and the cap's margin);
+      the registered id keeps ``preview=False``, whose observations are the 30 fields as before,
+      bit for bit.
     * v0: ``nm_gym/PA10PathTracking-v0``, initial release.
     """
 
@@ -164,8 +251,10 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         distribution: TaskDistribution | Mapping[str, Any] | None = None,
         task: Task | Mapping[str, Any] | None = None,
         task_set: str | None = None,
+        preview: bool = False,
         **base_kwargs: Any,
     ) -> None:
+        self.preview = check_bool("preview", preview)
         if task_set is not None and (distribution is not None or task is not None):
             raise NmGymError(f"task_set {task_set!r} runs the held-out tasks; give it without a distribution or a task")
         if task_set is not None and task_set not in TASK_SETS:
@@ -197,18 +286,30 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
         # task key -> the task's observation fields 23-29 (small arrays; most recent last).
         self._task_fields: OrderedDict[str, NDArray[np.float32]] = OrderedDict()
+        # task key -> the task's preview table (preview=True; most recent last), and the episode's.
+        self._tables: OrderedDict[str, PreviewTable] = OrderedDict()
+        self._table: PreviewTable | None = None
         first = self.pinned_task or (self.set_tasks[0] if self.set_tasks else Task(torque_cap_nm=1.0))
         self.base_env = PA10CircleTrackingEnv.from_params(self._params_of(first))
+        # The preview's IK runs on kinematics of its own (the base env's hold its episode's pose).
+        self._preview_kin = PA10Kinematics(self.base_env.model) if self.preview else None
         self._set_task(first)
         base_high = cast(spaces.Box, self.base_env.observation_space).high.astype(np.float64)
         params = self.base_env.params
         durations = [t.duration_s for t in self.set_tasks] or [distribution.duration_s[1], first.duration_s]
         i = OBS_INDEX["laps"]
         base_high[i] = max(base_high[i], params.max_path_rate * max(durations) / (2.0 * math.pi) + 1.0)
-        high = np.concatenate((base_high, [b for _, _, b in TASK_OBSERVATION_FIELDS])).astype(np.float32)
+        #: The observation's fields (name, unit, bound), in order, and their indices by name.
+        self.observation_fields = OBSERVATION_FIELDS_WITH_PREVIEW if self.preview else OBSERVATION_FIELDS
+        self.obs_index = OBS_INDEX_WITH_PREVIEW if self.preview else OBS_INDEX
+        high = np.concatenate((base_high, [b for _, _, b in self.observation_fields[len(base_high) :]])).astype(np.float32)
         self._obs_high = high
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
-        self._n_obs, self._n_base = len(OBSERVATION_FIELDS), len(BASE_OBSERVATION_FIELDS)
+        self._n_obs, self._n_base, self._n_task = len(self.observation_fields), len(BASE_OBSERVATION_FIELDS), len(OBSERVATION_FIELDS)
+        # The torque the cap bounds, in info (the physics modes' torque_measure="gravity_removed": less gravity).
+        params = self.base_env.params
+        gravity_removed = params.dynamics != "kinematic" and params.torque_measure == "gravity_removed"
+        self._torque_key = "joint_torque_gravity_removed_nm" if gravity_removed else "joint_torque_nm"
         self.action_space = self.base_env.action_space
 
     # -- tasks ------------------------------------------------------------------------------------
@@ -244,6 +345,27 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             self._task_fields.popitem(last=False)
         return fields
 
+    def _table_of(self, task: Task) -> PreviewTable:
+        """The task's preview table from its nominal start (cached per task)."""
+        key = task.key()
+        cached = self._tables.get(key)
+        if cached is not None:
+            self._tables.move_to_end(key)
+            return cached
+        table = self._build_table(task, self.base_env.start_qpos_rad)
+        self._tables[key] = table
+        if len(self._tables) > MAX_CACHED_TABLES:
+            self._tables.popitem(last=False)
+        return table
+
+    def _build_table(self, task: Task, start_qpos_rad: NDArray[np.float64]) -> PreviewTable:
+        base = self.base_env
+        kin = cast(PA10Kinematics, self._preview_kin)  # preview=True: set in __init__
+        try:
+            return build_table(kin, base.path, start_qpos_rad, base.params.start_phase_rad)
+        except NmGymError as exc:
+            raise NmGymError(f"task {task.to_dict()} has no preview (preview=True): {exc}") from exc
+
     def _set_task(self, task: Task) -> None:
         if getattr(self, "task", None) == task:
             return  # the base env already holds this task (its episode ends at the next reset)
@@ -251,10 +373,18 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             self.base_env.configure(self._params_of(task))
         except NmGymError as exc:
             raise type(exc)(f"task {task.to_dict()} with {self.base_kwargs}: {exc}") from exc
+        self.task = None  # until the task is set in full: a refused preview leaves none set
+        if self.preview and self.base_env.params.initial_qpos_noise_deg == 0.0:
+            self._table = self._table_of(task)
         self.task = task
         self._task_dict = task.to_dict()
         self._task_obs = self._fields_of(task)
         self._inv_cap = 1.0 / task.torque_cap_nm
+
+    @property
+    def preview_table(self) -> PreviewTable | None:
+        """The episode's preview table (:mod:`nm_gym.preview`); None without ``preview``."""
+        return self._table
 
     @property
     def params(self) -> EnvParams:
@@ -278,8 +408,11 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         # task's fields only the running ratio can grow, and only a diverging run past 1e6.
         obs = np.empty(self._n_obs, dtype=np.float32)
         obs[: self._n_base] = base_obs
-        obs[self._n_base :] = self._task_obs
+        obs[self._n_base : self._n_task] = self._task_obs
         obs[_RATIO_INDEX] = min(info["peak_joint_torque_nm"] * self._inv_cap, _RATIO_BOUND)
+        if self._table is not None:
+            ahead = self._table.at(info["q_star_rad"] + _PREVIEW_OFFSETS)
+            obs[self._n_task :] = preview_observation(ahead, float(np.abs(info[self._torque_key]).max()) * self._inv_cap)
         return obs
 
     def _annotate(self, info: dict[str, Any]) -> dict[str, Any]:
@@ -322,6 +455,9 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         # The base env's own generator drives its start noise: seed it from ours.
         base_seed = int(self.np_random.integers(2**31 - 1))
         obs, info = self.base_env.reset(seed=base_seed)
+        if self.preview and self.base_env.params.initial_qpos_noise_deg > 0.0:
+            # A perturbed start has a path of its own: its table is the episode's (the reference's start in the physics modes).
+            self._table = self._build_table(task, info.get("reference_q_rad", self.base_env.tracker.q_rad))
         return self._obs(obs, info), self._annotate(info)
 
     def step(self, action: ArrayLike) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
@@ -386,13 +522,15 @@ MAX_RESETS = 100_000
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m nm_gym.envs.path_tracking [--n N] [--seed S] [--memory M]``: print the median and max
+    """``python -m nm_gym.envs.path_tracking [--n N] [--seed S] [--memory M] [--preview]``: print the median and max
     reset times and whether the slowest new-task reset kept to :data:`NEW_TASK_RESET_BUDGET_MS`;
-    with ``--memory M``, the resident memory over ``M`` resets to new tasks."""
+    with ``--memory M``, the resident memory over ``M`` resets to new tasks; with ``--preview``, of an
+    env made with ``preview=True`` (each new task builds its preview table)."""
     parser = argparse.ArgumentParser(prog="python -m nm_gym.envs.path_tracking", description="Time resets of nm_gym/PA10PathFamily-v1.")
     parser.add_argument("--n", type=int, default=20, help=f"resets of each kind (default 20, at most {MAX_RESETS})")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first drawn task (default 0)")
     parser.add_argument("--memory", type=int, default=0, help=f"also measure the resident memory over this many new-task resets (at most {MAX_RESETS})")
+    parser.add_argument("--preview", action="store_true", help="time an env made with preview=True (the observation's preview of the path ahead)")
     args = parser.parse_args(argv)
     if not 1 <= args.n <= MAX_RESETS:
         parser.error(f"--n must lie in [1, {MAX_RESETS}], got {args.n}")
@@ -400,7 +538,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--memory must lie in [0, {MAX_RESETS}], got {args.memory}")
     if not 0 <= args.seed < 2**32:
         parser.error(f"--seed must lie in [0, 2**32), got {args.seed}")
-    env = PA10PathTrackingEnv()
+    env = PA10PathTrackingEnv(preview=args.preview)
     new, new_cpu, cached = reset_times_s(env, args.n, args.seed)
     kinds = (
         ("new task (drawn, validated, set on the physics)", new),
