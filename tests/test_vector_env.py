@@ -42,7 +42,7 @@ from gymnasium.vector import SyncVectorEnv
 from gymnasium.vector.utils import batch_space
 
 from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, LIMIT_FLAGS, OBSERVATION_FIELDS, PA10CircleTrackingEnv
-from nm_gym.envs.path_tracking import OBSERVATION_FIELDS as FAMILY_OBSERVATION_FIELDS
+from nm_gym.envs.path_tracking import OBSERVATION_FIELDS_WITH_PREVIEW
 from nm_gym.errors import NmGymError
 from nm_gym.params import EnvParams
 from nm_gym.vector import PA10CircleTrackingVectorEnv, SubEnvTask, make_vector_env, sub_env_info
@@ -92,7 +92,15 @@ _OBS_FLOORS = np.array(
 assert len(_OBS_FLOORS) == len(OBSERVATION_FIELDS)
 # The task family's seven task fields (nm_gym.envs.path_tracking): data, but the running peak torque over the cap.
 _FAMILY_OBS_FLOORS = np.array([0.0, _TORQUE, 0.0, 0.0, 0.0, 0.0, 0.0])
-_FIELD_NAMES = [name for name, _, _ in FAMILY_OBSERVATION_FIELDS]  # the base env's 23 first
+# Its preview's seventeen (preview=True): the table at q* ahead (q* within _ANGLE, times slopes of
+# at most ~1e3 per rad), and the cap's margin now (a torque's floor over a cap of ~0.1 N m).
+_PREVIEW_OBS_FLOORS = np.array([1e-10] * 16 + [1e-10])
+_FIELD_NAMES = [name for name, _, _ in OBSERVATION_FIELDS_WITH_PREVIEW]  # the base env's 23 first, then the family's 7
+_FLOORS_BY_WIDTH = {
+    len(_OBS_FLOORS): _OBS_FLOORS,
+    len(_OBS_FLOORS) + len(_FAMILY_OBS_FLOORS): np.concatenate((_OBS_FLOORS, _FAMILY_OBS_FLOORS)),
+    len(_FIELD_NAMES): np.concatenate((_OBS_FLOORS, _FAMILY_OBS_FLOORS, _PREVIEW_OBS_FLOORS)),
+}
 # The joint of a running peak is noise below this (a peak of rounding at rest).
 _JOINT_NAME_FLOOR = {
     "peak_joint_speed_joint": ("peak_joint_speed_rad_s", 1e3 * _RATE),
@@ -163,7 +171,7 @@ def compare(step: int, vec: tuple, ref: tuple, conditioned: bool = False) -> Non
     scale = np.abs(obs_r).astype(np.float64)
     for joints in (slice(0, 6), slice(6, 12)):  # the joint angle and rate vectors: relative to their magnitude
         scale[:, joints] = scale[:, joints].max(axis=1, keepdims=True)
-    floors = _OBS_FLOORS if obs_r.shape[1] == len(_OBS_FLOORS) else np.concatenate((_OBS_FLOORS, _FAMILY_OBS_FLOORS))
+    floors = _FLOORS_BY_WIDTH[obs_r.shape[1]]
     tol = np.maximum(np.spacing(np.abs(obs_r)).astype(np.float64), rtol[:, None] * (scale + floors / RTOL))
     bad = ~(np.abs(obs_v.astype(np.float64) - obs_r) <= tol)
     if bad.any():

@@ -5,7 +5,7 @@ The reference is ``gymnasium.vector.SyncVectorEnv`` over
 env): for the same seeds, options and actions every sub-env's observations (30 fields),
 rewards, terminations, truncations and info (``task``, ``task_index`` and ``score`` among
 them) must agree within the tolerances of tests/test_vector_env.py (:func:`compare`), through
-autoresets that change a sub-env's task.
+autoresets that change a sub-env's task; with ``preview=True`` the 47 fields.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from gymnasium.vector import SyncVectorEnv
 from test_vector_env import ACCELERATORS, Mismatch, compare, smooth
 
 from nm_gym.benchmarks import MATCHED_TORQUE_ID, PATH_FAMILY_ID, make_matched_torque
-from nm_gym.envs.path_tracking import OBS_INDEX, PA10PathTrackingEnv
+from nm_gym.envs.path_tracking import OBS_INDEX, OBS_INDEX_WITH_PREVIEW, PA10PathTrackingEnv
 from nm_gym.errors import NmGymError
 from nm_gym.tasks import Task, TaskDistribution, load_task_set
 from nm_gym.vector import PA10CircleTrackingVectorEnv, PA10PathFamilyVectorEnv, SubEnvTask
@@ -76,6 +76,53 @@ def test_perturbed_starts_of_drawn_tasks_come_from_each_sub_envs_generator_as_in
     vec, ref = family(2, distribution=SHORT_TASKS, initial_qpos_noise_deg=1.0)
     infos = lockstep(vec, ref, smooth(2, start=-0.6, seed=3), 45, seed=11)
     assert all(len({info["task"]["radius_m"][i] for info in infos}) >= 2 for i in range(2))  # new tasks at autoresets
+
+
+# -- preview=True: each sub-env's table, interpolated for the batch at once -------------------------
+@pytest.mark.parametrize("accelerator", ACCELERATORS)
+def test_the_preview_matches_the_single_env_through_autoresets_that_change_the_task(accelerator: str) -> None:
+    vec, ref = family(3, accelerator, distribution=SHORT_TASKS, preview=True)
+    assert vec.single_observation_space == ref.single_observation_space and vec.observation_space.shape == (3, 47)
+    infos = lockstep(vec, ref, smooth(3, start=-0.6), 90, seed=5)
+    assert all(len({info["task"]["radius_m"][i] for info in infos}) >= 3 for i in range(3))
+    obs_v, *_ = vec.step(np.zeros((3, 1), np.float32))
+    obs_r, *_ = ref.step(np.zeros((3, 1), np.float32))
+    np.testing.assert_array_equal(obs_v, obs_r)  # the same table and q*: the same float32, here to the bit
+    for i, env in enumerate(ref.envs):  # and each row's table is its twin's
+        np.testing.assert_array_equal(vec._preview_values[i], env.unwrapped.preview_table.values)
+
+
+def test_the_preview_of_a_held_out_set_and_of_perturbed_starts_matches_the_single_env() -> None:
+    """Set tasks met again take their cached table; a perturbed start builds its own at every reset."""
+    vec, ref = family(2, task_set="validation", preview=True)
+    fast = np.ones((2, 1), np.float32)  # tasks 23 and 0 cross their caps by step 106: the next task follows
+    infos = lockstep(vec, ref, lambda k, obs: fast, 110, seed=len(load_task_set("validation")) - 1)
+    assert [len(set(info["task_index"][i] for info in infos)) for i in range(2)] == [2, 2]
+    vec, ref = family(2, distribution=SHORT_TASKS, initial_qpos_noise_deg=1.0, preview=True)
+    lockstep(vec, ref, smooth(2, start=-0.6, seed=3), 45, seed=11)
+
+
+def test_the_comparison_catches_a_wrong_preview_field(monkeypatch: pytest.MonkeyPatch) -> None:
+    vec, ref = family(2, task_set="test", preview=True)
+    begin = vec._begin_episodes
+
+    def wrong_curvature(*args) -> None:  # the deliberate bug: sub-env 1's tabulated curvature, 1 % off
+        begin(*args)
+        vec._preview_values[1, :, 1] *= 1.01
+
+    monkeypatch.setattr(vec, "_begin_episodes", wrong_curvature)
+    with pytest.raises(Mismatch, match="preview_curvature_1"):
+        lockstep(vec, ref, lambda k, obs: np.zeros((2, 1), np.float32), 2, seed=0)
+
+
+def test_make_vec_passes_preview_and_a_task_through_p_is_refused_naming_the_sub_env() -> None:
+    envs = gym.make_vec(PATH_FAMILY_ID, num_envs=2, vectorization_mode="vector_entry_point", task_set="test", preview=True)
+    assert envs.single_observation_space == PA10PathTrackingEnv(task_set="test", preview=True).observation_space
+    obs, _ = envs.reset(seed=0)
+    assert obs.shape == (2, 47) and np.all(obs[:, OBS_INDEX_WITH_PREVIEW["cap_margin"]] == 1.0)  # at rest
+    through_p = Task(torque_cap_nm=1.0, singular_distance_m=0.0, start_phase_rad=3.0, duration_s=2.0, ramp_time_s=0.5)
+    with pytest.raises(NmGymError, match=r"sub-env 1: task .* has no preview \(preview=True\): no preview of a path through P"):
+        envs.reset(options={"task": [None, through_p]})
 
 
 @pytest.mark.parametrize("accelerator", ACCELERATORS)
@@ -222,7 +269,7 @@ def test_the_accelerator_is_a_make_vec_keyword(accelerator: str) -> None:
 @pytest.mark.parametrize(
     "kwargs",
     [{"task_set": "train"}, {"task_set": "test", "task": {"torque_cap_nm": 1.0}}, {"radius": 0.1}, {"score_ceiling_m": 1.0},
-     {"no_such": 1}, {"distribution": {"duration_s": (3.0, 1.0)}}],
+     {"no_such": 1}, {"distribution": {"duration_s": (3.0, 1.0)}}, {"preview": 1}, {"preview": "yes"}],
 )  # fmt: skip
 def test_what_the_single_family_env_refuses_the_vector_env_refuses_with_its_message(kwargs: dict) -> None:
     with pytest.raises(NmGymError) as single:

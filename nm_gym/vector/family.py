@@ -1,9 +1,10 @@
 """``PA10PathFamilyVectorEnv``: ``num_envs`` sub-envs of the task family ``nm_gym/PA10PathFamily-v1``, stepped as arrays.
 
 Every sub-env behaves as one :class:`~nm_gym.envs.path_tracking.PA10PathTrackingEnv` with the
-same keyword arguments (``distribution``, ``task``, ``task_set`` and the base env's own): the
-30-field observation, ``info["task"]`` and ``info["task_index"]``, the score of a task with
-references, and a new task on every reset, (auto)resets included. It is the batched
+same keyword arguments (``distribution``, ``task``, ``task_set``, ``preview`` and the base env's
+own): the 30-field observation (47 with ``preview=True``), ``info["task"]`` and
+``info["task_index"]``, the score of a task with references, and a new task on every reset,
+(auto)resets included. It is the batched
 :class:`~nm_gym.vector.env.PA10CircleTrackingVectorEnv` with each sub-env's path, start,
 timing, cap and score ceiling set per episode (one column of its arrays each).
 
@@ -12,8 +13,11 @@ batch's keyword arguments (never stepped) is reset for the sub-env with the sub-
 generator and its place in a held-out set, so the choice (``options``, the pinned ``task``,
 a ``task_set`` in order with its seed rule, a draw from the distribution), the validation of
 a drawn task, its geometry (``nm_gym.envs.circle_tracking``'s per-process cache), a perturbed
-start and the generator's stream are the single env's own, and a new task costs a sub-env
-what it costs the single env (about 17 ms the first time a process meets it, 0.2 ms after).
+start, the preview table (``preview=True``: copied into the sub-env's row of the batch's
+tables, :func:`nm_gym.preview.interpolate_rows` reads them all at once) and the generator's
+stream are the single env's own, and a new task costs a sub-env what it costs the single env
+(about 17 ms the first time a process meets it, 0.2 ms after; the preview's table about 10 ms
+more).
 
 Reset options, per sub-env (``options`` as in ``reset(seed=..., options=...)``):
 
@@ -50,14 +54,17 @@ from numpy.typing import NDArray
 
 from nm_gym.envs.path_tracking import OBS_INDEX as FAMILY_OBS_INDEX
 from nm_gym.envs.path_tracking import OBSERVATION_FIELDS as FAMILY_OBSERVATION_FIELDS
-from nm_gym.envs.path_tracking import TASK_OBSERVATION_FIELDS, PA10PathTrackingEnv
+from nm_gym.envs.path_tracking import TASK_OBSERVATION_FIELDS, PA10PathTrackingEnv, preview_observation
 from nm_gym.errors import NmGymError
+from nm_gym.preview import PREVIEW_OFFSETS_RAD, TABLE_ROWS, TABLE_SAMPLES, PreviewTable, interpolate_rows
 from nm_gym.tasks import PHYSICS_TASK_FIELDS, Task, TaskDistribution
 from nm_gym.vector.env import PA10CircleTrackingVectorEnv, SubEnvTask
 
 FloatArray = NDArray[np.float64]
 
-_N_BASE_OBS = len(FAMILY_OBSERVATION_FIELDS) - len(TASK_OBSERVATION_FIELDS)
+_N_FAMILY_OBS = len(FAMILY_OBSERVATION_FIELDS)
+_N_BASE_OBS = _N_FAMILY_OBS - len(TASK_OBSERVATION_FIELDS)
+_PREVIEW_OFFSETS = np.array(PREVIEW_OFFSETS_RAD)
 _RATIO_COLUMN = FAMILY_OBS_INDEX["peak_torque_over_cap"]
 _RATIO_BOUND = FAMILY_OBSERVATION_FIELDS[_RATIO_COLUMN][2]
 # The fields of info["task"] (nm_gym.tasks.Task.to_dict), and those that are numbers.
@@ -83,7 +90,10 @@ class PA10PathFamilyVectorEnv(PA10CircleTrackingVectorEnv):
 
     Args:
         num_envs: number of sub-envs (>= 1).
-        distribution, task, task_set, **base_kwargs: as :class:`~nm_gym.envs.path_tracking.PA10PathTrackingEnv`.
+        distribution, task, task_set, preview, **base_kwargs: as :class:`~nm_gym.envs.path_tracking.PA10PathTrackingEnv`
+            (``preview=True``: the 47-field observation, each sub-env's preview table taken from the
+            template at its resets and interpolated for every sub-env at once,
+            :func:`nm_gym.preview.interpolate_rows`).
         accelerator: ``"numpy"`` (the default) or ``"numba"`` (the compiled step).
 
     Raises:
@@ -97,10 +107,11 @@ class PA10PathFamilyVectorEnv(PA10CircleTrackingVectorEnv):
         distribution: TaskDistribution | Mapping[str, Any] | None = None,
         task: Task | Mapping[str, Any] | None = None,
         task_set: str | None = None,
+        preview: bool = False,
         accelerator: str = "numpy",
         **base_kwargs: Any,
     ) -> None:
-        self.template = PA10PathTrackingEnv(distribution=distribution, task=task, task_set=task_set, **base_kwargs)
+        self.template = PA10PathTrackingEnv(distribution=distribution, task=task, task_set=task_set, preview=preview, **base_kwargs)
         # The settings the batch shares are the template's base env's (a task changes only SubEnvTask's fields).
         self._init(num_envs, self.template.base_env.params, "auto", accelerator)
         n = self.num_envs
@@ -115,6 +126,12 @@ class PA10PathFamilyVectorEnv(PA10CircleTrackingVectorEnv):
         self._task_numbers = {name: np.zeros(n) for name in TASK_FIELDS if name not in _STR_FIELDS}
         self._task_objects = {name: np.full(n, None, dtype=object) for name in (*_STR_FIELDS, *_OPTIONAL_FIELDS)}
         self._task_missing = np.zeros(n, dtype=bool)  # singular_distance_m is None
+        # preview=True: each sub-env's preview table (nm_gym.preview.PreviewTable's arrays, one row each).
+        self.preview = self.template.preview
+        self._n_obs = len(self.template.observation_fields)
+        self._preview_start = np.zeros(n)
+        self._preview_offsets = np.zeros((n, TABLE_SAMPLES + 1) if self.preview else (n, 0))
+        self._preview_values = np.zeros((n, TABLE_SAMPLES + 1, len(TABLE_ROWS)) if self.preview else (n, 0, 0))
 
     def set_task(self, i: int, task: SubEnvTask) -> None:
         """Refused: the family sets every sub-env's task at its resets (``reset(options={"task": ...})`` pins one)."""
@@ -153,7 +170,7 @@ class PA10PathFamilyVectorEnv(PA10CircleTrackingVectorEnv):
         template = self.template
         row_options = self._row_options(options, rows)
         noise = self.params.initial_qpos_noise_deg > 0.0
-        chosen: list[tuple[int, SubEnvTask, NDArray[np.float32], dict[str, Any]]] = []
+        chosen: list[tuple[int, SubEnvTask, NDArray[np.float32], dict[str, Any], PreviewTable | None]] = []
         for k, i in enumerate(rows.tolist()):
             seed = None if seeds is None else seeds[k]
             rng = self._rngs[i]
@@ -167,11 +184,15 @@ class PA10PathFamilyVectorEnv(PA10CircleTrackingVectorEnv):
             self._next_task_index[i] = template.next_task_index
             base = template.base_env
             task = SubEnvTask.from_env(base, base.tracker.q_rad if noise else None)
-            chosen.append((i, task, obs[_N_BASE_OBS:].copy(), info))
+            chosen.append((i, task, obs[_N_BASE_OBS:_N_FAMILY_OBS].copy(), info, template.preview_table))
         # Written once every row's task is known, so a refused option changes no sub-env's task.
-        for i, task, task_obs, info in chosen:
+        for i, task, task_obs, info, table in chosen:
             self._set_task(i, task)
             self._task_obs[i] = task_obs
+            if table is not None:
+                self._preview_start[i] = table.start_phase_rad
+                self._preview_offsets[i] = table.offsets_rad
+                self._preview_values[i] = table.values
             fields = info["task"]
             self._inv_cap_nm[i] = 1.0 / fields["torque_cap_nm"]
             self.task_index[i] = info.get("task_index", _NO_TASK_INDEX)
@@ -184,12 +205,18 @@ class PA10PathFamilyVectorEnv(PA10CircleTrackingVectorEnv):
 
     # -- observation and info -------------------------------------------------------------------
     def _float32(self, obs: FloatArray) -> NDArray[np.float32]:
-        """The (num_envs, 30) float32 observations: the base env's 23 fields, then the task's 7."""
+        """The (num_envs, 30) float32 observations: the base env's 23 fields, then the task's 7 (and the preview's 17: 47)."""
         base = super()._float32(obs)
-        out = np.empty((self.num_envs, len(FAMILY_OBSERVATION_FIELDS)), dtype=np.float32)
+        tr = self.tracker
+        out = np.empty((self.num_envs, self._n_obs), dtype=np.float32)
         out[:, :_N_BASE_OBS] = base
-        out[:, _N_BASE_OBS:] = self._task_obs
-        out[:, _RATIO_COLUMN] = np.minimum(self.tracker.peak_joint_torque_nm * self._inv_cap_nm, _RATIO_BOUND)
+        out[:, _N_BASE_OBS:_N_FAMILY_OBS] = self._task_obs
+        out[:, _RATIO_COLUMN] = np.minimum(tr.peak_joint_torque_nm * self._inv_cap_nm, _RATIO_BOUND)
+        if self.preview:
+            ahead = interpolate_rows(
+                self._preview_start, self._preview_offsets, self._preview_values, tr.q_star_rad[:, None] + _PREVIEW_OFFSETS
+            )
+            out[:, _N_FAMILY_OBS:] = preview_observation(ahead, np.abs(tr.tau_nm).max(0) * self._inv_cap_nm)
         return out
 
     def _assemble_infos(
