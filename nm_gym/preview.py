@@ -57,7 +57,9 @@ on average.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from bisect import bisect_right
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -84,6 +86,8 @@ PREVIEW_QUANTITIES: tuple[str, ...] = ("det_j", "curvature", "demand_inv", "dema
 TABLE_ROWS: tuple[str, ...] = ("det_j", "curvature", *(f"adj_t_star_{j}" for j in range(6)))
 # Samples of one lap (intervals; a table holds TABLE_SAMPLES + 1 points, the last the first again).
 TABLE_SAMPLES = 256
+# interpolate_rows searches every row at once, row i moved up by i times this (Radians, > 2 pi).
+_ROW_SPACING = 8.0
 # The IK continuation runs through every COARSE_STRIDE-th sample (33 of the 257).
 COARSE_STRIDE = 8
 # Its Newton tolerance (Metres and Radians): the samples are all solved to POLISH_TOL after it.
@@ -122,6 +126,31 @@ class PreviewTable:
     offsets_rad: FloatArray
     values: FloatArray
     joint_rad: FloatArray
+    # Plain-float copies of the samples for at_floats (the single env's hot path), set by __post_init__.
+    _offsets: list[float] = field(init=False, repr=False, compare=False)
+    _rows: list[tuple[float, ...]] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_offsets", self.offsets_rad.tolist())
+        object.__setattr__(self, "_rows", [tuple(row) for row in self.values.tolist()])
+
+    def at_floats(self, q_star_rad: float, offsets_rad: Sequence[float]) -> list[float]:
+        """:meth:`at` at ``q_star_rad + delta`` for each ``delta`` of ``offsets_rad``, in plain floats.
+
+        The same operations on the same doubles as :meth:`at` (so the same values, to the bit),
+        without numpy's per-call cost on four points: the quantities of each offset in turn (4 K).
+        """
+        offsets, rows, last = self._offsets, self._rows, len(self._offsets) - 2
+        out: list[float] = []
+        for delta in offsets_rad:
+            u = (q_star_rad + delta - self.start_phase_rad) % PERIOD_RAD  # Python's float % is np.mod
+            k = min(bisect_right(offsets, u) - 1, last)
+            o0 = offsets[k]
+            w = (u - o0) / (offsets[k + 1] - o0)
+            row = [a + w * (b - a) for a, b in zip(rows[k], rows[k + 1])]
+            adj = max(map(abs, row[2:]))
+            out += (row[0], row[1], adj / abs(row[0]), adj)
+        return out
 
     def at(self, q_star_rad: ArrayLike) -> FloatArray:
         """The :data:`PREVIEW_QUANTITIES` (K, 4) at the ``K`` path positions ``q_star_rad`` (Radians, any lap)."""
@@ -145,20 +174,24 @@ def interpolate_rows(
 
     Returns:
         (B, K, 4) the quantities: row ``i`` is exactly what table ``i``'s :meth:`~PreviewTable.at`
-        gives (the same interval, found by bisection, and the same arithmetic).
+        gives (the same interval and the same arithmetic).
     """
     u = np.mod(q_star_rad - start_phase_rad[:, None], PERIOD_RAD)
-    # The largest k in [0, M - 2] with offsets[k] <= u: what at()'s np.searchsorted finds.
-    lo = np.zeros(u.shape, dtype=np.int64)
-    hi = np.full(u.shape, offsets_rad.shape[1] - 1, dtype=np.int64)
-    while (hi - lo > 1).any():
-        mid = (lo + hi) >> 1
-        right = np.take_along_axis(offsets_rad, mid, axis=1) <= u
-        lo, hi = np.where(right, mid, lo), np.where(right, hi, mid)
-    o0, o1 = np.take_along_axis(offsets_rad, lo, axis=1), np.take_along_axis(offsets_rad, lo + 1, axis=1)
-    f0 = np.take_along_axis(values, lo[:, :, None], axis=1)
-    f1 = np.take_along_axis(values, lo[:, :, None] + 1, axis=1)
-    return quantities(_lerp(o0, o1, f0, f1, u))
+    b, m = offsets_rad.shape
+    flat_offsets = offsets_rad.reshape(-1)
+    row_start = (np.arange(b) * m)[:, None]  # each row's first sample in the flat arrays
+    # One search over every row at once: row i's samples and queries moved up by i * _ROW_SPACING (> 2 pi)
+    # sort after row i - 1's. The move rounds them to the spacing of doubles there, which can put u on
+    # the wrong side of a sample within that spacing (1e-12 at 1000 rows, the samples are >= 1e-4
+    # apart): then one step down or up, compared unmoved, gives the interval at()'s np.searchsorted finds.
+    shift = np.arange(b)[:, None] * _ROW_SPACING
+    k = np.searchsorted((offsets_rad + shift).reshape(-1), u + shift, side="right") - 1 - row_start
+    k = np.clip(k, 0, m - 2)
+    k = k - (flat_offsets[row_start + k] > u)
+    k = k + ((flat_offsets[row_start + k + 1] <= u) & (k < m - 2))
+    flat = row_start + k
+    flat_values = values.reshape(b * m, -1)
+    return quantities(_lerp(flat_offsets[flat], flat_offsets[flat + 1], flat_values[flat], flat_values[flat + 1], u))
 
 
 def _lerp(o0: FloatArray, o1: FloatArray, f0: FloatArray, f1: FloatArray, u: FloatArray) -> FloatArray:

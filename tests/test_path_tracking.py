@@ -25,6 +25,8 @@ from nm_gym.envs.path_tracking import (
     TASK_OBSERVATION_FIELDS,
     PA10PathTrackingEnv,
     closest_approach_m,
+    preview_floats,
+    preview_observation,
 )
 from nm_gym.errors import NmGymError
 from nm_gym.kinematics import PA10Kinematics
@@ -329,6 +331,20 @@ def test_the_preview_is_the_table_ahead_and_the_margin_the_torque_now() -> None:
             np.testing.assert_allclose(obs[30:46].reshape(4, 4), exact, rtol=3e-3)
     assert observations[0][46] == 1.0 and min(margins) < 0.9 and len(set(margins)) > 10  # at rest 1, then it moves
     assert max(peaks) > 1.0 - min(margins) - 1e-6
+
+
+def test_the_single_envs_plain_float_fields_are_the_vector_envs_to_the_bit() -> None:
+    """preview_floats (one env) and preview_observation (a batch): the same values, clipping and NaN included."""
+    rng = np.random.default_rng(0)
+    quantities = rng.normal(0.0, 1.0, (50, 4, 4)) * 10.0 ** rng.integers(-3, 8, (50, 4, 4))  # some past their bounds
+    ratios = np.concatenate((rng.uniform(0.0, 3.0, 46), [np.nan, np.inf, 2e6, 0.0]))
+    batch = preview_observation(quantities, ratios)
+    assert batch.shape == (50, N_PREVIEW) and np.all(np.isfinite(batch))
+    for i in range(50):
+        np.testing.assert_array_equal(preview_floats(quantities[i].ravel().tolist(), float(ratios[i])), batch[i])
+    assert batch[46, -1] == 0.0 and batch[47, -1] == batch[48, -1] == -1e6 and batch[49, -1] == 1.0  # NaN, inf, past the bound
+    high = np.array([b for _, _, b in PREVIEW_OBSERVATION_FIELDS])
+    assert np.all(np.abs(batch) <= high) and np.any(np.abs(batch[:, :16]) == high[:16])
 
 
 @pytest.mark.parametrize("value", [1, 0, 1.0, "yes", None, [True]])

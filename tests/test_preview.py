@@ -201,3 +201,14 @@ def test_the_batched_lookup_is_each_tables_own_to_the_bit(tables) -> None:
     assert batched.shape == (4, 9, 4)
     for i, table in enumerate(chosen):
         np.testing.assert_array_equal(batched[i], table.at(q[i]))
+
+
+def test_the_plain_float_lookup_is_at_to_the_bit(tables) -> None:
+    """at_floats (the single env's hot path) does at()'s operations on the same doubles."""
+    table = tables["circle 0.005 m from P"][2]
+    rng = np.random.default_rng(5)
+    deltas = (0.1, 0.25, 0.5, 1.0)
+    for q in [*rng.uniform(-15.0, 15.0, 200), *rng.normal(0.0, 0.02, 100), table.start_phase_rad, table.start_phase_rad - 1e-18]:
+        floats = table.at_floats(float(q), deltas)
+        assert all(type(x) is float for x in floats)
+        np.testing.assert_array_equal(np.array(floats).reshape(4, 4), table.at(float(q) + np.array(deltas)))

@@ -63,9 +63,11 @@ PREVIEW_OBSERVATION_FIELDS: tuple[tuple[str, str, float], ...] = (
 )
 OBSERVATION_FIELDS_WITH_PREVIEW: tuple[tuple[str, str, float], ...] = (*OBSERVATION_FIELDS, *PREVIEW_OBSERVATION_FIELDS)
 OBS_INDEX_WITH_PREVIEW: dict[str, int] = {name: i for i, (name, _, _) in enumerate(OBSERVATION_FIELDS_WITH_PREVIEW)}
-_PREVIEW_OFFSETS = np.array(PREVIEW_OFFSETS_RAD)
 _PREVIEW_DIVISORS = np.array([divisor for *_, divisor in PREVIEW_QUANTITY_FIELDS])
 _PREVIEW_HIGH = np.array([bound for _, _, bound in PREVIEW_OBSERVATION_FIELDS], dtype=np.float32).astype(np.float64)
+# Plain-float copies for the single env's preview_floats.
+_PREVIEW_DIVISOR_FLOATS = tuple(float(d) for d in _PREVIEW_DIVISORS) * len(PREVIEW_OFFSETS_RAD)
+_PREVIEW_HIGH_FLOATS = tuple(_PREVIEW_HIGH.tolist())
 
 # The base env's arguments a task sets; the others pass through this env's keyword arguments.
 TASK_ENV_ARGUMENTS: tuple[str, ...] = (
@@ -92,7 +94,8 @@ _CLOSEST_APPROACH_SAMPLES = 2001
 def preview_observation(quantities: NDArray[np.float64], torque_over_cap: ArrayLike) -> NDArray[np.float64]:
     """The preview fields (..., 17) of :data:`PREVIEW_OBSERVATION_FIELDS`, float64, inside their bounds.
 
-    The one formula of the single env and the vector env (:mod:`nm_gym.vector.family`).
+    The vector env's (:mod:`nm_gym.vector.family`); the single env computes it in plain floats
+    (:func:`preview_floats`).
 
     Args:
         quantities: (..., K, 4) the :data:`~nm_gym.preview.PREVIEW_QUANTITIES` at the K
@@ -104,6 +107,7 @@ def preview_observation(quantities: NDArray[np.float64], torque_over_cap: ArrayL
         margin ``1 - torque_over_cap``; clipped into the Box, NaN (a diverging torque) as 0, as
         the base env clips its fields.
     """
+    # preview_floats is this in plain floats: change both or neither.
     lead = quantities.shape[:-2]
     out = np.empty((*lead, len(PREVIEW_OBSERVATION_FIELDS)))
     out[..., :-1] = (quantities / _PREVIEW_DIVISORS).reshape(*lead, -1)
@@ -113,6 +117,19 @@ def preview_observation(quantities: NDArray[np.float64], torque_over_cap: ArrayL
     if np.isnan(out).any():
         out = np.nan_to_num(out)
     return out
+
+
+def preview_floats(quantities: Sequence[float], torque_over_cap: float) -> list[float]:
+    """:func:`preview_observation` of one env in plain floats: the same operations, the same values to the bit.
+
+    Args:
+        quantities: the 16 quantities ahead, offset by offset (:meth:`~nm_gym.preview.PreviewTable.at_floats`).
+        torque_over_cap: ``max_j abs(tau_j) / cap`` now.
+    """
+    out = [x / d for x, d in zip(quantities, _PREVIEW_DIVISOR_FLOATS)]
+    out.append(1.0 - torque_over_cap)
+    # np.minimum then np.maximum: a value past its bound becomes the bound, NaN 0 (nan_to_num).
+    return [x if -h <= x <= h else (0.0 if x != x else math.copysign(h, x)) for x, h in zip(out, _PREVIEW_HIGH_FLOATS)]
 
 
 def closest_approach_m(path: Any, n: int = _CLOSEST_APPROACH_SAMPLES) -> float:
@@ -410,9 +427,10 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         obs[: self._n_base] = base_obs
         obs[self._n_base : self._n_task] = self._task_obs
         obs[_RATIO_INDEX] = min(info["peak_joint_torque_nm"] * self._inv_cap, _RATIO_BOUND)
-        if self._table is not None:
-            ahead = self._table.at(info["q_star_rad"] + _PREVIEW_OFFSETS)
-            obs[self._n_task :] = preview_observation(ahead, float(np.abs(info[self._torque_key]).max()) * self._inv_cap)
+        if self._table is not None:  # plain floats: the vector env's preview_observation to the bit, cheaper for one env
+            ahead = self._table.at_floats(info["q_star_rad"], PREVIEW_OFFSETS_RAD)
+            torque_over_cap = float(np.abs(info[self._torque_key]).max()) * self._inv_cap  # NaN if any is (as the vector env's)
+            obs[self._n_task :] = preview_floats(ahead, torque_over_cap)
         return obs
 
     def _annotate(self, info: dict[str, Any]) -> dict[str, Any]:
