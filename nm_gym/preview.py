@@ -4,7 +4,8 @@ A time-optimal speed profile slows down before the shoulder singularity P and sp
 it; a policy that sees only the present cannot anticipate P. :class:`PreviewTable` gives a
 task's planner quantities at any path parameter ``q*`` (Radians, any lap), from a table of one
 lap built once per task (:func:`build_table`) and interpolated linearly, periodic in ``q*``
-(:meth:`PreviewTable.at`; :func:`interpolate_rows` for a batch of tables):
+(:meth:`PreviewTable.at`; :meth:`PreviewTable.at_floats` the same in plain floats for a few
+points, :func:`interpolate_rows` for a batch of tables, all three to the bit alike):
 
 | quantity | unit | meaning |
 |---|---|---|
@@ -182,8 +183,9 @@ def interpolate_rows(
     row_start = (np.arange(b) * m)[:, None]  # each row's first sample in the flat arrays
     # One search over every row at once: row i's samples and queries moved up by i * _ROW_SPACING (> 2 pi)
     # sort after row i - 1's. The move rounds them to the spacing of doubles there, which can put u on
-    # the wrong side of a sample within that spacing (1e-12 at 1000 rows, the samples are >= 1e-4
-    # apart): then one step down or up, compared unmoved, gives the interval at()'s np.searchsorted finds.
+    # the wrong side of a sample within that spacing (1e-12 at 1000 rows, 2e-9 at 2^20; samples are
+    # at least 7e-5 apart, MIN_DELTA's peak): then one step down or up, compared unmoved, gives the
+    # interval at()'s np.searchsorted finds.
     shift = np.arange(b)[:, None] * _ROW_SPACING
     k = np.searchsorted((offsets_rad + shift).reshape(-1), u + shift, side="right") - 1 - row_start
     k = np.clip(k, 0, m - 2)
