@@ -415,3 +415,15 @@ def test_each_task_s_table_is_built_once_and_a_perturbed_start_builds_its_own() 
         ahead = (tables[-1].at(info["q_star_rad"] + np.array(PREVIEW_OFFSETS_RAD)) / [d for *_, d in PREVIEW_QUANTITY_FIELDS]).ravel()
         np.testing.assert_array_equal(obs[30:46], ahead.astype(np.float32))
     assert not np.array_equal(tables[0].values, tables[1].values)
+
+
+def test_in_a_physics_mode_the_margin_reads_the_torque_the_cap_bounds() -> None:
+    """torque_measure="gravity_removed": the cap bounds the drives' torque less gravity, and so does the margin."""
+    task = Task(torque_cap_nm=20.0, duration_s=2.0, ramp_time_s=0.5, dynamics="velocity_servo", torque_measure="gravity_removed")
+    env = PA10PathTrackingEnv(task=task, preview=True)
+    obs, info = env.reset(seed=0)
+    for _ in range(3):
+        removed = info["joint_torque_gravity_removed_nm"]
+        assert obs[46] == np.float32(1.0 - np.max(np.abs(removed)) / 20.0)
+        assert obs[46] != np.float32(1.0 - np.max(np.abs(info["joint_torque_nm"])) / 20.0)  # the drives' own differ (gravity)
+        obs, _, _, _, info = env.step(np.array([-0.5], np.float32))
