@@ -40,8 +40,8 @@ import numpy as np
 
 from nm_gym.envs.circle_tracking import check_geometry, geometry_path
 from nm_gym.errors import NmGymError, check_finite, check_positive
-from nm_gym.outputs import atomic_write_text, check_output_file, refuse_existing
 from nm_gym.model import ACTIVE_JOINT_NAMES, HOME_QPOS_DEG
+from nm_gym.outputs import atomic_write_text, check_output_file, refuse_existing
 from nm_gym.params import DEFAULT_CONTROL_DT_S, DEFAULT_DURATION_S, DEFAULT_RADIUS_M, DEFAULT_RAMP_TIME_S, EnvParams
 
 PATH_SHAPES: tuple[str, ...] = ("circle", "ellipse")

@@ -13,8 +13,8 @@ from nm_gym import tasks as tasks_module
 from nm_gym.envs import circle_tracking
 from nm_gym.envs.circle_tracking import PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError, UnreachablePathError
-from nm_gym.params import EnvParams
 from nm_gym.model import HOME_QPOS_DEG
+from nm_gym.params import EnvParams
 from nm_gym.tasks import (
     TASK_REWARD_KWARGS,
     TASK_SET_DISTRIBUTIONS,
