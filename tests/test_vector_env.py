@@ -42,7 +42,7 @@ from gymnasium.vector import SyncVectorEnv
 from gymnasium.vector.utils import batch_space
 
 from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, LIMIT_FLAGS, OBSERVATION_FIELDS, PA10CircleTrackingEnv
-from nm_gym.envs.path_tracking import OBSERVATION_FIELDS_WITH_PREVIEW
+from nm_gym.envs.path_tracking import OBSERVATION_FIELDS_WITH_PREVIEW, POSE_OBSERVATION_FIELDS
 from nm_gym.errors import NmGymError
 from nm_gym.params import EnvParams
 from nm_gym.vector import PA10CircleTrackingVectorEnv, SubEnvTask, make_vector_env, sub_env_info
@@ -95,11 +95,14 @@ _FAMILY_OBS_FLOORS = np.array([0.0, _TORQUE, 0.0, 0.0, 0.0, 0.0, 0.0])
 # Its preview's seventeen (preview=True): the table at q* ahead (q* within _ANGLE, times slopes of
 # at most ~1e3 per rad), and the cap's margin now (a torque's floor over a cap of ~0.1 N m).
 _PREVIEW_OBS_FLOORS = np.array([1e-10] * 16 + [1e-10])
-_FIELD_NAMES = [name for name, _, _ in OBSERVATION_FIELDS_WITH_PREVIEW]  # the base env's 23 first, then the family's 7
+# The base env's 23 first, then the family's 7, the preview's 17 and the workspace's pose 7.
+_FIELD_NAMES = [name for name, _, _ in (*OBSERVATION_FIELDS_WITH_PREVIEW, *POSE_OBSERVATION_FIELDS)]
 _FLOORS_BY_WIDTH = {
     len(_OBS_FLOORS): _OBS_FLOORS,
     len(_OBS_FLOORS) + len(_FAMILY_OBS_FLOORS): np.concatenate((_OBS_FLOORS, _FAMILY_OBS_FLOORS)),
-    len(_FIELD_NAMES): np.concatenate((_OBS_FLOORS, _FAMILY_OBS_FLOORS, _PREVIEW_OBS_FLOORS)),
+    len(_FIELD_NAMES) - 7: np.concatenate((_OBS_FLOORS, _FAMILY_OBS_FLOORS, _PREVIEW_OBS_FLOORS)),
+    # The workspace's (preview and the task's pose and tilt, data: exact).
+    len(_FIELD_NAMES): np.concatenate((_OBS_FLOORS, _FAMILY_OBS_FLOORS, _PREVIEW_OBS_FLOORS, np.zeros(7))),
 }
 # The joint of a running peak is noise below this (a peak of rounding at rest).
 _JOINT_NAME_FLOOR = {

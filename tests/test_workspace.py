@@ -13,7 +13,7 @@ from test_vector_family import lockstep
 
 import nm_gym  # noqa: F401 (registers the ids)
 from nm_gym.benchmarks import BENCHMARK_IDS, FAMILY_IDS, WORKSPACE_ID, held_out_sets, reported_document
-from nm_gym.envs.path_tracking import PA10PathTrackingEnv, make_workspace_env
+from nm_gym.envs.path_tracking import POSE_OBSERVATION_FIELDS, PA10PathTrackingEnv, make_workspace_env
 from nm_gym.errors import NmGymError
 from nm_gym.tasks import WORKSPACE_DISTRIBUTION, Task, load_task_set
 from nm_gym.vector.family import PA10PathFamilyVectorEnv, make_workspace_vector_env
@@ -84,3 +84,21 @@ def test_a_batch_of_home_pose_and_workspace_tasks_masks_the_fields_the_home_task
         assert not terminated.any()
         expected = [env.step(a[i])[::4] for i, env in enumerate(singles)]
     vec.close()
+
+
+def test_the_observation_ends_with_the_task_s_pose_and_tilt() -> None:
+    env = make_workspace_env(task_set="test")
+    obs, info = env.reset(seed=3)
+    assert obs.shape == (54,) and env.observation_space.shape == (54,)
+    assert [name for name, _, _ in env.observation_fields[-7:]] == [name for name, _, _ in POSE_OBSERVATION_FIELDS]
+    task = Task.from_dict(info["task"])
+    pose = [a for i, a in enumerate(task.initial_qpos_deg) if i != 2]
+    np.testing.assert_array_equal(obs[-7:], np.array([*pose, task.plane_tilt_rad], dtype=np.float32))
+    np.testing.assert_array_equal(env.step(np.array([-0.9], dtype=np.float32))[0][-7:], obs[-7:])  # constant in the episode
+    assert obs[env.obs_index["preview_det_j_scaled_1"]] != 0.0  # and the preview before them
+    home = PA10PathTrackingEnv(task_pose=True)
+    np.testing.assert_array_equal(home.reset(seed=0)[0][-7:], np.array([15.0, -37.0, 80.0, 15.0, -45.0, -15.0, 0.0], dtype=np.float32))
+    assert PA10PathTrackingEnv().observation_space.shape == (30,)  # the path family's as before
+    with pytest.raises(NmGymError, match="task_pose"):
+        PA10PathTrackingEnv(task_pose=1)
+    env.close()

@@ -23,6 +23,7 @@ from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, PA10CircleTrackingEnv
 from nm_gym.envs.circle_tracking import OBSERVATION_FIELDS as BASE_OBSERVATION_FIELDS
 from nm_gym.errors import NmGymError, check_bool
 from nm_gym.kinematics import PA10Kinematics
+from nm_gym.model import HOME_QPOS_DEG
 from nm_gym.params import EnvParams
 from nm_gym.preview import PREVIEW_OFFSETS_RAD, PreviewTable, build_table
 from nm_gym.tasks import TASK_SETS, WORKSPACE_DISTRIBUTION, WORKSPACE_TASK_SETS, Task, TaskDistribution, load_task_set
@@ -62,6 +63,24 @@ PREVIEW_OBSERVATION_FIELDS: tuple[tuple[str, str, float], ...] = (
     ("cap_margin", "1", 1e6),
 )
 OBSERVATION_FIELDS_WITH_PREVIEW: tuple[tuple[str, str, float], ...] = (*OBSERVATION_FIELDS, *PREVIEW_OBSERVATION_FIELDS)
+# (name, unit, bound) of the fields task_pose=True appends last: where the task puts the arm and
+# the path (the reference pose's active joints, the plane's tilt), constant within an episode.
+POSE_OBSERVATION_FIELDS: tuple[tuple[str, str, float], ...] = (
+    *((f"pose_{name}", "deg", 360.0) for name in ("S1", "S2", "E1", "E2", "W1", "W2")),
+    ("plane_tilt", "rad", 2.0),
+)
+
+
+def observation_fields(preview: bool, task_pose: bool) -> tuple[tuple[str, str, float], ...]:
+    """The family env's observation fields (name, unit, bound), in order: the 30, then the preview's 17, then the pose's 7."""
+    return (*OBSERVATION_FIELDS, *(PREVIEW_OBSERVATION_FIELDS if preview else ()), *(POSE_OBSERVATION_FIELDS if task_pose else ()))
+
+
+def pose_fields(task: Task) -> NDArray[np.float32]:
+    """A task's :data:`POSE_OBSERVATION_FIELDS`: its reference pose's active joints (Degrees; the home pose for None) and its plane's tilt (Radians)."""
+    pose = task.initial_qpos_deg if task.initial_qpos_deg is not None else HOME_QPOS_DEG
+    active = [a for i, a in enumerate(pose) if i != 2]  # S3 is locked
+    return np.array([*active, task.plane_tilt_rad], dtype=np.float32)
 OBS_INDEX_WITH_PREVIEW: dict[str, int] = {name: i for i, (name, _, _) in enumerate(OBSERVATION_FIELDS_WITH_PREVIEW)}
 _PREVIEW_DIVISORS = np.array([divisor for *_, divisor in PREVIEW_QUANTITY_FIELDS])
 _PREVIEW_HIGH = np.array([bound for _, _, bound in PREVIEW_OBSERVATION_FIELDS], dtype=np.float32).astype(np.float64)
@@ -179,6 +198,12 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     | 28 | episode duration | s | ``task.duration_s`` |
     | 29 | ramp time | s | ``task.ramp_time_s`` |
 
+    With ``task_pose=True`` the 7 fields of :data:`POSE_OBSERVATION_FIELDS` come last (after the
+    preview's, if any): ``pose_S1`` .. ``pose_W2``, the task's reference pose (its
+    ``initial_qpos_deg`` without the locked S3; the home pose for None; Degrees), and
+    ``plane_tilt``, its ``plane_tilt_rad`` (Radians), constant within an episode.
+    ``nm_gym/PA10Workspace-v1`` has both (``Box(54,)``).
+
     Fields 23 and 25-29 are constant within an episode. The base env's bounds hold for
     0-22 (its ``laps`` bound raised to the longest duration the distribution draws).
 
@@ -250,6 +275,7 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     | task | None | a task (or its dict) used by every reset without options |
     | task_set | None | ``"validation"`` or ``"test"``: the held-out tasks (:mod:`nm_gym.tasks`), in order |
     | preview | False | a bool: append the preview of the path ahead and the cap's margin (47 fields, Observation space); False: the 30 fields |
+    | task_pose | False | a bool: append the task's reference pose and plane tilt last (7 fields, Observation space) |
     | ``**base_kwargs`` | | keyword arguments of the base env except the task's own (``radius``, ``duration``, ``ramp_time``, ``joint_torque_limits``, ``path_shape``, ``ellipse_ratio``, ``singular_distance_m``, ``start_phase_rad``, ``initial_qpos_deg``, ``plane_tilt_rad``: rejected) |
 
     ## Version history
@@ -275,9 +301,11 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         task: Task | Mapping[str, Any] | None = None,
         task_set: str | None = None,
         preview: bool = False,
+        task_pose: bool = False,
         **base_kwargs: Any,
     ) -> None:
         self.preview = check_bool("preview", preview)
+        self.task_pose = check_bool("task_pose", task_pose)
         if task_set is not None and (distribution is not None or task is not None):
             raise NmGymError(f"task_set {task_set!r} runs the held-out tasks; give it without a distribution or a task")
         if task_set is not None and task_set not in TASK_SETS:
@@ -323,12 +351,14 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         i = OBS_INDEX["laps"]
         base_high[i] = max(base_high[i], params.max_path_rate * max(durations) / (2.0 * math.pi) + 1.0)
         #: The observation's fields (name, unit, bound), in order, and their indices by name.
-        self.observation_fields = OBSERVATION_FIELDS_WITH_PREVIEW if self.preview else OBSERVATION_FIELDS
-        self.obs_index = OBS_INDEX_WITH_PREVIEW if self.preview else OBS_INDEX
+        self.observation_fields = observation_fields(self.preview, self.task_pose)
+        self.obs_index = {name: i for i, (name, _, _) in enumerate(self.observation_fields)}
         high = np.concatenate((base_high, [b for _, _, b in self.observation_fields[len(base_high) :]])).astype(np.float32)
         self._obs_high = high
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
         self._n_obs, self._n_base, self._n_task = len(self.observation_fields), len(BASE_OBSERVATION_FIELDS), len(OBSERVATION_FIELDS)
+        # The preview's fields end where the pose's begin (task_pose=True: the last 7).
+        self._n_preview_end = self._n_task + (len(PREVIEW_OBSERVATION_FIELDS) if self.preview else 0)
         # The torque the cap bounds, in info (the physics modes' torque_measure="gravity_removed": less gravity).
         params = self.base_env.params
         gravity_removed = params.dynamics != "kinematic" and params.torque_measure == "gravity_removed"
@@ -402,6 +432,7 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self.task = task
         self._task_dict = task.to_dict()
         self._task_obs = self._fields_of(task)
+        self._pose_obs = pose_fields(task)
         self._inv_cap = 1.0 / task.torque_cap_nm
 
     @property
@@ -436,7 +467,9 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         if self._table is not None:  # plain floats: the vector env's preview_observation to the bit, cheaper for one env
             ahead = self._table.at_floats(info["q_star_rad"], PREVIEW_OFFSETS_RAD)
             torque_over_cap = float(np.abs(info[self._torque_key]).max()) * self._inv_cap  # NaN if any is (as the vector env's)
-            obs[self._n_task :] = preview_floats(ahead, torque_over_cap)
+            obs[self._n_task : self._n_preview_end] = preview_floats(ahead, torque_over_cap)
+        if self.task_pose:
+            obs[self._n_preview_end :] = self._pose_obs
         return obs
 
     def _annotate(self, info: dict[str, Any]) -> dict[str, Any]:
@@ -592,8 +625,9 @@ if __name__ == "__main__":
 
 def workspace_kwargs(kwargs: Mapping[str, Any]) -> dict[str, Any]:
     """``nm_gym/PA10Workspace-v1``'s family env arguments of a caller's: the workspace distribution
-    unless a ``task``, a ``task_set`` or another ``distribution`` is given, and its own held-out
-    sets for ``task_set="validation"`` or ``"test"`` (``"workspace_validation"``, ``"workspace_test"``).
+    unless a ``task``, a ``task_set`` or another ``distribution`` is given, its own held-out
+    sets for ``task_set="validation"`` or ``"test"`` (``"workspace_validation"``, ``"workspace_test"``),
+    and the 54-field observation (``preview`` and ``task_pose`` True unless given).
     """
     out = dict(kwargs)
     aliases = dict(zip(("validation", "test"), WORKSPACE_TASK_SETS))
@@ -601,6 +635,8 @@ def workspace_kwargs(kwargs: Mapping[str, Any]) -> dict[str, Any]:
         out["task_set"] = aliases[out["task_set"]]
     if out.get("task_set") is None and out.get("task") is None and out.get("distribution") is None:
         out["distribution"] = WORKSPACE_DISTRIBUTION
+    out.setdefault("preview", True)
+    out.setdefault("task_pose", True)
     return out
 
 

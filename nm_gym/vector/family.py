@@ -55,6 +55,8 @@ from numpy.typing import NDArray
 from nm_gym.envs.path_tracking import OBS_INDEX as FAMILY_OBS_INDEX
 from nm_gym.envs.path_tracking import OBSERVATION_FIELDS as FAMILY_OBSERVATION_FIELDS
 from nm_gym.envs.path_tracking import (
+    POSE_OBSERVATION_FIELDS,
+    PREVIEW_OBSERVATION_FIELDS,
     TASK_OBSERVATION_FIELDS,
     PA10PathTrackingEnv,
     preview_observation,
@@ -138,6 +140,9 @@ class PA10PathFamilyVectorEnv(PA10CircleTrackingVectorEnv):
         # preview=True: each sub-env's preview table (nm_gym.preview.PreviewTable's arrays, one row each).
         self.preview = self.template.preview
         self._n_obs = len(self.template.observation_fields)
+        self.task_pose = self.template.task_pose
+        self._n_preview_end = _N_FAMILY_OBS + (len(PREVIEW_OBSERVATION_FIELDS) if self.preview else 0)
+        self._pose_obs = np.zeros((n, len(POSE_OBSERVATION_FIELDS) if self.task_pose else 0), dtype=np.float32)
         self._preview_start = np.zeros(n)
         self._preview_offsets = np.zeros((n, TABLE_SAMPLES + 1) if self.preview else (n, 0))
         self._preview_values = np.zeros((n, TABLE_SAMPLES + 1, len(TABLE_ROWS)) if self.preview else (n, 0, 0))
@@ -193,11 +198,12 @@ class PA10PathFamilyVectorEnv(PA10CircleTrackingVectorEnv):
             self._next_task_index[i] = template.next_task_index
             base = template.base_env
             task = SubEnvTask.from_env(base, base.tracker.q_rad if noise else None)
-            chosen.append((i, task, obs[_N_BASE_OBS:_N_FAMILY_OBS].copy(), info, template.preview_table))
+            chosen.append((i, task, obs[_N_BASE_OBS:_N_FAMILY_OBS].copy(), obs[self._n_preview_end :].copy(), info, template.preview_table))
         # Written once every row's task is known, so a refused option changes no sub-env's task.
-        for i, task, task_obs, info, table in chosen:
+        for i, task, task_obs, pose_obs, info, table in chosen:
             self._set_task(i, task)
             self._task_obs[i] = task_obs
+            self._pose_obs[i] = pose_obs  # the template's own (none without task_pose)
             if table is not None:
                 self._preview_start[i] = table.start_phase_rad
                 self._preview_offsets[i] = table.offsets_rad
@@ -227,7 +233,9 @@ class PA10PathFamilyVectorEnv(PA10CircleTrackingVectorEnv):
             ahead = interpolate_rows(
                 self._preview_start, self._preview_offsets, self._preview_values, tr.q_star_rad[:, None] + _PREVIEW_OFFSETS
             )
-            out[:, _N_FAMILY_OBS:] = preview_observation(ahead, np.abs(tr.tau_nm).max(0) * self._inv_cap_nm)
+            out[:, _N_FAMILY_OBS : self._n_preview_end] = preview_observation(ahead, np.abs(tr.tau_nm).max(0) * self._inv_cap_nm)
+        if self.task_pose:
+            out[:, self._n_preview_end :] = self._pose_obs
         return out
 
     def _assemble_infos(
