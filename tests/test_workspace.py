@@ -102,3 +102,21 @@ def test_the_observation_ends_with_the_task_s_pose_and_tilt() -> None:
     with pytest.raises(NmGymError, match="task_pose"):
         PA10PathTrackingEnv(task_pose=1)
     env.close()
+
+
+def test_a_workspace_observation_states_its_task_and_the_features_drop_any_named_field() -> None:
+    from nm_gym.train.residual import ObservationFeatures, family_task_of_observation
+
+    env = make_workspace_env(task_set="test")
+    tasks = load_task_set("workspace_test")
+    for i in (0, 7, 23):
+        obs, _ = env.reset(options={"task_index": i})
+        assert family_task_of_observation(obs) == tasks[i]  # the pose and tilt read back exactly
+    preview = [name for name, _, _ in env.observation_fields if name.startswith("preview_")]
+    features = ObservationFeatures(54, ["tracking_error", *preview, "pose_S1"], 1)
+    assert features.n_features == 54 - 2 - len(preview) and "cap_margin" in [features.names[i] for i in features.keep]
+    with pytest.raises(NmGymError, match="preview_det_j_5"):
+        ObservationFeatures(54, ["preview_det_j_5"], 1)
+    with pytest.raises(NmGymError, match="got 41"):
+        family_task_of_observation(np.zeros(41))
+    env.close()

@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from nm_gym.benchmarks import BENCHMARK_IDS, FAMILY_IDS, MATCHED_TORQUE_ID, PATH_FAMILY_ID
-from nm_gym.envs.circle_tracking import OBS_INDEX
+from nm_gym.envs.path_tracking import ALL_OBSERVATION_FIELD_NAMES
 from nm_gym.errors import NmGymError
 
 # The format of a config.json (bump when a field changes meaning).
@@ -131,9 +131,9 @@ class TrainConfig:
     log_gain_smoothing: float = _opt(0.05, low=0.0, high=1.0, open_low=True)
     """fraction of its distance to the action's target that l moves per step, before the log_gain_step limit (a first-order low pass: exploration noise averages out in ~1/smoothing steps)"""
     drop_obs_fields: list[str] = field(
-        default_factory=lambda: list(DEFAULT_DROP_OBS_FIELDS), metadata=_meta(choices=tuple(OBS_INDEX))
+        default_factory=lambda: list(DEFAULT_DROP_OBS_FIELDS), metadata=_meta(choices=ALL_OBSERVATION_FIELD_NAMES)
     )
-    """base observation fields the agent does not see (names of nm_gym.envs.circle_tracking.OBSERVATION_FIELDS, as a JSON list)"""
+    """observation fields the agent does not see (names of the benchmark's observation: nm_gym.envs.circle_tracking.OBSERVATION_FIELDS, and a family's task, preview and pose fields, nm_gym.envs.path_tracking; as a JSON list)"""
     obs_phase_harmonics: int = _opt(1, low=1, high=16)
     """J: the agent sees the path phase's harmonics cos(j q*), sin(j q*) for j = 1..J (the env observes j = 1; J > 1 appends 2..J, the features of a phase-modulated schedule)"""
 
@@ -343,9 +343,9 @@ class ARSConfig(TrainConfig):
     log_gain_smoothing: float = _opt(0.2, low=0.0, high=1.0, open_low=True)
     """fraction of its distance to the action's target that l moves per step, before the log_gain_step limit (a first-order low pass)"""
     drop_obs_fields: list[str] = field(
-        default_factory=lambda: list(ARS_DROP_OBS_FIELDS), metadata=_meta(choices=tuple(OBS_INDEX))
+        default_factory=lambda: list(ARS_DROP_OBS_FIELDS), metadata=_meta(choices=ALL_OBSERVATION_FIELD_NAMES)
     )
-    """base observation fields the agent does not see (names of nm_gym.envs.circle_tracking.OBSERVATION_FIELDS, as a JSON list)"""
+    """observation fields the agent does not see (names of the benchmark's observation: nm_gym.envs.circle_tracking.OBSERVATION_FIELDS, and a family's task, preview and pose fields, nm_gym.envs.path_tracking; as a JSON list)"""
     obs_phase_harmonics: int = _opt(4, low=1, high=16)
     """J: the agent sees the path phase's harmonics cos(j q*), sin(j q*) for j = 1..J (J > 1 appends 2..J to the env's j = 1)"""
     constraint: str = _opt("penalty", choices=CONSTRAINTS)

@@ -49,6 +49,7 @@ from nm_gym.benchmarks import (
     reported_document,
 )
 from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, OBS_INDEX
+from nm_gym.envs.path_tracking import ALL_OBSERVATION_FIELD_NAMES, OBSERVATION_LAYOUTS, POSE_OBSERVATION_FIELDS
 from nm_gym.envs.path_tracking import OBS_INDEX as FAMILY_OBS_INDEX
 from nm_gym.errors import NmGymError
 from nm_gym.params import EnvParams, rate_map
@@ -60,19 +61,36 @@ from nm_gym.train.config import TrainConfig
 N_BASE_FIELDS = len(OBS_INDEX)
 _DET_J = OBS_INDEX["det_j_scaled"]
 _COS, _SIN = OBS_INDEX["cos_q_star"], OBS_INDEX["sin_q_star"]
+# The raw observations the benchmarks give, by length, and every field name of any of them.
+RAW_LAYOUTS, ALL_FIELD_NAMES = OBSERVATION_LAYOUTS, ALL_OBSERVATION_FIELD_NAMES
+
+
+def raw_field_names(n_raw: int) -> tuple[str, ...]:
+    """The field names of a raw benchmark observation of ``n_raw`` fields (:data:`RAW_LAYOUTS`).
+
+    Raises:
+        NmGymError: no benchmark observation has that length.
+    """
+    names = RAW_LAYOUTS.get(int(n_raw))
+    if names is None:
+        raise NmGymError(f"no benchmark observation has {n_raw} fields; known lengths: {sorted(RAW_LAYOUTS)}")
+    return names
 
 
 # -- observation features --------------------------------------------------------------------------
 class ObservationFeatures:
     """What the agent's network sees of a raw observation (rows of a batch, float32).
 
-    The base fields not dropped (in the env's order), then every field after the base 23
-    (the family's task fields), then ``cos(j q*), sin(j q*)`` for ``j = 2..J`` (the powers
-    ``(cos q* + i sin q*)^j``, de Moivre, as :func:`nm_gym.policies.phase_modulation`).
+    The raw fields not dropped (in the env's order: the base 23, then the family's task
+    fields, the preview's and the pose's where the layout has them), then ``cos(j q*), sin(j
+    q*)`` for ``j = 2..J`` (the powers ``(cos q* + i sin q*)^j``, de Moivre, as
+    :func:`nm_gym.policies.phase_modulation`).
 
     Args:
-        n_raw: the raw observation's length (23 matched torque, 30 the family).
-        drop_obs_fields: base field names the agent does not see.
+        n_raw: the raw observation's length (:data:`RAW_LAYOUTS`: 23 matched torque, 30 the
+            family, 54 the workspace).
+        drop_obs_fields: field names the agent does not see: any of :data:`ALL_FIELD_NAMES`;
+            a name the layout lacks (a family field on a one-task benchmark) drops nothing.
         harmonics: ``J`` (>= 1; 1 adds nothing).
 
     Raises:
@@ -80,9 +98,9 @@ class ObservationFeatures:
     """
 
     def __init__(self, n_raw: int, drop_obs_fields: Sequence[str], harmonics: int) -> None:
-        unknown = sorted(set(drop_obs_fields) - set(OBS_INDEX))
+        unknown = sorted(set(drop_obs_fields) - set(ALL_FIELD_NAMES))
         if unknown:
-            raise NmGymError(f"unknown observation field(s) {unknown}; known: {list(OBS_INDEX)}")
+            raise NmGymError(f"unknown observation field(s) {unknown}; known: {list(ALL_FIELD_NAMES)}")
         if n_raw < N_BASE_FIELDS:
             raise NmGymError(
                 f"the raw observation must start with the base env's {N_BASE_FIELDS} fields, got length {n_raw}"
@@ -91,10 +109,8 @@ class ObservationFeatures:
             raise NmGymError(f"harmonics must be >= 1, got {harmonics!r}")
         dropped = set(drop_obs_fields)
         self.n_raw = n_raw
-        self.keep = np.array(
-            [i for name, i in OBS_INDEX.items() if name not in dropped] + list(range(N_BASE_FIELDS, n_raw)),
-            dtype=np.intp,
-        )
+        self.names = raw_field_names(n_raw)
+        self.keep = np.array([i for i, name in enumerate(self.names) if name not in dropped], dtype=np.intp)
         self.powers = np.arange(2, harmonics + 1)
         self.n_features = int(self.keep.size + 2 * self.powers.size)
 
@@ -188,25 +204,32 @@ def task_nm_power_gain(task: Task, p: float) -> float:
 _CAP, _D = FAMILY_OBS_INDEX["torque_cap"], FAMILY_OBS_INDEX["singular_distance"]
 _AX, _AY = FAMILY_OBS_INDEX["path_semi_axis_x"], FAMILY_OBS_INDEX["path_semi_axis_y"]
 _DUR, _RAMP = FAMILY_OBS_INDEX["duration"], FAMILY_OBS_INDEX["ramp_time"]
-# The task family's resolution: its draws are rounded to 1e-6 (nm_gym.tasks.TaskDistribution).
+# The task family's resolution: its draws are rounded to 1e-6 (nm_gym.tasks.TaskDistribution), the
+# workspace's poses to 1e-3 deg.
 TASK_DECIMALS = 6
+POSE_DECIMALS = 3
+_N_POSE = len(POSE_OBSERVATION_FIELDS)
 
 
 def family_task_of_observation(observation: ArrayLike) -> Task:
-    """The task an episode's first observation of ``nm_gym/PA10PathFamily-v1`` states.
+    """The task an episode's first observation of a task family (``nm_gym/PA10PathFamily-v1``, ``nm_gym/PA10Workspace-v1``) states.
 
     Cap, closest approach to P, semi-axes, duration and ramp are fields 23-29; the start
     phase is ``atan2(sin q*, cos q*)`` at reset (taken in [-pi/2, 3pi/2)). The fields are
     float32, within 1e-7 of the task's numbers: rounded to the family's 1e-6 resolution
     they give the drawn task exactly (every held-out task and every draw of the
-    distribution); a task pinned at a finer resolution is read to 1e-6.
+    distribution); a task pinned at a finer resolution is read to 1e-6. An observation with
+    the task's pose (``task_pose``, the last 7 fields) adds it: the angles rounded to the
+    workspace's 1e-3 deg, the tilt to 1e-6 rad.
 
     Raises:
         NmGymError: not a family observation, or the fields make no valid task.
     """
     obs = np.asarray(observation, dtype=np.float64).reshape(-1)
-    if obs.size != len(FAMILY_OBS_INDEX):
-        raise NmGymError(f"a family observation has {len(FAMILY_OBS_INDEX)} fields, got {obs.size}")
+    names = RAW_LAYOUTS.get(obs.size)
+    if names is None or obs.size == N_BASE_FIELDS:
+        family = sorted(n for n in RAW_LAYOUTS if n != N_BASE_FIELDS)
+        raise NmGymError(f"a family observation has {' or '.join(map(str, family))} fields, got {obs.size}")
     r = round(float(obs[_AX]), TASK_DECIMALS)
     ratio = round(float(obs[_AY]) / float(obs[_AX]), TASK_DECIMALS) if obs[_AX] > 0.0 else 1.0
     phase = math.atan2(float(obs[_SIN]), float(obs[_COS]))
@@ -222,6 +245,10 @@ def family_task_of_observation(observation: ArrayLike) -> Task:
         "duration_s": round(float(obs[_DUR]), TASK_DECIMALS),
         "ramp_time_s": round(float(obs[_RAMP]), TASK_DECIMALS),
     }
+    if names[-1] == POSE_OBSERVATION_FIELDS[-1][0]:  # the pose's fields, last
+        pose = [round(float(a), POSE_DECIMALS) for a in obs[-_N_POSE:-1]]
+        fields["initial_qpos_deg"] = (pose[0], pose[1], 0.0, *pose[2:])
+        fields["plane_tilt_rad"] = round(float(obs[-1]), TASK_DECIMALS)
     try:
         return Task(**fields)  # type: ignore[arg-type]
     except NmGymError as exc:

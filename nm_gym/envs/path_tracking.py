@@ -76,6 +76,16 @@ def observation_fields(preview: bool, task_pose: bool) -> tuple[tuple[str, str, 
     return (*OBSERVATION_FIELDS, *(PREVIEW_OBSERVATION_FIELDS if preview else ()), *(POSE_OBSERVATION_FIELDS if task_pose else ()))
 
 
+# The raw observations of the benchmarks by length (each layout's is its own): the base env's 23 and
+# the family env's of each preview / task_pose choice (30, 37, 47, 54), as field names; and every
+# name of any of them, in first-seen order (what a training config may drop).
+OBSERVATION_LAYOUTS: dict[int, tuple[str, ...]] = {
+    len(fields): tuple(name for name, _, _ in fields)
+    for fields in (BASE_OBSERVATION_FIELDS, *(observation_fields(p, t) for p in (False, True) for t in (False, True)))
+}
+ALL_OBSERVATION_FIELD_NAMES: tuple[str, ...] = tuple(dict.fromkeys(n for names in OBSERVATION_LAYOUTS.values() for n in names))
+
+
 def pose_fields(task: Task) -> NDArray[np.float32]:
     """A task's :data:`POSE_OBSERVATION_FIELDS`: its reference pose's active joints (Degrees; the home pose for None) and its plane's tilt (Radians)."""
     pose = task.initial_qpos_deg if task.initial_qpos_deg is not None else HOME_QPOS_DEG
