@@ -120,3 +120,17 @@ def test_a_workspace_observation_states_its_task_and_the_features_drop_any_named
     with pytest.raises(NmGymError, match="got 41"):
         family_task_of_observation(np.zeros(41))
     env.close()
+
+
+def test_seed_medians_are_each_seed_s_median_over_tasks() -> None:
+    from nm_gym.train.experiment import seed_medians
+
+    scores = np.array([[0.5, 0.0, 0.6], [0.4, 0.2, 0.3]])  # 2 seeds x 3 tasks (a 0: over the cap)
+    kept = (scores > 0.0).astype(np.float64)
+    refs = [{"nm3": 0.25, "strongest": 0.5}, {"nm3": 0.2, "strongest": None}, {"nm3": 0.3, "strongest": 0.6}]
+    out = seed_medians(scores, kept, refs, reps=200)
+    np.testing.assert_allclose(out["over_nm3"]["per_seed"], [2.0, 1.0])  # medians of (2, 0, 2) and (1.6, 1, 1)
+    np.testing.assert_allclose(out["over_strongest"]["per_seed"], [1.0, 0.65])  # the task without a rule left out
+    assert out["over_strongest"]["n_tasks"] == 2
+    np.testing.assert_allclose(out["over_ceiling"]["per_seed"], [0.5, 0.3])
+    assert out["under_cap"] == {"per_seed": [2, 3], "median_seed": 2.5, "n_tasks": 3}

@@ -64,6 +64,7 @@ from nm_gym.benchmarks import (
     PATH_FAMILY_ID,
     WORKSPACE_ID,
     held_out_sets,
+    matched_torque_entry,
     reported_document,
 )
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
@@ -72,6 +73,7 @@ from nm_gym.evaluation import score_policy
 from nm_gym.outputs import check_output_dir, refuse_existing, write_results
 from nm_gym.rollout import rollout
 from nm_gym.score import normalized_score
+from nm_gym.tasks import Task
 from nm_gym.train.agent import AGENT_FILES, AGENTS_DIR, CONFIG_FILE, DEFAULT_FILE, RESULTS_FILE, load_agent
 from nm_gym.train.config import (
     CONFIG_CLASSES,
@@ -204,6 +206,19 @@ def candidates(run_dir: Path) -> list[tuple[int, Path]]:
     return sorted(out.items())
 
 
+def study_task_run(agent_dir: Path, env_id: str) -> dict[str, Any]:
+    """An agent's deterministic episode on the study's own task (``nm_gym/PA10MatchedTorque-v1``'s: the home pose, the
+    study's circle, CS-1's peak torque as the cap) pinned in the family ``env_id``, scored by that task's references."""
+    task = Task.from_dict(matched_torque_entry()["task"])
+    env = gym.make(env_id, task=task)
+    try:
+        m = rollout(env, load_agent(agent_dir).policy(), seed=0).metrics
+    finally:
+        env.close()
+    end = next((flag for flag in LIMIT_FLAGS if getattr(m, flag)), "completed")
+    return {"distance_m": m.distance_m, "peak_joint_torque_nm": m.peak_joint_torque_nm, "end": end, "score": m.score}
+
+
 def score_agent(agent_dir: Path, env_id: str, task_set: str | None, max_tasks: int = 0) -> dict[str, Any]:
     """The benchmark report (:meth:`nm_gym.evaluation.ScoreReport.to_dict`, tasks without their dicts) of an agent directory.
 
@@ -302,8 +317,10 @@ def run_seed(payload: Mapping[str, Any], seed: int) -> dict[str, Any]:
         chosen = curve[-1]  # the final model
         reported = score_agent(run_dir, config.env_id, None)
         selection = {"criterion": reported["score"], "rule": "the final model (nothing chosen)"}
+    study = study_task_run(out / chosen["agent"], config.env_id) if config.env_id == WORKSPACE_ID else None
     return {
         "seed": seed,
+        "study_task": study,
         "agent": chosen["agent"],
         "reported_timesteps": chosen["timesteps"],
         "steps": int(result.timesteps),
@@ -394,6 +411,31 @@ def statistics(rows: Sequence[Mapping[str, Any]], env_id: str, reps: int) -> dic
             out[name] = None  # a task whose reference has no score (not in this references file, or over the cap)
     if out["vs_strongest"] is not None:
         out["vs_strongest"]["rules"] = sorted({str(ref["strongest_rule"]) for ref in refs})
+    if scores.shape[1] > 1:
+        out["seed_medians"] = seed_medians(scores, kept, refs, reps)
+    return out
+
+
+def seed_medians(scores: np.ndarray, kept: np.ndarray, refs: Sequence[Mapping[str, Any]], reps: int) -> dict[str, Any]:
+    """Per seed, the median over tasks of the learned score over NM-3's, over the strongest rule's and itself (the
+    distance over the ceiling), and the tasks kept under the cap; each with its IQM over seeds and 95 % CI.
+
+    Scores are distances over the task's ceiling (0 for an episode over its cap or a limit), so a ratio of scores
+    is the ratio of distances of two runs that kept the cap. A task whose rule has no score is left out of that ratio.
+    """
+    out: dict[str, Any] = {"rule": "per seed the median over the reported tasks; IQM over seeds [95 % stratified-bootstrap CI]"}
+    for key, name in (("nm3", "over_nm3"), ("strongest", "over_strongest")):
+        columns = [i for i, ref in enumerate(refs) if ref[key] is not None and ref[key] > 0.0]
+        if not columns:
+            out[name] = None
+            continue
+        denominators = np.array([refs[i][key] for i in columns])
+        per_seed = np.median(scores[:, columns] / denominators[None, :], axis=1)
+        out[name] = {**interval(per_seed[:, None], "iqm", reps), "per_seed": per_seed.tolist(), "n_tasks": len(columns)}
+    per_seed = np.median(scores, axis=1)
+    out["over_ceiling"] = {**interval(per_seed[:, None], "iqm", reps), "per_seed": per_seed.tolist()}
+    under = kept.sum(axis=1)
+    out["under_cap"] = {"per_seed": under.astype(int).tolist(), "median_seed": float(np.median(under)), "n_tasks": int(kept.shape[1])}
     return out
 
 
