@@ -55,7 +55,7 @@ BENCHMARK_REFERENCES: dict[str, tuple[str, ...]] = {
     MATCHED_TORQUE_ID: ("matched_torque",),
     PATH_FAMILY_ID: ("validation", "test"),
     MATCHED_TORQUE_SERVO_ID: ("matched_torque_servo",),
-    WORKSPACE_ID: ("workspace_validation", "workspace_test"),
+    WORKSPACE_ID: ("workspace_validation", "workspace_test", "workspace_hidden"),
 }
 # The servo benchmark's physics: the velocity servos of the study's real-robot runs, the cap on the
 # drives' torque less gravity (the study's measured torque, and the kinematic cap's quantity).
@@ -119,7 +119,7 @@ def held_out_sets(env_id: str) -> tuple[str, str]:
     """
     if env_id not in FAMILY_IDS:
         raise NmGymError(f"{env_id!r} is not a task family {list(FAMILY_IDS)}: it has no held-out sets")
-    validation, test = BENCHMARK_REFERENCES[env_id]
+    validation, test = BENCHMARK_REFERENCES[env_id][:2]  # the workspace's hidden set is reported, never chosen on
     return validation, test
 
 

@@ -48,7 +48,9 @@ PATH_SHAPES: tuple[str, ...] = ("circle", "ellipse")
 # The held-out sets: the path family's (nm_gym/PA10PathFamily-v1), then the workspace family's
 # (nm_gym/PA10Workspace-v1), each a validation and a test set.
 FAMILY_TASK_SETS: tuple[str, ...] = ("validation", "test")
-WORKSPACE_TASK_SETS: tuple[str, ...] = ("workspace_validation", "workspace_test")
+# The workspace's third set, "hidden": 12 tasks of its distribution drawn by a seed fixed before its
+# agents were trained and used for nothing else (no choice, no tuning), on which they are reported too.
+WORKSPACE_TASK_SETS: tuple[str, ...] = ("workspace_validation", "workspace_test", "workspace_hidden")
 TASK_SETS: tuple[str, ...] = (*FAMILY_TASK_SETS, *WORKSPACE_TASK_SETS)
 # Format version of the task-set files (bump when a Task field changes meaning).
 TASK_SET_FORMAT = 1
@@ -462,12 +464,16 @@ TASK_SET_SEEDS: dict[str, int] = {
     "test": 31_121_962,
     "workspace_validation": 20_261_217,
     "workspace_test": 17_122_026,
+    "workspace_hidden": 23_001_217,
 }
+# The sets' sizes (the hidden set is half: its references cost ~1.5 core-minutes a task).
+TASK_SET_SIZES: dict[str, int] = {"workspace_hidden": 12}
 TASK_SET_DISTRIBUTIONS: dict[str, TaskDistribution] = {
     "validation": TaskDistribution(),
     "test": TaskDistribution(),
     "workspace_validation": WORKSPACE_DISTRIBUTION,
     "workspace_test": WORKSPACE_DISTRIBUTION,
+    "workspace_hidden": WORKSPACE_DISTRIBUTION,
 }
 TASK_SET_SIZE = 24
 # The largest set the command draws (a new task takes ~17 ms to validate).
@@ -548,7 +554,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     parser = argparse.ArgumentParser(prog="python -m nm_gym.tasks", description="Draw a held-out task set with its fixed seed.")
     parser.add_argument("--set", required=True, choices=TASK_SETS, dest="name")
-    parser.add_argument("--n", type=int, default=TASK_SET_SIZE, help=f"number of tasks (default {TASK_SET_SIZE}, at most {MAX_TASK_SET_SIZE})")
+    parser.add_argument("--n", type=int, default=None, help=f"number of tasks (default the set's: {TASK_SET_SIZE}, the hidden set's 12; at most {MAX_TASK_SET_SIZE})")
     which = parser.add_mutually_exclusive_group(required=True)
     which.add_argument("--out", default=None, help="the JSON file to write the drawn set to")
     which.add_argument("--stats", action="store_true", help="print the committed set's statistics instead of drawing")
@@ -563,6 +569,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             shown = value if not isinstance(value, tuple) else f"{value[0]:.6g} .. {value[1]:.6g}"
             print(f"{key:<20} {shown}")
         return 0
+    if args.n is None:
+        args.n = TASK_SET_SIZES.get(args.name, TASK_SET_SIZE)
     if not 1 <= args.n <= MAX_TASK_SET_SIZE:
         parser.error(f"--n must lie in [1, {MAX_TASK_SET_SIZE}], got {args.n}")
     try:

@@ -147,6 +147,9 @@ CASES: dict[str, list[tuple[list[str], str]]] = {
         (["--set", "matched_torque", "--env", "nm_gym/PA10MatchedTorque-v1", "--out", "{tmp}/t.json"], "was trained on"),
         (["--set", "matched_torque", "--env", "nm_gym/PA10MatchedTorqueServo-v1", "--out", "/proc/no/such.json"], "/proc/no/such.json"),
         (["--set", "matched_torque", "--env", "nm_gym/PA10MatchedTorqueServo-v1", "--reps", "0"], "--reps"),
+        (["--set", "family", "--env", nm_gym.PATH_FAMILY_ID, "--task-set", "test", "--out", "{tmp}/t.json"], "'test'"),
+        (["--set", "family", "--env", nm_gym.PATH_FAMILY_ID, "--task-set", "workspace_hidden", "--out", "{tmp}/t.json"], "workspace_hidden"),
+        (["--set", "matched_torque", "--env", "nm_gym/PA10MatchedTorqueServo-v1", "--task-set", "test", "--out", "{tmp}/t.json"], "--task-set"),
     ],
 }
 

@@ -297,7 +297,7 @@ def test_held_out_sets_are_the_seeded_draws_inside_the_distribution() -> None:
     loaded = {name: load_task_set(name) for name in TASK_SETS}
     for name, tasks in loaded.items():
         dist = TASK_SET_DISTRIBUTIONS[name]
-        assert len(tasks) >= 20
+        assert len(tasks) == tasks_module.TASK_SET_SIZES.get(name, tasks_module.TASK_SET_SIZE)
         assert all(dist.contains(t) for t in tasks)
         assert tasks == draw_task_set(len(tasks), TASK_SET_SEEDS[name], dist)
     keys = [{t.key() for t in tasks} for tasks in loaded.values()]

@@ -600,12 +600,27 @@ def format_summary(doc: Mapping[str, Any]) -> str:
         )
     lines.append("")
     for key, stat in doc["statistics"].items():
-        if isinstance(stat, dict):
+        if key == "seed_medians":
+            lines.append(format_seed_medians(stat))
+        elif isinstance(stat, dict):
             kind = "iqm" if "iqm" in stat else "mean"
             lines.append(f"{key}: {kind.upper()} {stat[kind]:.3f} [{stat['ci'][0]:.3f}, {stat['ci'][1]:.3f}]")
         elif stat is None:
             lines.append(f"{key}: not available (the references hold no score for every task)")
     lines.append(f"default seed {doc['default_seed']['seed']} ({doc['default_seed']['rule']})")
+    return "\n".join(lines)
+
+
+def format_seed_medians(medians: Mapping[str, Any]) -> str:
+    """The per-seed medians over tasks (:func:`seed_medians`), a line each."""
+    lines = []
+    for key, name in (("over_nm3", "median learned / NM-3"), ("over_strongest", "median learned / strongest rule"), ("over_ceiling", "median learned / ceiling")):
+        stat = medians.get(key)
+        if stat:
+            seeds = ", ".join(f"{v:.3f}" for v in stat["per_seed"])
+            lines.append(f"{name}: IQM {stat['iqm']:.3f} [{stat['ci'][0]:.3f}, {stat['ci'][1]:.3f}] (per seed {seeds})")
+    under = medians["under_cap"]
+    lines.append(f"tasks under the cap per seed: {under['per_seed']} of {under['n_tasks']} (median seed {under['median_seed']:g})")
     return "\n".join(lines)
 
 

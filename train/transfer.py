@@ -11,6 +11,12 @@ CIs, :func:`nm_gym.train.experiment.statistics`). The document goes to
 it (a row beside the target benchmark's own)::
 
     nm-gym transfer --set matched_torque --env nm_gym/PA10MatchedTorqueServo-v1
+
+On a task family ``--task-set`` runs a set on another of its own benchmark's reported sets
+instead (the workspace's hidden tasks: ``nm-gym transfer --set workspace --env
+nm_gym/PA10Workspace-v1 --task-set workspace_hidden``, into
+``transfer_PA10Workspace-v1_workspace_hidden.json``): the seeds' reported agents, chosen on
+the validation tasks as shipped, on tasks no choice saw.
 """
 
 from __future__ import annotations
@@ -21,13 +27,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from nm_gym.benchmarks import BENCHMARK_IDS, FAMILY_IDS
+from nm_gym.benchmarks import BENCHMARK_IDS, FAMILY_IDS, held_out_sets, reported_document
 from nm_gym.errors import NmGymError, int_argument
 from nm_gym.outputs import check_output_file, refuse_existing, results_unchanged, write_results
 from nm_gym.progress import progress_bar
 from nm_gym.train.agent import AGENTS_DIR
 from nm_gym.train.config import read_json_file
-from nm_gym.train.experiment import DEFAULT_REPS, RESULTS_DIGITS, score_agent, statistics
+from nm_gym.train.experiment import DEFAULT_REPS, RESULTS_DIGITS, format_seed_medians, score_agent, statistics
 from nm_gym.train.sensitivity import shipped_sets
 
 TRANSFER_FORMAT = 1
@@ -35,17 +41,27 @@ TRANSFER_KIND = "nm-gym transfer"
 TRANSFER_PREFIX = "transfer_"
 
 
-def transfer_file(set_name: str, env_id: str, agents_dir: Path = AGENTS_DIR) -> Path:
-    """Where a set's transfer to ``env_id`` ships: ``agents_dir/NAME/transfer_<the id's name>.json``."""
-    return agents_dir / set_name / f"{TRANSFER_PREFIX}{env_id.split('/')[-1]}.json"
+def transfer_file(set_name: str, env_id: str, agents_dir: Path = AGENTS_DIR, task_set: str | None = None) -> Path:
+    """Where a set's transfer to ``env_id`` ships: ``agents_dir/NAME/transfer_<the id's name>[_<task set>].json``."""
+    suffix = "" if task_set is None else f"_{task_set}"
+    return agents_dir / set_name / f"{TRANSFER_PREFIX}{env_id.split('/')[-1]}{suffix}.json"
 
 
-def transfer(set_name: str, env_id: str, reps: int = DEFAULT_REPS, agents_dir: Path = AGENTS_DIR, *, progress: bool = True) -> dict[str, Any]:
-    """Every seed of a shipped set on ``env_id``, unchanged: the rows and their statistics (JSON-ready).
+def transfer(
+    set_name: str,
+    env_id: str,
+    reps: int = DEFAULT_REPS,
+    agents_dir: Path = AGENTS_DIR,
+    *,
+    task_set: str | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Every seed of a shipped set on ``env_id`` (a family's: on its ``task_set``), unchanged: the rows and their statistics (JSON-ready).
 
     Raises:
-        NmGymError: an unknown set or id, the set's own id, or the family (whose observation
-            differs from the one-task benchmarks').
+        NmGymError: an unknown set or id, the set's own id (without a task set), a family
+            (whose observation differs from the one-task benchmarks'), or a task set that is
+            not another reported set of the set's own family.
     """
     sets = shipped_sets(agents_dir)
     if set_name not in sets:
@@ -53,19 +69,26 @@ def transfer(set_name: str, env_id: str, reps: int = DEFAULT_REPS, agents_dir: P
     source = sets[set_name]
     if env_id not in BENCHMARK_IDS:
         raise NmGymError(f"--env must be a benchmark id {list(BENCHMARK_IDS)}, got {env_id!r}")
-    if env_id == source["env_id"]:
+    if task_set is not None:
+        if env_id != source["env_id"] or env_id not in FAMILY_IDS:
+            raise NmGymError(f"--task-set runs a family's set on another of its own sets: {set_name!r} was trained on {source['env_id']}, got --env {env_id}")
+        reported_document(env_id, task_set)  # one of the id's sets, or the refusal naming them
+        own = {str(r.get("task_set")) for r in source["rows"]}
+        if task_set in own or task_set in held_out_sets(env_id):
+            raise NmGymError(f"--task-set {task_set!r} is one the set was chosen or reported on; give another of {env_id}'s sets")
+    elif env_id == source["env_id"]:
         raise NmGymError(f"the set {set_name!r} was trained on {env_id}: its own results say how it does there")
-    if env_id in FAMILY_IDS or source["env_id"] in FAMILY_IDS:
+    elif env_id in FAMILY_IDS or source["env_id"] in FAMILY_IDS:
         raise NmGymError(f"a transfer runs between one-task benchmarks (the family's observation differs), got {source['env_id']} -> {env_id}")
     rows = []
     with progress_bar(total=len(source["rows"]), desc=f"{set_name} on {env_id}", unit="seed", enabled=progress) as bar:
         for row in source["rows"]:
-            report = score_agent(agents_dir / set_name / str(row["agent"]), env_id, None)
+            report = score_agent(agents_dir / set_name / str(row["agent"]), env_id, task_set)
             rows.append(
                 {
                     "seed": int(row["seed"]),
                     "agent": str(row["agent"]),
-                    "task_set": None,
+                    "task_set": task_set,
                     "score": report["score"],
                     "mean_distance_m": report["mean_distance_m"],
                     "under_cap": report["under_cap"],
@@ -81,8 +104,11 @@ def transfer(set_name: str, env_id: str, reps: int = DEFAULT_REPS, agents_dir: P
         "trained_on": source["env_id"],
         "set": set_name,
         "algo": source["algo"],
-        "command": f"nm-gym transfer --set {set_name} --env {env_id}",
-        "protocol": "each seed's shipped agent, unchanged, on the benchmark's deterministic episode (nothing chosen, nothing trained)",
+        "command": f"nm-gym transfer --set {set_name} --env {env_id}" + ("" if task_set is None else f" --task-set {task_set}"),
+        "task_set": task_set,
+        "protocol": "each seed's shipped agent, unchanged, on the benchmark's deterministic episode (nothing chosen, nothing trained)"
+        if task_set is None
+        else f"each seed's shipped agent (chosen on {held_out_sets(env_id)[0]} as shipped), unchanged, on every task of {task_set} (nothing chosen, nothing trained)",
         "rows": rows,
         "statistics": statistics(rows, env_id, reps),
     }
@@ -96,7 +122,7 @@ def shipped_transfers(env_id: str, agents_dir: Path = AGENTS_DIR) -> dict[str, d
     """
     out = {}
     for name in sorted(shipped_sets(agents_dir)):
-        path = transfer_file(name, env_id, agents_dir)
+        path = transfer_file(name, env_id, agents_dir)  # to another benchmark's one task (a family's other sets: not its table's)
         if not path.is_file():
             continue
         doc = read_json_file(path, "transfer results")
@@ -112,11 +138,14 @@ def format_summary(doc: dict[str, Any]) -> str:
     for r in doc["rows"]:
         lines.append(f"  seed {r['seed']}: score {r['score']:.3f}, {r['under_cap']}/{r['n_tasks']} under the cap, distance {r['mean_distance_m']:.3f} m")
     s = doc["statistics"]
-    for key in ("score", "mean_distance_m", "under_cap_share", "vs_strongest"):
+    for key in ("score", "mean_distance_m", "under_cap_share", "vs_strongest", "vs_nm3"):
         stat = s.get(key)
         if isinstance(stat, dict):
             kind = "iqm" if "iqm" in stat else "mean"
             lines.append(f"{key}: {kind.upper()} {stat[kind]:.3f} [{stat['ci'][0]:.3f}, {stat['ci'][1]:.3f}]")
+    medians = s.get("seed_medians")
+    if medians:
+        lines.append(format_seed_medians(medians))
     return "\n".join(lines)
 
 
@@ -125,15 +154,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="nm-gym transfer", description=__doc__.splitlines()[0])
     parser.add_argument("--set", required=True, help="a shipped agent set (train/agents/NAME)")
     parser.add_argument("--env", required=True, choices=BENCHMARK_IDS, help="the benchmark to run it on")
-    parser.add_argument("--out", default="", help="the results file (default train/agents/NAME/transfer_<ID>.json)")
+    parser.add_argument("--task-set", default=None, help="a family set's other reported task set (the workspace's workspace_hidden)")
+    parser.add_argument("--out", default="", help="the results file (default train/agents/NAME/transfer_<ID>[_<TASK SET>].json)")
     parser.add_argument("--reps", type=int_argument("--reps", 100, 1_000_000), default=DEFAULT_REPS, help="rliable's bootstrap replications")
     parser.add_argument("--force", action="store_true", help="replace an existing results file whose results differ")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     try:
-        out = Path(args.out) if args.out else transfer_file(args.set, args.env)
+        out = Path(args.out) if args.out else transfer_file(args.set, args.env, task_set=args.task_set)
         check_output_file("--out", str(out))
-        doc = transfer(args.set, args.env, args.reps, progress=not args.no_progress)
+        doc = transfer(args.set, args.env, args.reps, task_set=args.task_set, progress=not args.no_progress)
         if out.exists() and not results_unchanged(out, doc, RESULTS_DIGITS):
             refuse_existing("--out", out, args.force)
     except NmGymError as exc:

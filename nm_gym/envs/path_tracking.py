@@ -636,11 +636,12 @@ if __name__ == "__main__":
 def workspace_kwargs(kwargs: Mapping[str, Any]) -> dict[str, Any]:
     """``nm_gym/PA10Workspace-v1``'s family env arguments of a caller's: the workspace distribution
     unless a ``task``, a ``task_set`` or another ``distribution`` is given, its own held-out
-    sets for ``task_set="validation"`` or ``"test"`` (``"workspace_validation"``, ``"workspace_test"``),
+    sets for ``task_set="validation"``, ``"test"`` or ``"hidden"`` (``"workspace_validation"``,
+    ``"workspace_test"``, ``"workspace_hidden"``),
     and the 54-field observation (``preview`` and ``task_pose`` True unless given).
     """
     out = dict(kwargs)
-    aliases = dict(zip(("validation", "test"), WORKSPACE_TASK_SETS))
+    aliases = dict(zip(("validation", "test", "hidden"), WORKSPACE_TASK_SETS))
     if out.get("task_set") in aliases:
         out["task_set"] = aliases[out["task_set"]]
     if out.get("task_set") is None and out.get("task") is None and out.get("distribution") is None:
