@@ -216,15 +216,21 @@ PART_SETTINGS: dict[str, tuple[str, ...]] = {
 PARTS: tuple[str, ...] = tuple(PART_SETTINGS)
 # The parts that depend on p* (nm_p_star is the power law at it; the power law and the search start from it).
 P_STAR_PARTS = frozenset({"nm_p_star", "power_law", "search"})
+# The parts that run natural motion or its power laws (their direction follows the start's branch).
+RULE_PARTS = frozenset({"nm3", "nm_p_star", "power_law", "search"})
 
 
-def part_key(part: str, settings: ReferenceSettings, p_star: float | None) -> dict[str, Any]:
-    """What a cached ``part`` must have been computed with to be reused: its settings, version and p*."""
+def part_key(part: str, settings: ReferenceSettings, p_star: float | None, task: Task | None = None) -> dict[str, Any]:
+    """What a cached ``part`` must have been computed with to be reused: its settings, version and p*, and for
+    a rule of a task that starts with det J < 0 the direction its natural motion takes (the rules before
+    they took the start's branch, :mod:`nm_gym.policies`, stood still there; the cache holds those as failures)."""
     values = settings.to_dict()
     key: dict[str, Any] = {name: values[name] for name in PART_SETTINGS[part]}
     key["version"] = PART_VERSIONS[part]
     if part in P_STAR_PARTS:
         key["p_star"] = p_star
+    if part in RULE_PARTS and task is not None and task.start_det_sign < 0.0:
+        key["direction"] = -1.0
     return key
 
 
@@ -700,7 +706,7 @@ def compute_parts(
     def cached(job: Job) -> dict[str, dict[str, Any]] | None:
         out = {}
         for part in job.parts:
-            hit = cache.get(job.task, part, part_key(part, settings, state["p_star"]))
+            hit = cache.get(job.task, part, part_key(part, settings, state["p_star"], job.task))
             if hit is None:
                 return None
             out[part] = hit
@@ -710,7 +716,7 @@ def compute_parts(
         results[job.task.key()].update(parts)
         if store:
             for part, result in parts.items():
-                cache.put(job.task, part, part_key(part, settings, state["p_star"]), result)
+                cache.put(job.task, part, part_key(part, settings, state["p_star"], job.task), result)
             cache.save()
         if job.kind == "rules" and job.is_study:
             entry = parts["power_law"]["entry"]

@@ -56,7 +56,7 @@ from nm_gym.errors import NmGymError
 from nm_gym.outputs import check_output_file, refuse_existing, write_results
 from nm_gym.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower, PhaseModulatedNMPower
 from nm_gym.rollout import EpisodeMetrics, Policy, rollout
-from nm_gym.tasks import TASK_SETS
+from nm_gym.tasks import TASK_SETS, Task
 from nm_gym.vector import default_accelerator, sub_env_info
 
 SCRIPTED_POLICIES: tuple[str, ...] = ("cs", "nm3", "nm-p*", "power-law", "search")
@@ -180,11 +180,13 @@ def reference_policy(name: str, entry: dict[str, Any], env: gym.Env) -> Policy:
     run = entry.get(key)
     if not run:
         raise NmGymError(f"the references of task {entry['task']} have no {name!r} rule")
+    # The task's own start branch (a family env may hold another task while the batch's policies are built).
+    direction = Task.from_dict(entry["task"]).start_det_sign
     if name == "nm3":
-        return NaturalMotion.from_env(env, run["b"])
+        return NaturalMotion.from_env(env, run["b"], direction)
     if name == "search":
-        return PhaseModulatedNMPower.from_env(env, run["k"], run["p"], run["a"], run["b"])
-    return NaturalMotionPower.from_env(env, run["k"], run["p"])
+        return PhaseModulatedNMPower.from_env(env, run["k"], run["p"], run["a"], run["b"], direction)
+    return NaturalMotionPower.from_env(env, run["k"], run["p"], direction)
 
 
 def _end(metrics: EpisodeMetrics) -> str:

@@ -7,10 +7,17 @@ observation fields, which the task family's 30-field observation starts with, so
 policy runs on every registered id:
 
 * :class:`ConstantSpeed` (CS): ``qdot* = c`` constant.
-* :class:`NaturalMotion` (NM, Nenchev 2007): ``qdot* = b det J`` (study eq. 8), with
+* :class:`NaturalMotion` (NM, Nenchev 2007): ``qdot* = s b det J`` (study eq. 8), with
   det J read from the observation (``det_j_scaled * DET_J_SCALE_M3``, in m^3).
-* :class:`NaturalMotionPower` (NM-p, ours): ``qdot* = k sgn(det J) |det J|^(1-p)``, the
+* :class:`NaturalMotionPower` (NM-p, ours): ``qdot* = s k sgn(det J) |det J|^(1-p)``, the
   power-law family between NM (``p = 0``, ``b = k``) and CS (``p = 1``, rate ``k``).
+
+``s`` (``direction``, +1 or -1) is the sign of det J at the episode's start: the branch the
+arm starts on. Nenchev's natural motion moves along the null space of the augmented
+Jacobian in either sense; ``s`` picks the one that moves the tip forward along the path. On
+the study's pose det J > 0 (``s = 1``, the study's equations as written); an arm that starts
+with the wrist on its other side has det J < 0 along the whole path and needs ``s = -1``.
+``from_env`` reads ``s`` from the env's nominal start (``env.unwrapped.start_det_sign``).
 * :class:`PhaseModulatedNMPower` (ours, for the black-box search of
   :mod:`nm_gym.baselines.search`): NM-p times ``exp(sum_j a_j cos(j q*) + b_j sin(j q*))``.
 
@@ -32,6 +39,18 @@ from nm_gym.params import EnvParams, rates_to_actions
 _DEFAULTS = EnvParams()  # the env's default action mapping
 _OBS_DIM = len(OBSERVATION_FIELDS)
 _DET_J_INDEX = OBS_INDEX["det_j_scaled"]
+
+
+def _direction(direction: object) -> float:
+    """``direction`` as +1.0 or -1.0 (the sign of det J on the start's branch), else :class:`NmGymError`."""
+    if isinstance(direction, bool) or direction not in (1.0, -1.0):
+        raise NmGymError(f"direction must be 1 or -1 (the sign of det J at the start), got {direction!r}")
+    return float(direction)  # type: ignore[arg-type]
+
+
+def _direction_of(env: Any) -> float:
+    """The sign of det J at ``env``'s nominal start (``start_det_sign``; 1 where the env has none)."""
+    return float(getattr(getattr(env, "unwrapped", env), "start_det_sign", 1.0))
 
 
 class _ScriptedPolicy:
@@ -173,17 +192,20 @@ class NaturalMotion(_ScriptedPolicy):
         b: float,
         max_path_rate: float = _DEFAULTS.max_path_rate,
         signed_rate: bool = _DEFAULTS.signed_rate,
+        direction: float = 1.0,
     ) -> None:
         super().__init__(max_path_rate, signed_rate)
         gain = check_finite("b", b)
         if gain < 0.0 and not self.signed_rate:
             raise NmGymError(f"b must be >= 0 when signed_rate=False (no backward motion), got {b!r}")
         self.b = gain
+        self.direction = _direction(direction)
+        self._signed_b = gain * self.direction  # b itself on the study's branch (times 1.0: exact)
 
     @classmethod
-    def from_env(cls, env: Any, b: float) -> NaturalMotion:
-        """An NM policy with ``env``'s action mapping (``env`` may be wrapped)."""
-        return cls(b, **cls._mapping_of(env))
+    def from_env(cls, env: Any, b: float, direction: float | None = None) -> NaturalMotion:
+        """An NM policy with ``env``'s action mapping and start branch (``env`` may be wrapped; ``direction`` given: that branch)."""
+        return cls(b, **cls._mapping_of(env), direction=_direction_of(env) if direction is None else direction)
 
     @staticmethod
     def det_j_m3(observation: ArrayLike) -> NDArray[np.float64]:
@@ -192,10 +214,10 @@ class NaturalMotion(_ScriptedPolicy):
         return obs[:, _DET_J_INDEX] * DET_J_SCALE_M3
 
     def commanded_rate(self, observation: ArrayLike) -> NDArray[np.float64]:
-        return self.b * self.det_j_m3(observation)  # eq. (8)
+        return self._signed_b * self.det_j_m3(observation)  # eq. (8), on the start's branch
 
     def __repr__(self) -> str:
-        return f"NaturalMotion(b={self.b!r}, max_path_rate={self.max_path_rate!r}, signed_rate={self.signed_rate!r})"
+        return f"NaturalMotion(b={self.b!r}, max_path_rate={self.max_path_rate!r}, signed_rate={self.signed_rate!r}, direction={self.direction!r})"
 
 
 class NaturalMotionPower(_ScriptedPolicy):
@@ -223,6 +245,7 @@ class NaturalMotionPower(_ScriptedPolicy):
         p: float,
         max_path_rate: float = _DEFAULTS.max_path_rate,
         signed_rate: bool = _DEFAULTS.signed_rate,
+        direction: float = 1.0,
     ) -> None:
         super().__init__(max_path_rate, signed_rate)
         gain, power = check_finite("k", k), check_finite("p", p)
@@ -231,20 +254,22 @@ class NaturalMotionPower(_ScriptedPolicy):
         if gain < 0.0 and not self.signed_rate:
             raise NmGymError(f"k must be >= 0 when signed_rate=False (no backward motion), got {k!r}")
         self.k, self.p = gain, power
+        self.direction = _direction(direction)
+        self._signed_k = gain * self.direction  # k itself on the study's branch (times 1.0: exact)
 
     @classmethod
-    def from_env(cls, env: Any, k: float, p: float) -> NaturalMotionPower:
-        """An NM-p policy with ``env``'s action mapping (``env`` may be wrapped)."""
-        return cls(k, p, **cls._mapping_of(env))
+    def from_env(cls, env: Any, k: float, p: float, direction: float | None = None) -> NaturalMotionPower:
+        """An NM-p policy with ``env``'s action mapping and start branch (``env`` may be wrapped; ``direction`` given: that branch)."""
+        return cls(k, p, **cls._mapping_of(env), direction=_direction_of(env) if direction is None else direction)
 
     def commanded_rate(self, observation: ArrayLike) -> NDArray[np.float64]:
         det_j = NaturalMotion.det_j_m3(observation)
-        return self.k * np.sign(det_j) * np.abs(det_j) ** (1.0 - self.p)
+        return self._signed_k * np.sign(det_j) * np.abs(det_j) ** (1.0 - self.p)
 
     def __repr__(self) -> str:
         return (
             f"NaturalMotionPower(k={self.k!r}, p={self.p!r}, max_path_rate={self.max_path_rate!r}, "
-            f"signed_rate={self.signed_rate!r})"
+            f"signed_rate={self.signed_rate!r}, direction={self.direction!r})"
         )
 
 
@@ -291,17 +316,20 @@ class PhaseModulatedNMPower(NaturalMotionPower):
         b: ArrayLike = (),
         max_path_rate: float = _DEFAULTS.max_path_rate,
         signed_rate: bool = _DEFAULTS.signed_rate,
+        direction: float = 1.0,
     ) -> None:
-        super().__init__(k, p, max_path_rate, signed_rate)
+        super().__init__(k, p, max_path_rate, signed_rate, direction)
         ca, cb = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
         if ca.ndim != 1 or ca.shape != cb.shape or not (np.all(np.isfinite(ca)) and np.all(np.isfinite(cb))):
             raise NmGymError(f"a and b must be finite 1-D sequences of one length, got a={a!r}, b={b!r}")
         self.a, self.b = ca, cb
 
     @classmethod
-    def from_env(cls, env: Any, k: float, p: float, a: ArrayLike = (), b: ArrayLike = ()) -> PhaseModulatedNMPower:  # type: ignore[override]
-        """A phase-modulated NM-p policy with ``env``'s action mapping (``env`` may be wrapped)."""
-        return cls(k, p, a, b, **cls._mapping_of(env))
+    def from_env(  # type: ignore[override]
+        cls, env: Any, k: float, p: float, a: ArrayLike = (), b: ArrayLike = (), direction: float | None = None
+    ) -> PhaseModulatedNMPower:
+        """A phase-modulated NM-p policy with ``env``'s action mapping and start branch (``env`` may be wrapped; ``direction`` given: that branch)."""
+        return cls(k, p, a, b, **cls._mapping_of(env), direction=_direction_of(env) if direction is None else direction)
 
     def commanded_rate(self, observation: ArrayLike) -> NDArray[np.float64]:
         obs = np.asarray(observation, dtype=np.float64).reshape(-1, _OBS_DIM)
@@ -313,5 +341,5 @@ class PhaseModulatedNMPower(NaturalMotionPower):
     def __repr__(self) -> str:
         return (
             f"PhaseModulatedNMPower(k={self.k!r}, p={self.p!r}, a={self.a.tolist()!r}, b={self.b.tolist()!r}, "
-            f"max_path_rate={self.max_path_rate!r}, signed_rate={self.signed_rate!r})"
+            f"max_path_rate={self.max_path_rate!r}, signed_rate={self.signed_rate!r}, direction={self.direction!r})"
         )

@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from nm_gym.envs.circle_tracking import check_geometry, geometry_path
+from nm_gym.envs.circle_tracking import check_geometry, geometry_path, start_det_sign
 from nm_gym.errors import NmGymError, check_finite, check_positive
 from nm_gym.model import ACTIVE_JOINT_NAMES, HOME_QPOS_DEG
 from nm_gym.outputs import atomic_write_text, check_output_file, refuse_existing
@@ -206,6 +206,11 @@ class Task:
         return self.radius_m, self.radius_m * self.ellipse_ratio
 
     # -- JSON -----------------------------------------------------------------------------------
+    @property
+    def start_det_sign(self) -> float:
+        """The sign of det J at the task's start (+1.0 or -1.0): the branch its arm starts on (:mod:`nm_gym.policies`)."""
+        return start_det_sign(EnvParams.from_kwargs(self.env_kwargs()))
+
     @property
     def path_centre_m(self) -> tuple[float, float, float]:
         """The path's centre in the base frame (Metres), from the pose's kinematics (the env's path)."""

@@ -396,11 +396,14 @@ class ResidualLaw:
         rows = np.flatnonzero(starts)
         self.log_gain[rows] = 0.0
         self.command_rad_s[rows] = 0.0
+        # The start's branch: det J's sign at the episode's first observation (kept along a path off P;
+        # nm_gym.policies), 1.0 on the study's pose, so the gain there is fraction x k exactly.
+        direction = np.where(obs[rows, _DET_J] < 0.0, -1.0, 1.0)
         if self.k is not None:
-            self.gain[rows] = self.fraction * self.k
+            self.gain[rows] = self.fraction * self.k * direction
         elif self.task_of_observation is not None:  # __init__ ensures one of the two
-            for i in rows:
-                self.gain[i] = self.fraction * task_nm_power_gain(self.task_of_observation(obs[i]), self.p)
+            for i, s in zip(rows, direction):
+                self.gain[i] = self.fraction * task_nm_power_gain(self.task_of_observation(obs[i]), self.p) * s
 
     def target_log_gain(self, actions: ArrayLike) -> NDArray[np.float64]:
         """The targets of ``l`` of actions in [-1, 1], element by element (``a log_gain_max`` for ``a >= 0``, else ``|a| log_gain_min``)."""

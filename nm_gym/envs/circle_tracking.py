@@ -587,6 +587,15 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         return path, q_start, det_sign
 
     @property
+    def start_det_sign(self) -> float:
+        """The sign of det J at the nominal start (+1.0 or -1.0): the branch the arm starts on.
+
+        det J keeps it along a path that stays off P, so natural motion moves the tip forward
+        with ``qdot* = start_det_sign b det J`` (:mod:`nm_gym.policies`). +1 at the study's pose.
+        """
+        return self._det_sign0
+
+    @property
     def start_qpos_rad(self) -> NDArray[np.float64]:
         """The nominal start pose (6,), active joints S1 S2 E1 E2 W1 W2 (Radians), at ``q* = start_phase_rad``.
 
@@ -956,3 +965,10 @@ def geometry_path(params: EnvParams) -> EllipsePath:
     if geometry is None:  # evicted meanwhile (a full cache): the checker env holds it now
         return _checker[0].path
     return geometry[0]
+
+
+def start_det_sign(params: EnvParams) -> float:
+    """The sign of det J at the nominal start of an env of ``params`` (+1.0 or -1.0), after :func:`check_geometry` (cached)."""
+    check_geometry(params)
+    geometry = _geometry_cache.get(_geometry_key(params))
+    return float(geometry[2]) if geometry is not None else _checker[0].start_det_sign

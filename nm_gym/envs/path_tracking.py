@@ -456,6 +456,11 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         return self.base_env.params
 
     @property
+    def start_det_sign(self) -> float:
+        """The sign of det J at the current task's nominal start (its base env's)."""
+        return self.base_env.start_det_sign
+
+    @property
     def next_task_index(self) -> int:
         """With a ``task_set``: the index of the task the next reset without options takes."""
         return self._next_index

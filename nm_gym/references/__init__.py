@@ -4,8 +4,10 @@ One JSON document per set: ``matched_torque.json`` (the study's task under CS-1'
 torque, ``nm_gym/PA10MatchedTorque-v1``), ``validation.json`` and ``test.json`` (the
 held-out tasks of ``nm_gym/PA10PathFamily-v1``, ``nm_gym/tasks/``) and
 ``matched_torque_servo.json`` (the study's task simulated under velocity servos, at CS-1's
-peak gravity-removed torque there, ``nm_gym/PA10MatchedTorqueServo-v1``). They are written by
-``nm-gym references`` (``--servo`` for the last) (``nm_gym.baselines.references``, which needs the ``baselines``
+peak gravity-removed torque there, ``nm_gym/PA10MatchedTorqueServo-v1``), and
+``workspace_validation.json`` and ``workspace_test.json`` (the held-out tasks of
+``nm_gym/PA10Workspace-v1``). They are written by
+``nm-gym references`` (``--servo`` for the servo document, ``--workspace`` for the workspace's) (``nm_gym.baselines.references``, which needs the ``baselines``
 extra) and read here with the standard library only, so registering the benchmark ids
 costs no simulation. A document::
 
@@ -37,7 +39,15 @@ from typing import Any
 
 from nm_gym.errors import NmGymError
 
-REFERENCE_SETS: tuple[str, ...] = ("matched_torque", "validation", "test", "matched_torque_servo")
+REFERENCE_SETS: tuple[str, ...] = (
+    "matched_torque",
+    "validation",
+    "test",
+    "matched_torque_servo",
+    "workspace_validation",
+    "workspace_test",
+    "workspace_hidden",
+)
 REFERENCES_FORMAT = 1
 # The runs every entry holds (the baselines a learned profile is measured against).
 ENTRY_RUNS: tuple[str, ...] = ("cs", "nm3", "nm_p_star", "power_law", "search", "ceiling")
