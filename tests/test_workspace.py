@@ -134,3 +134,23 @@ def test_seed_medians_are_each_seed_s_median_over_tasks() -> None:
     assert out["over_strongest"]["n_tasks"] == 2
     np.testing.assert_allclose(out["over_ceiling"]["per_seed"], [0.5, 0.3])
     assert out["under_cap"] == {"per_seed": [2, 3], "median_seed": 2.5, "n_tasks": 3}
+
+
+def test_natural_motion_moves_forward_on_either_branch_and_the_study_s_branch_is_as_written() -> None:
+    from nm_gym.envs.circle_tracking import OBS_INDEX, PA10CircleTrackingEnv
+    from nm_gym.policies import NaturalMotion, NaturalMotionPower
+
+    negative = next(t for t in load_task_set("workspace_test") if t.start_det_sign < 0.0)
+    env = PA10CircleTrackingEnv(**negative.env_kwargs())
+    obs, _ = env.reset()
+    assert obs[OBS_INDEX["det_j_scaled"]] < 0.0 and env.start_det_sign == -1.0  # the wrist's other side: det J < 0
+    for policy in (NaturalMotion.from_env(env, 5.0), NaturalMotionPower.from_env(env, 2.0, 0.4)):
+        assert policy.direction == -1.0 and policy.commanded_rate(obs[None, :])[0] > 0.0
+    study = PA10CircleTrackingEnv()
+    obs, _ = study.reset()
+    nm = NaturalMotion.from_env(study, 7.76)
+    assert nm.direction == 1.0 and nm.commanded_rate(obs[None, :])[0] == 7.76 * NaturalMotion.det_j_m3(obs[None, :])[0]
+    with pytest.raises(NmGymError, match="direction"):
+        NaturalMotion(1.0, direction=0.5)
+    env.close()
+    study.close()

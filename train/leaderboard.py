@@ -59,7 +59,7 @@ EXPECTED_SETS: dict[str, tuple[str, str]] = {
         "matched_torque_servo",
         f"nm-gym experiment --algo ars --seeds 32-39 --config '{{\"env_id\": \"{MATCHED_TORQUE_SERVO_ID}\", \"total_timesteps\": 400000}}' --ship matched_torque_servo",
     ),
-    WORKSPACE_ID: ("workspace", f"nm-gym experiment --algo ppo --seeds 40-47 --config '{{\"env_id\": \"{WORKSPACE_ID}\"}}' --ship workspace"),
+    WORKSPACE_ID: ("workspace", "nm-gym experiment --algo ppo --seeds 40-47 --config @train/recipes/workspace.json --ship workspace"),
 }
 # Where the leaderboard's sensitivity file ships (as the message names it, the same on every machine).
 SHIPPED_SENSITIVITY = "train/agents/sensitivity.json"
