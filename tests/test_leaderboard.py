@@ -30,7 +30,7 @@ def test_it_prints_both_tables_from_the_shipped_data(capsys: pytest.CaptureFixtu
             assert f"train/agents/{name})" in out
         else:  # until the lead runs the protocols: the table says so
             assert f"no shipped train/agents/{name}/results.json; `{command}` creates it" in out
-    assert "Resolution:" in out and out.count("| time-optimal ceiling") == 2
+    assert "Resolution:" in out and out.count("| time-optimal ceiling") == 3  # the kinematic ids (the servo id's is a fitted plan)
     assert board.leaderboard() == out  # the same text every time: computed from JSON, formatted the same way
 
 
