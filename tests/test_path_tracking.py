@@ -277,7 +277,7 @@ def test_the_preview_fields_are_named_and_indexed_after_the_thirty() -> None:
     assert np.all(np.isfinite(high)) and np.all(high[30:] == [b for _, _, b in PREVIEW_OBSERVATION_FIELDS])
     np.testing.assert_array_equal(high[:30], PA10PathTrackingEnv(task=NEAR_P).observation_space.high)
     plain = PA10PathTrackingEnv(task=NEAR_P, preview=False)
-    assert plain.obs_index is OBS_INDEX and plain.observation_space.shape == (30,)
+    assert plain.obs_index == OBS_INDEX and plain.observation_space.shape == (30,)
 
 
 def test_spec_sheet_table_of_the_preview_matches_the_fields() -> None:

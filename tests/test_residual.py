@@ -176,7 +176,10 @@ def test_the_batch_law_is_the_scalar_law_bit_for_bit_and_a_row_does_not_depend_o
     obs = rng.normal(size=(16, 23)).astype(np.float32)
     law.reset(obs)
     one.reset(obs[5:6])
-    states = [[0.0, 0.95 * 4.0] for _ in range(16)]
+    # The gain takes the start's branch: the sign of det J at each row's first observation.
+    branch = lambda row: -1.0 if row[OBS_INDEX["det_j_scaled"]] < 0.0 else 1.0  # noqa: E731
+    states = [[0.0, 0.95 * 4.0 * branch(obs[i])] for i in range(16)]
+    assert {s[1] > 0.0 for s in states} == {True, False}  # both branches in the batch
     for t in range(600):
         obs = rng.normal(size=(16, 23)).astype(np.float32)
         actions = rng.uniform(-1.5, 1.5, (16, 1))
@@ -184,7 +187,7 @@ def test_the_batch_law_is_the_scalar_law_bit_for_bit_and_a_row_does_not_depend_o
             starts = rng.random(16) < 0.4
             law.reset(obs, starts)
             for i in np.flatnonzero(starts):
-                states[i][0] = 0.0
+                states[i][0], states[i][1] = 0.0, 0.95 * 4.0 * branch(obs[i])
             if starts[5]:
                 one.reset(obs[5:6])
         out = law.act(obs, actions)
