@@ -39,7 +39,9 @@ of the first kind and its inverse, the Jacobi amplitude (:func:`sample_offsets`)
 interpolation errs about equally, relatively, along the lap.
 
 The table is one lap only if the joint poses are periodic: after one lap the continuation
-must be back at the start pose (within :data:`PERIODIC_TOL_RAD`), which every task tried
+must be back at the start pose, each joint modulo a whole turn (a joint of more than 360
+degrees' range, E2 or W2, can come back a turn on: the Jacobian, and every tabulated
+quantity, is that of the same pose) (within :data:`PERIODIC_TOL_RAD`), which every task tried
 that keeps away from P is (its lap does not wind around P, so no joint turns a full turn).
 A path through P (closest approach 0) is not: det J changes sign at P, where the start's
 branch ends; :func:`build_table` refuses it with :class:`~nm_gym.errors.NmGymError`, as it
@@ -276,7 +278,10 @@ def build_table(
     except (NmGymError, UnreachablePathError):
         q, jac, q_end = _continued_poses(kin, path, q0, np.array(q_star))
     # Where the continuation ends after the lap (the samples' Newton solutions are IK's, whatever the branch did).
-    moved = float(np.max(np.abs(q_end - q0)))
+    # A joint may come back a whole turn on (E2, W2 turn past 360 degrees): the same pose, the same
+    # Jacobian and demands, so the lap's quantities repeat; the difference is taken modulo 2 pi.
+    turns = np.remainder(q_end - q0 + math.pi, 2.0 * math.pi) - math.pi
+    moved = float(np.max(np.abs(turns)))
     if not moved <= PERIODIC_TOL_RAD:
         raise NmGymError(
             f"the joint poses are not periodic: after one lap they are {moved:.3g} rad from the start pose "
