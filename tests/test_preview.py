@@ -212,3 +212,22 @@ def test_the_plain_float_lookup_is_at_to_the_bit(tables) -> None:
         floats = table.at_floats(float(q), deltas)
         assert all(type(x) is float for x in floats)
         np.testing.assert_array_equal(np.array(floats).reshape(4, 4), table.at(float(q) + np.array(deltas)))
+
+
+def test_a_lap_whose_joint_comes_back_a_whole_turn_on_is_periodic() -> None:
+    """A drawn workspace task whose E2/W2 turn 2 pi over a lap: the same pose, so a one-lap table holds."""
+    from nm_gym.envs.path_tracking import PA10PathTrackingEnv
+    from nm_gym.tasks import Task
+
+    task = Task(
+        torque_cap_nm=0.926189, path_shape="ellipse", radius_m=0.213923, ellipse_ratio=1.108309, singular_distance_m=0.042448,
+        start_phase_rad=4.011652, duration_s=76.0, ramp_time_s=11.0,
+        initial_qpos_deg=(-67.965, -42.152, 0.0, 78.669, 13.625, -20.585, -71.724), plane_tilt_rad=-0.197097,
+    )  # fmt: skip
+    env = PA10PathTrackingEnv(task=task, preview=True)
+    obs, _ = env.reset()
+    table = env.preview_table
+    assert table is not None and np.all(np.isfinite(obs))
+    lap = table.at(np.array([1.0, 1.0 + 2.0 * np.pi]) + task.start_phase_rad)
+    np.testing.assert_allclose(lap[0], lap[1], rtol=1e-12)  # the next lap reads the same quantities
+    env.close()
