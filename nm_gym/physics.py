@@ -69,7 +69,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
-from operator import gt, itemgetter, mul, ne
+from operator import gt, itemgetter, lt, mul, ne
 from typing import Any
 
 import mujoco
@@ -402,7 +402,7 @@ class PhysicsTracker:
         # Physics-only episode figures (the env's info).
         self.torque_saturated = False  # in the latest step
         self.saturated_time_s = 0.0  # running
-        self._saturated_samples = 0  # of the latest step, set by _simulate
+        self._saturated_samples = 0  # of the latest step, set by _simulate (the servo's by _saturate)
         self.reference: PathTracker | None = None
         self.path: EllipsePath | None = None
         self.n_steps = 0
@@ -424,11 +424,11 @@ class PhysicsTracker:
         if not self.n_steps:
             return
         nv = self.model.nv
-        self._qdot_samples, self._tau_samples = self._rates_torques
+        self._qdot_samples, self._tau_samples, self._drive_forces = self._samples
         sensors = self._sensors[0]
         self._sensor_qdot, self._sensor_tau = sensors[:, 3 : 3 + nv], sensors[:, 3 + nv :]
-        self._abs_qdot, self._abs_tau = self._absolute
-        self._latest_absolute = self._absolute[:, -1]
+        self._abs_qdot, self._abs_tau, _ = self._absolute
+        self._latest_absolute = self._absolute[:2, -1]
         self._end_torque = self._tau_samples[-1]
         self._bind_drive()
 
@@ -457,11 +457,13 @@ class PhysicsTracker:
             # MuJoCo's sensors at the start of each physics step (tip, joint rates, drive torques):
             # (1, N, 15), the rollout's shape.
             self._sensors = np.zeros((1, n, m.nsensordata))
-            # The joint rates and the drives' torques at the samples t_0 .. t_N, each a contiguous
-            # (N+1, 6) block: numpy's calls on a strided view of the sensors' rows cost about twice
-            # as much, and every step makes several. _absolute holds their absolute values.
-            self._rates_torques = np.zeros((2, n + 1, m.nv))
-            self._absolute = np.zeros((2, n + 1, m.nv))
+            # The joint rates, the drives' torques and the servo's forces as MuJoCo's sensors read them
+            # (at samples 1 .. N; computed torque leaves them zero) at the samples t_0 .. t_N, each a
+            # contiguous (N+1, 6) block: numpy's calls on a strided view of the sensors' rows cost about
+            # twice as much, and one call on the three blocks gives every peak the step needs, the
+            # forces' for the saturation check among them. _absolute holds their absolute values.
+            self._samples = np.zeros((3, n + 1, m.nv))
+            self._absolute = np.zeros((3, n + 1, m.nv))
             self._q = np.zeros((n + 1, m.nv))
             self._states = np.zeros((1, n, self._nstate))
             self._scratch = np.zeros((n, m.nv))
@@ -547,14 +549,16 @@ class PhysicsTracker:
         before = self._warning_counts()
         q_end, qdot_end = self._simulate(ends)
         h, absolute = self.physics_dt_s, self._absolute
-        np.abs(self._rates_torques, out=absolute)
-        peak_speeds, peak_torques = np.maximum.reduce(absolute, axis=1).tolist()
+        np.abs(self._samples, out=absolute)
+        peak_speeds, peak_torques, peak_forces = np.maximum.reduce(absolute, axis=1).tolist()
+        if not all(map(lt, peak_forces, self._limits_list)):  # a force at its drive's limit (or NaN): saturated
+            peak_speeds, peak_torques = self._saturate()
         if self._warning_counts() != before or not max(peak_speeds) <= self.singular_speed:  # NaN fails the comparison
             self._unstable(before, max(peak_speeds))
         if any(map(gt, peak_torques, self._limits_list)):  # MuJoCo 3's implicit step past a saturated limit: report the limit
             np.clip(self._tau_samples, -self.torque_limits_nm, self.torque_limits_nm, out=self._tau_samples)
-            np.abs(self._rates_torques, out=absolute)
-            peak_speeds, peak_torques = np.maximum.reduce(absolute, axis=1).tolist()
+            np.abs(self._samples, out=absolute)
+            peak_speeds, peak_torques, _ = np.maximum.reduce(absolute, axis=1).tolist()
         self._commit_state()
         latest_speeds, latest_torques = self._latest_absolute.tolist()
         power_end = sum(map(mul, latest_speeds, latest_torques))
@@ -615,10 +619,18 @@ class PhysicsTracker:
         """Step the plant over the interval whose reference has the end values ``ends = [q0; v0; q1; v1]`` (4, 6).
 
         Fills ``_sensors`` (MuJoCo's at each physics step's start: the tips of samples 0 .. N-1),
-        ``_rates_torques`` (the rates and the drives' saturated torques at samples 0 .. N) and
+        ``_samples`` (the rates and the drives' saturated torques at samples 0 .. N, the servo's forces) and
         (computed torque) ``_q`` (N+1, 6); the end sample's tip is the caller's. Returns the end
         state ``q, qdot``; leaves ``data`` at the end and ``_state`` at the start
         (:meth:`_commit_state` moves it).
+        """
+        raise NotImplementedError
+
+    def _saturate(self) -> tuple[list[float], list[float]]:
+        """A drive's force reached its limit in the step just simulated (the servo; see :meth:`advance`).
+
+        Counts the saturated samples (``_saturated_samples``), sets the torques the drives
+        applied there, and returns the step's peaks of the absolute joint rates and torques again.
         """
         raise NotImplementedError
 
@@ -777,6 +789,7 @@ class PhysicsTracker:
         "_abs_qdot",
         "_abs_tau",
         "_latest_absolute",
+        "_drive_forces",
         "_end_torque",
     )
 
@@ -840,6 +853,7 @@ class ServoTracker(PhysicsTracker):
         "_qdot_before",
         "_qdot_after",
         "_applied",
+        "_forces",
         "_end_state",
         "_end_qpos",
         "_end_qvel",
@@ -851,6 +865,7 @@ class ServoTracker(PhysicsTracker):
         self._control_rows = self._controls[0]
         self._qdot_before, self._qdot_after = self._qdot_samples[:-1], self._qdot_samples[1:]
         self._applied = self._tau_samples[1:]
+        self._forces = self._drive_forces[1:]
         self._end_state = self._states[0, -1]
         self._end_qpos, self._end_qvel = self._end_state[self._qpos_cols], self._end_state[self._qvel_cols]
 
@@ -877,19 +892,25 @@ class ServoTracker(PhysicsTracker):
         # drops the term where f saturated (the drive applied its limit; the caller clips what MuJoCo
         # 3 applied past it). (f alone would be a poor measure: kv h qacc is large beside the torque.)
         # Sample 0 is the previous step's last.
-        forces, scratch, applied = self._sensor_tau, self._scratch, self._applied
-        # A command past a drive's limit shows as a force at the limit exactly (MuJoCo's forcerange).
-        clamped = np.greater_equal(np.abs(forces, out=scratch), self._limit_rows, out=self._clamped)
-        self._saturated_samples = int(np.count_nonzero(clamped))
+        forces, scratch = self._forces, self._scratch
+        forces[:] = self._sensor_tau
         np.subtract(self._qdot_after, self._qdot_before, out=scratch)
         np.multiply(scratch, self._kv_rows, out=scratch)
-        np.subtract(forces, scratch, out=applied)
-        if self._saturated_samples:
-            self._saturated_samples = int(np.count_nonzero(clamped.any(axis=1)))
-            if not self._clamped_keeps_damping:
-                applied[clamped] = forces[clamped]
+        np.subtract(forces, scratch, out=self._applied)
         self._tau_samples[0] = self.tau_nm
+        self._saturated_samples = 0  # advance's peaks show a force at its limit; _saturate counts them then
         return q_end, qdot_end
+
+    def _saturate(self) -> tuple[list[float], list[float]]:
+        # A command past a drive's limit shows as a force at the limit exactly (MuJoCo's forcerange).
+        forces, applied = self._forces, self._applied
+        clamped = np.greater_equal(np.abs(forces, out=self._scratch), self._limit_rows, out=self._clamped)
+        self._saturated_samples = int(np.count_nonzero(clamped.any(axis=1)))
+        if not self._clamped_keeps_damping:
+            applied[clamped] = forces[clamped]
+        np.abs(self._samples, out=self._absolute)
+        speeds, torques, _ = np.maximum.reduce(self._absolute, axis=1).tolist()
+        return speeds, torques
 
     def _interval_q(self) -> NDArray[np.float64]:
         return np.vstack((self._q_start, self._end_poses()))
