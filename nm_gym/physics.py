@@ -399,6 +399,8 @@ class PhysicsTracker:
         self.tip_position_m: tuple[float, ...] = (0.0, 0.0, 0.0)
         self.wrist_axis_distance_m = math.inf
         self._abs_speeds, self._abs_torques = [0.0] * m.nv, [0.0] * m.nv
+        # The pivots of the latest det J's LU (_commit_end) and whether they swap an odd number of rows.
+        self._det_piv, self._det_piv_odd = list(range(m.nv)), False
         # Physics-only episode figures (the env's info).
         self.torque_saturated = False  # in the latest step
         self.saturated_time_s = 0.0  # running
@@ -546,14 +548,15 @@ class PhysicsTracker:
         ref.advance(rate, duration_s, n_substeps)
         self._s_ends = (s0, sd0, ref.q_star_rad, ref.q_star_dot_rad_s)
         ends[2], ends[3] = ref.q_rad, ref.qdot_rad_s
-        before = self._warning_counts()
+        warnings = self._warning_numbers
+        before = _unstable_warning_counts(warnings.tolist())  # _warning_counts(), inlined as the check below
         q_end, qdot_end = self._simulate(ends)
         h, absolute = self.physics_dt_s, self._absolute
         np.abs(self._samples, out=absolute)
         peak_speeds, peak_torques, peak_forces = np.maximum.reduce(absolute, axis=1).tolist()
         if not all(map(lt, peak_forces, self._limits_list)):  # a force at its drive's limit (or NaN): saturated
             peak_speeds, peak_torques = self._saturate()
-        if self._warning_counts() != before or not max(peak_speeds) <= self.singular_speed:  # NaN fails the comparison
+        if _unstable_warning_counts(warnings.tolist()) != before or not max(peak_speeds) <= self.singular_speed:  # NaN fails
             self._unstable(before, max(peak_speeds))
         if any(map(gt, peak_torques, self._limits_list)):  # MuJoCo 3's implicit step past a saturated limit: report the limit
             np.clip(self._tau_samples, -self.torque_limits_nm, self.torque_limits_nm, out=self._tau_samples)
@@ -730,7 +733,10 @@ class PhysicsTracker:
         # det J from LAPACK's LU (numpy.linalg.det's checks cost more than the factorisation here).
         lu, piv, _ = dgetrf(kin._jac)
         det = math.prod(lu.diagonal().tolist())
-        if sum(map(ne, range(kin.n), piv.tolist())) % 2:  # the pivots' swaps (0-based rows)
+        piv_l = piv.tolist()
+        if piv_l != self._det_piv:  # along a path the pivots rarely change: their parity is counted again only then
+            self._det_piv, self._det_piv_odd = piv_l, sum(map(ne, range(kin.n), piv_l)) % 2 == 1  # 0-based rows
+        if self._det_piv_odd:
             det = -det
         wx, wy, _ = kin._wrist_xpos.tolist()  # kin.wrist_centre, without the property's call
         wrist = math.hypot(wx, wy)
@@ -768,7 +774,10 @@ class PhysicsTracker:
         Args:
             unstable: whether the latest step ended with :class:`PhysicsUnstableError`.
         """
-        gravity = self.gravity_torque_nm()
+        kin = self.kin
+        # gravity_torque_nm() at the latest sample, inlined (this runs every step).
+        mujoco.mj_rne(kin.model, kin.data, 0, self._gravity_out)
+        gravity = self._gravity_out.copy()
         return {
             "physics_unstable": bool(unstable),
             "torque_saturated": self.torque_saturated,

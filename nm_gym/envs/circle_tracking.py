@@ -695,7 +695,8 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         p = self.params
         return quintic_ramp(t, p.duration, p.ramp_time) if p.ramp else (1.0, 0.0)
 
-    def _get_obs(self) -> NDArray[np.float32]:
+    def _get_obs(self, q: list[float] | None = None) -> NDArray[np.float32]:
+        """The observation at the tracker's latest sample; ``q`` is ``tracker.q_rad.tolist()`` where the caller has it."""
         tr, p = self.tracker, self.params
         m = tr.metrics
         t, s = tr.time_s, tr.q_star_rad
@@ -714,7 +715,7 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             work,
         ]
         # fromiter: the same float32 values as np.array(list, dtype=np.float32), cheaper.
-        obs = np.fromiter(tr.q_rad.tolist() + tr.qdot_rad_s.tolist() + tail, np.float32)
+        obs = np.fromiter((tr.q_rad.tolist() if q is None else q) + tr.qdot_rad_s.tolist() + tail, np.float32)
         # The Box bounds hold every field by construction (see __init__) except these three
         # running quantities, which only a diverging run could push past them. Checked on the
         # float64 values first (cheaper than indexing the array; a value within a float32
@@ -820,7 +821,8 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
         speed_limit = self._exceeds(m.peak_joint_speed_rad_s, m.joint_peak_speeds_rad_s, self._speed_limits)
         torque_limit = self._exceeds(m.peak_joint_torque_nm, m.joint_peak_torques_nm, self._torque_limits)
-        position_limit = p.position_limits and self._outside_range(tr.q_rad.tolist())
+        q = tr.q_rad.tolist()
+        position_limit = p.position_limits and self._outside_range(q)
         error_limit = p.max_tracking_error_m is not None and m.max_tracking_error_m > p.max_tracking_error_m
         violated = singular or position_limit or error_limit or unstable
         if self._limits_terminate:
@@ -845,7 +847,7 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             info["score"] = normalized_score(info["distance_m"], p.score_ceiling_m, kept)
         if self._physics is not None:
             info.update(self._physics.info(unstable))
-        return self._get_obs(), reward, terminated, False, info
+        return self._get_obs(q), reward, terminated, False, info
 
     @staticmethod
     def _interval_excess(running_peak: float, peaks: list[float], limits: tuple[float, list[float]] | None) -> float:
