@@ -469,6 +469,7 @@ class PhysicsTracker:
             self._q = np.zeros((n + 1, m.nv))
             self._states = np.zeros((1, n, self._nstate))
             self._scratch = np.zeros((n, m.nv))
+            self._gravity_samples = np.zeros((n + 1, m.nv))  # torque_measure="gravity_removed": _gravity_rows
         self._ends, self._s_ends = np.zeros((4, m.nv)), (0.0, 0.0, 0.0, 0.0)
         self._limits_list = self.torque_limits_nm.tolist()
         self._has_interval = False
@@ -650,8 +651,14 @@ class PhysicsTracker:
         return self._q[1:]
 
     def _gravity_rows(self) -> NDArray[np.float64]:
-        """The gravity term (N+1, 6) (N m) at the step's samples: the start's from the previous step, the rest computed."""
-        return np.vstack((self._gravity_last, self.interval_gravity_nm()))
+        """The gravity term (N+1, 6) (N m) at the step's samples: the start's from the previous step, the rest computed.
+
+        The rows are a buffer that the next step overwrites (its row 0 from this step's last row).
+        """
+        rows = self._gravity_samples
+        rows[0] = self._gravity_last
+        self._gravity_at(self._end_poses(), rows[1:])
+        return rows
 
     def interval_gravity_nm(self) -> NDArray[np.float64]:
         """The model's gravity term (N, 6) (N m) at the latest step's samples 1 .. N (sample 0 is the previous step's last).
@@ -660,7 +667,19 @@ class PhysicsTracker:
         every physics sample: what ``torque_measure="gravity_removed"`` reads, for a caller that
         keeps the drives' measure and wants both (the study's figures, the singularity sweep).
         """
-        return np.array([self.gravity_torque_nm(q) for q in self._end_poses()]).reshape(-1, self.model.nv)
+        out = np.empty((self.n_steps, self.model.nv))
+        self._gravity_at(self._end_poses(), out)
+        return out
+
+    def _gravity_at(self, poses: NDArray[np.float64], out: NDArray[np.float64]) -> None:
+        """:meth:`gravity_torque_nm` at each row of ``poses`` (k, 6), written into the rows of ``out`` (k, 6)."""
+        m, d = self.model, self._gravity_data
+        qpos = d.qpos
+        for q, row in zip(poses, out):
+            qpos[:] = q
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            mujoco.mj_rne(m, d, 0, row)  # gravity alone, as gravity_torque_nm says why
 
     def _drive_torque(
         self,
