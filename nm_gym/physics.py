@@ -450,6 +450,7 @@ class PhysicsTracker:
         if reference.kin is self.kin:
             raise NmGymError("the reference tracker needs kinematics of its own (it keeps its pose between steps)")
         self.reference, self.path, self.params = reference, path, params
+        self._exact_reference = isinstance(reference, ReferenceTracker) and reference.path is path
         self.singular_speed = params.singular_joint_speed
         self._gravity_removed = params.torque_measure == "gravity_removed"
         n, m = params.physics_steps, self.model
@@ -581,7 +582,9 @@ class PhysicsTracker:
         self._q_start = self.q_rad  # the step's start (commit_end replaces q_rad; it never writes into it)
         self._commit_end(t0 + duration_s, q_end, qdot_end, self._end_torque.copy())
         self.q_star_rad, self.q_star_dot_rad_s = ref.q_star_rad, ref.q_star_dot_rad_s
-        xd, yd, zd, _, _, _ = self.path_reference(ref.q_star_rad, 0.0)
+        # x_d(q*) at the step's end: the exact reference's last evaluation was there (reference_floats' x_d
+        # does not depend on the rate).
+        xd, yd, zd, _, _, _ = ref._desired if self._exact_reference else self.path_reference(ref.q_star_rad, 0.0)
         self.tracking_error_m = math.dist(self.tip_position_m, (xd, yd, zd))
         self._fold(peak_speeds, peak_torques, latest_speeds, measured_torques, self.tracking_error_m)
         # The samples of the step whose torque command passed a drive's limit (the drive applied its limit).

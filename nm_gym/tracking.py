@@ -163,6 +163,7 @@ class PathTracker:
         # abs(qdot) and abs(tau) (lists, never mutated) of the latest sample and torque fold.
         self._abs_speeds, self._abs_torques = [0.0] * kin.n, [0.0] * kin.n
         self._tip = self.tip_position_m  # at the latest `_rates` evaluation
+        self._desired = (0.0,) * 6  # the path's x_d and t_v* qdot* there (reference_floats)
         # Horizontal distance of the wrist centre to the S1 axis at the latest sample (Metres).
         self.wrist_axis_distance_m = math.inf
 
@@ -182,7 +183,8 @@ class PathTracker:
         else:
             kin.set_qpos(q)
             jac = kin.jacobian()
-        xd, yd, zd, vx, vy, vz = self._reference(q_star, q_star_dot)  # x_d and t_v* qdot*
+        # x_d and t_v* qdot*, kept as the latest evaluation's (a physics mode reads its x_d).
+        self._desired = xd, yd, zd, vx, vy, vz = self._reference(q_star, q_star_dot)
         self._tip = x, y, z = kin._xpos.tolist()
         ex, ey, ez = xd - x, yd - y, zd - z
         # Orientation error, base frame: 0.5 sum_i r_i x rd_i = 0.5 vee(M^T - M), M = R Rd^T
