@@ -68,6 +68,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from operator import gt, itemgetter, lt, mul, ne
 from typing import Any
@@ -78,6 +79,7 @@ from mujoco import rollout as mj_rollout
 from numpy.typing import NDArray
 from scipy.linalg.lapack import dgetrf, dgetrs
 
+import nm_gym
 from nm_gym.errors import NmGymError
 from nm_gym.ik import make_tracker
 from nm_gym.kinematics import PA10Kinematics
@@ -554,8 +556,7 @@ class PhysicsTracker:
         before = _unstable_warning_counts(warnings.tolist())  # _warning_counts(), inlined as the check below
         q_end, qdot_end = self._simulate(ends)
         h, absolute = self.physics_dt_s, self._absolute
-        np.abs(self._samples, out=absolute)
-        peak_speeds, peak_torques, peak_forces = np.maximum.reduce(absolute, axis=1).tolist()
+        peak_speeds, peak_torques, peak_forces = self._peaks()
         if not all(map(lt, peak_forces, self._limits_list)):  # a force at its drive's limit (or NaN): saturated
             peak_speeds, peak_torques = self._saturate()
         if _unstable_warning_counts(warnings.tolist()) != before or not max(peak_speeds) <= self.singular_speed:  # NaN fails
@@ -632,6 +633,11 @@ class PhysicsTracker:
         (:meth:`_commit_state` moves it).
         """
         raise NotImplementedError
+
+    def _peaks(self) -> list[list[float]]:
+        """The step's peaks over its samples of the absolute joint rates, torques and forces (per joint); fills ``_absolute``."""
+        np.abs(self._samples, out=self._absolute)
+        return np.maximum.reduce(self._absolute, axis=1).tolist()
 
     def _saturate(self) -> tuple[list[float], list[float]]:
         """A drive's force reached its limit in the step just simulated (the servo; see :meth:`advance`).
@@ -836,10 +842,15 @@ class PhysicsTracker:
 
 
 class ServoTracker(PhysicsTracker):
-    """``"velocity_servo"``: the drives are velocity servos; each control step runs in C (``mujoco.rollout``)."""
+    """``"velocity_servo"``: the drives are velocity servos; each control step runs in C (``mujoco.rollout``).
+
+    Where numba is installed (the ``fast`` extra) the step's bookkeeping of the rollout's samples
+    runs compiled (:mod:`nm_gym._physics_kernels`), with the numpy path's numbers to the bit.
+    """
 
     def _init_drive(self) -> None:
         self._rollout = mj_rollout.Rollout(nthread=0)
+        self._kernel = servo_kernel()
         self._kv = self.model.actuator_gainprm[:, 0].copy()
         self._clamped_keeps_damping = saturated_drives_keep_implicit_damping(self.model)
 
@@ -859,6 +870,7 @@ class ServoTracker(PhysicsTracker):
         # which costs more than the arithmetic at this size.
         self._kv_rows = np.tile(self._kv, (n, 1))
         self._limit_rows = np.tile(self.torque_limits_nm, (n, 1))
+        self._peak_rows = np.zeros((3, self.model.nv))  # the compiled path's peaks (_peaks)
 
     def _drive_torque(
         self,
@@ -913,9 +925,7 @@ class ServoTracker(PhysicsTracker):
             sensordata=self._sensors,
         )
         q_end, qdot_end = self._end_qpos.copy(), self._end_qvel.copy()
-        rates = self._qdot_samples
-        rates[:-1] = self._sensor_qdot
-        rates[-1] = qdot_end
+        self._saturated_samples = 0  # advance's peaks show a force at its limit; _saturate counts them then
         # The drives' torques: sample j >= 1 holds the torque of the step that ended there, as MuJoCo
         # applied it. The torque sensors read the force at each step's start, f = sat(kv (ctrl - kp q
         # - qdot)); implicitfast takes the servo's velocity term at the step's end, so it applied
@@ -923,14 +933,31 @@ class ServoTracker(PhysicsTracker):
         # drops the term where f saturated (the drive applied its limit; the caller clips what MuJoCo
         # 3 applied past it). (f alone would be a poor measure: kv h qacc is large beside the torque.)
         # Sample 0 is the previous step's last.
+        if self._kernel is not None:  # the numpy calls below and _peaks', compiled (nm_gym._physics_kernels)
+            self._kernel(
+                self._sensors,
+                self._end_state,
+                self._qvel_cols.start,
+                self._samples,
+                self._absolute,
+                self._kv,
+                self.tau_nm,
+                self._peak_rows,
+            )
+            return q_end, qdot_end
+        rates = self._qdot_samples
+        rates[:-1] = self._sensor_qdot
+        rates[-1] = qdot_end
         forces, scratch = self._forces, self._scratch
         forces[:] = self._sensor_tau
         np.subtract(self._qdot_after, self._qdot_before, out=scratch)
         np.multiply(scratch, self._kv_rows, out=scratch)
         np.subtract(forces, scratch, out=self._applied)
         self._tau_samples[0] = self.tau_nm
-        self._saturated_samples = 0  # advance's peaks show a force at its limit; _saturate counts them then
         return q_end, qdot_end
+
+    def _peaks(self) -> list[list[float]]:
+        return super()._peaks() if self._kernel is None else self._peak_rows.tolist()  # the kernel's, of _simulate
 
     def _saturate(self) -> tuple[list[float], list[float]]:
         # A command past a drive's limit shows as a force at the limit exactly (MuJoCo's forcerange).
@@ -954,12 +981,13 @@ class ServoTracker(PhysicsTracker):
 
     def __getstate__(self) -> dict:
         state = super().__getstate__()
-        del state["_rollout"]  # MuJoCo's rollout runner does not pickle: rebuilt on unpickling
+        del state["_rollout"], state["_kernel"]  # MuJoCo's rollout runner does not pickle; both rebuilt on unpickling
         return state
 
     def __setstate__(self, state: dict) -> None:
         super().__setstate__(state)
         self._rollout = mj_rollout.Rollout(nthread=0)
+        self._kernel = servo_kernel()
 
 
 class ComputedTorqueTracker(PhysicsTracker):
@@ -1027,6 +1055,16 @@ class ComputedTorqueTracker(PhysicsTracker):
             self.torque_limits_nm,
         )
         return q_end, qdot_end
+
+
+def servo_kernel() -> Callable[..., None] | None:
+    """The servo's compiled bookkeeping (:func:`nm_gym._physics_kernels.servo_samples`) where the ``fast`` extra
+    (numba) is installed, else None: :class:`ServoTracker` then makes the same operations with numpy."""
+    if nm_gym.missing_modules("fast"):
+        return None
+    from nm_gym import _physics_kernels  # the optional extra, imported only here
+
+    return _physics_kernels.servo_samples
 
 
 def make_physics_tracker(kin: PA10Kinematics, params: EnvParams) -> PhysicsTracker:

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+import nm_gym
 from nm_gym.envs.circle_tracking import OBS_INDEX, PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError
 from nm_gym.kinematics import PA10Kinematics
@@ -391,6 +392,55 @@ def test_computed_torque_tracks_closely_and_model_error_shows() -> None:
     assert wrong["max_tracking_error_m"] > 3.0 * exact["max_tracking_error_m"]
     assert wrong["max_tracking_error_m"] < 1e-3
     assert exact["distance_m"] == wrong["distance_m"]  # the path advances with the command either way
+
+
+def _servo_run(compiled: bool, **kwargs: object) -> list[tuple]:
+    """A servo episode without the ramp: the largest command, its reversal (the drives saturate), then a slow walk."""
+    env = PA10CircleTrackingEnv(**SERVO, **SHORT, **NO_CAPS, ramp=False, **kwargs)
+    if not compiled:
+        env.tracker._kernel = None  # the numpy path
+    steps = [env.reset(seed=0)]
+    actions = [1.0] * 10 + [-1.0] * 10 + [0.2 * math.sin(0.3 * k) for k in range(40)]
+    for a in actions:
+        steps.append(env.step(np.array([a], dtype=np.float32)))
+    return steps
+
+
+def _same_to_the_bit(a: object, b: object) -> bool:
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same_to_the_bit(a[k], b[k]) for k in a)
+    if isinstance(a, (tuple, list)):
+        return type(a) is type(b) and len(a) == len(b) and all(_same_to_the_bit(x, y) for x, y in zip(a, b))
+    return type(a) is type(b) and (a == b or (a != a and b != b))  # NaN is NaN
+
+
+@pytest.mark.skipif(bool(nm_gym.missing_modules("fast")), reason="numba is not installed (the 'fast' extra)")
+@pytest.mark.parametrize("torque_measure", ["drive", "gravity_removed"])
+def test_the_servo_s_compiled_bookkeeping_gives_the_numpy_path_s_numbers_to_the_bit(torque_measure: str) -> None:
+    """Where numba is installed the servo's per-step bookkeeping runs compiled (nm_gym._physics_kernels): every
+    observation, reward and info of a run whose drives saturate is the numpy path's, bit for bit."""
+    compiled, numpy_path = _servo_run(True, torque_measure=torque_measure), _servo_run(False, torque_measure=torque_measure)
+    assert sum(info["torque_saturated"] for *_, info in compiled[1:]) > 0  # the saturated samples' path ran too
+    assert len(compiled) == len(numpy_path)
+    for k, (mine, theirs) in enumerate(zip(compiled, numpy_path)):
+        assert _same_to_the_bit(mine, theirs), f"step {k}"
+
+
+def test_the_servo_runs_without_numba_on_the_numpy_path(run_hidden) -> None:
+    code = (
+        "import numpy as np\n"
+        "from nm_gym.envs.circle_tracking import PA10CircleTrackingEnv\n"
+        "env = PA10CircleTrackingEnv(dynamics='velocity_servo')\n"
+        "env.reset(seed=0)\n"
+        "for _ in range(5):\n"
+        "    obs, *_ = env.step(np.array([-0.8], dtype=np.float32))\n"
+        "print(env.tracker._kernel, bool(np.isfinite(obs).all()))\n"
+    )
+    out = run_hidden(["-c", code], modules=["numba"], timeout_s=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["None", "True"]
 
 
 def test_a_torque_command_past_a_drive_s_limit_saturates_and_is_flagged() -> None:
