@@ -193,6 +193,13 @@ class EllipsePath(TipPath):
         put("_arc", (b_m, m, 4.0 * b_m * float(ellipe(m))))
 
     @property
+    def reference_terms_m(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """``(centre, a x_a, b y_a)`` (base frame, Metres): the terms of :meth:`reference_floats` and
+        :meth:`acceleration_floats` (``x_d = centre + cos q* a x_a + sin q* b y_a``), for their compiled
+        copy (:mod:`nm_gym._physics_kernels`, held to them bit for bit by tests/test_physics.py)."""
+        return self._c, self._a, self._b
+
+    @property
     def semi_axes_m(self) -> tuple[float, float]:
         """Semi-axes along ``x_a`` and ``y_a`` (Metres)."""
         return float(self.radius_m), float(self.radius_m) * float(self.ellipse_ratio)

@@ -62,6 +62,11 @@ The arm starts at rest where its drives hold it against gravity (:meth:`PhysicsT
 A MuJoCo warning (``mjWARN_BADQACC`` and its kin: the simulation is unstable), a
 non-finite state or a joint rate above ``singular_joint_speed`` ends the step at its last
 good sample with :class:`PhysicsUnstableError` (the env's ``physics_unstable``), never a NaN.
+
+Where numba is installed (the ``fast`` extra) the exact reference's control step and the
+servo's bookkeeping of its samples run compiled (:mod:`nm_gym._physics_kernels`: the same C
+functions and the same floating-point operations), with the same numbers to the bit; without
+numba the same code runs in Python and numpy.
 """
 
 from __future__ import annotations
@@ -149,8 +154,36 @@ class ReferenceTracker(PathTracker):
 
     Its joint motion (``q_rad``, ``qdot_rad_s``, ``qddot_rad_s2``, ``q_star_*``, ``det_j``) is the
     kinematic mode's to the bit (tests/test_physics.py); what it no longer keeps is the
-    metrics, ``tau_nm``, ``tracking_error_m`` and the wrist distance.
+    metrics, ``tau_nm``, ``tracking_error_m`` and the wrist distance. Where numba is installed
+    (the ``fast`` extra) a control step of the 6R along an :class:`~nm_gym.path.EllipsePath` is
+    one compiled call (:func:`nm_gym._physics_kernels.reference_step`) with the same numbers.
     """
+
+    def __init__(
+        self,
+        kin: PA10Kinematics,
+        path: EllipsePath,
+        kp_1_s: float,
+        singular_joint_speed_rad_s: float,
+        *,
+        check_det_sign: bool = True,
+    ) -> None:
+        super().__init__(kin, path, kp_1_s, singular_joint_speed_rad_s, check_det_sign=check_det_sign)
+        self._compiled = _CompiledReference.of(self)
+
+    def advance(self, rate: RateFunction, duration_s: float, n_substeps: int) -> None:
+        compiled = self._compiled
+        if compiled is None or not compiled.advance(self, rate, duration_s, n_substeps):
+            super().advance(rate, duration_s, n_substeps)  # also where a compiled step's checks did not pass clearly
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        del state["_compiled"]  # C addresses of this process: rebuilt on unpickling
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._compiled = _CompiledReference.of(self)
 
     def _sample(
         self,
@@ -186,6 +219,65 @@ class ReferenceTracker(PathTracker):
         dx, dy, dz = self._acceleration(self.q_star_rad, 0.0, jump)
         dq, _ = dgetrs(self._lu, self._piv, (dx, dy, dz, 0.0, 0.0, 0.0))
         return self.qddot_rad_s2 + dq
+
+
+class _CompiledReference:
+    """A :class:`ReferenceTracker`'s compiled control step: the C functions' addresses, its constants and scratch."""
+
+    def __init__(self, kernels: Any, fn: NDArray[np.intp], tracker: ReferenceTracker) -> None:
+        kin, path = tracker.kin, tracker.path
+        self.step, self.fn = kernels.reference_step, fn
+        self.model_address, self.data_address = kin.model._address, kin.data._address
+        self.path_terms = np.array(path.reference_terms_m)  # (3, 3): centre, a x_a, b y_a
+        self.rd = np.array(tracker._rd)
+        self.err, self.desired, self.ints, self.out = np.zeros(6), np.zeros(6), np.zeros(4, dtype=np.int32), np.zeros(4)
+        self.rates = np.zeros(5)
+
+    @classmethod
+    def of(cls, tracker: ReferenceTracker) -> _CompiledReference | None:
+        """The compiled step of ``tracker`` where numba is installed and it applies (the 6R, an EllipsePath's
+        formulas, C functions that reproduce the Python path's numbers: :func:`nm_gym._physics_kernels.c_functions`), else None."""
+        kin, path = tracker.kin, tracker.path
+        if nm_gym.missing_modules("fast") or not tracker._fast or kin.n != 6 or not isinstance(path, EllipsePath):
+            return None
+        if type(path).reference_floats is not EllipsePath.reference_floats or (
+            type(path).acceleration_floats is not EllipsePath.acceleration_floats
+        ):
+            return None  # the kernel has EllipsePath's formulas
+        from nm_gym import _physics_kernels  # the optional extra, imported only here and in servo_kernel
+
+        fn = _physics_kernels.c_functions(kin.model, kin.site_id, kin.body_id)
+        return None if fn is None else cls(_physics_kernels, fn, tracker)
+
+    def advance(self, tr: ReferenceTracker, rate: RateFunction, duration_s: float, n_substeps: int) -> bool:
+        """PathTracker.advance compiled; False (``tr`` unchanged) where a check did not pass clearly."""
+        h = duration_s / n_substeps
+        t0 = tr.time_s
+        rates = self.rates
+        if len(rates) != 1 + 4 * n_substeps:
+            rates = self.rates = np.zeros(1 + 4 * n_substeps)
+        # The rates at the times PathTracker.advance asks for, computed as it computes them.
+        rates[0] = rate(t0)[1]
+        for k in range(1, n_substeps + 1):
+            t_end = t0 + k * h
+            rates[4 * k - 3], rates[4 * k - 2] = rate(t_end - 0.5 * h)
+            rates[4 * k - 1], rates[4 * k] = rate(t_end)
+        kin = tr.kin
+        q, qdot, qddot, lu_t, piv = np.empty(6), np.empty(6), np.empty(6), np.empty((6, 6)), np.empty(6, dtype=np.int32)
+        status = self.step(
+            self.fn, self.model_address, self.data_address, kin._qpos, kin._qvel, kin._xpos, kin._xmat, kin._jac,
+            kin._jdot_full, kin.site_id, kin.body_id, self.path_terms, self.rd, tr.kp, tr.singular_speed, tr.check_det_sign,
+            rates, h, tr.q_rad, tr.qdot_rad_s, tr.qddot_rad_s2, tr.q_star_rad, tr.q_star_dot_rad_s, tr.q_star_ddot_rad_s2,
+            tr.det_j, tr._lu.T, tr._piv, lu_t, piv, q, qdot, qddot, self.err, self.desired, self.ints, self.out,
+        )  # fmt: skip
+        if status:
+            return False
+        q_star, q_star_dot, q_star_ddot, det_j = self.out.tolist()
+        tr.time_s, tr.q_rad, tr.qdot_rad_s, tr.qddot_rad_s2 = t0 + n_substeps * h, q, qdot, qddot
+        tr.q_star_rad, tr.q_star_dot_rad_s, tr.q_star_ddot_rad_s2, tr.det_j = q_star, q_star_dot, q_star_ddot, det_j
+        tr._lu, tr._piv = lu_t.T, piv  # as SciPy's dgesv returns them: column-major, 0-based
+        tr._desired = tuple(self.desired.tolist())
+        return True
 
 
 def make_reference(kin: PA10Kinematics, path: EllipsePath, params: EnvParams) -> PathTracker:
@@ -845,7 +937,7 @@ class ServoTracker(PhysicsTracker):
     """``"velocity_servo"``: the drives are velocity servos; each control step runs in C (``mujoco.rollout``).
 
     Where numba is installed (the ``fast`` extra) the step's bookkeeping of the rollout's samples
-    runs compiled (:mod:`nm_gym._physics_kernels`), with the numpy path's numbers to the bit.
+    runs compiled (:func:`nm_gym._physics_kernels.servo_samples`), with the numpy path's numbers to the bit.
     """
 
     def _init_drive(self) -> None:

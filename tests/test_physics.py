@@ -394,16 +394,22 @@ def test_computed_torque_tracks_closely_and_model_error_shows() -> None:
     assert exact["distance_m"] == wrong["distance_m"]  # the path advances with the command either way
 
 
-def _servo_run(compiled: bool, **kwargs: object) -> list[tuple]:
-    """A servo episode without the ramp: the largest command, its reversal (the drives saturate), then a slow walk."""
-    env = PA10CircleTrackingEnv(**SERVO, **SHORT, **NO_CAPS, ramp=False, **kwargs)
-    if not compiled:
-        env.tracker._kernel = None  # the numpy path
+def _physics_run(compiled: bool, **kwargs: object) -> tuple[PA10CircleTrackingEnv, list[tuple]]:
+    """An episode without the ramp: the largest command, its reversal (the drives saturate), then a slow walk."""
+    env = PA10CircleTrackingEnv(**SHORT, **NO_CAPS, ramp=False, **kwargs)
+    tracker = env.tracker
+    assert isinstance(tracker, PhysicsTracker)
+    if not compiled:  # the Python and numpy path
+        tracker.reference._compiled = None
+        if hasattr(tracker, "_kernel"):
+            tracker._kernel = None
     steps = [env.reset(seed=0)]
     actions = [1.0] * 10 + [-1.0] * 10 + [0.2 * math.sin(0.3 * k) for k in range(40)]
     for a in actions:
         steps.append(env.step(np.array([a], dtype=np.float32)))
-    return steps
+        if steps[-1][2]:
+            break
+    return env, steps
 
 
 def _same_to_the_bit(a: object, b: object) -> bool:
@@ -417,18 +423,33 @@ def _same_to_the_bit(a: object, b: object) -> bool:
 
 
 @pytest.mark.skipif(bool(nm_gym.missing_modules("fast")), reason="numba is not installed (the 'fast' extra)")
-@pytest.mark.parametrize("torque_measure", ["drive", "gravity_removed"])
-def test_the_servo_s_compiled_bookkeeping_gives_the_numpy_path_s_numbers_to_the_bit(torque_measure: str) -> None:
-    """Where numba is installed the servo's per-step bookkeeping runs compiled (nm_gym._physics_kernels): every
-    observation, reward and info of a run whose drives saturate is the numpy path's, bit for bit."""
-    compiled, numpy_path = _servo_run(True, torque_measure=torque_measure), _servo_run(False, torque_measure=torque_measure)
-    assert sum(info["torque_saturated"] for *_, info in compiled[1:]) > 0  # the saturated samples' path ran too
-    assert len(compiled) == len(numpy_path)
-    for k, (mine, theirs) in enumerate(zip(compiled, numpy_path)):
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {**SERVO, "torque_measure": "drive"},
+        {**SERVO, "torque_measure": "gravity_removed", "n_substeps": 2},
+        TORQUE,
+        {**SERVO, "singular_joint_speed": 1.5},  # the reference's step fails: the Python path raises as before
+    ],
+    ids=["servo", "servo-gravity-removed-2-substeps", "torque", "servo-singular"],
+)
+def test_the_physics_modes_compiled_steps_give_the_python_path_s_numbers_to_the_bit(kwargs: dict) -> None:
+    """Where numba is installed the reference's control step and the servo's bookkeeping run compiled
+    (nm_gym._physics_kernels): every observation, reward and info of a run whose drives saturate is the
+    Python path's, bit for bit, and so is where the step fails."""
+    env, compiled = _physics_run(True, **kwargs)
+    assert env.tracker.reference._compiled is not None  # it ran compiled
+    _, python_path = _physics_run(False, **kwargs)
+    if kwargs.get("singular_joint_speed"):
+        assert compiled[-1][4]["singular"]
+    else:
+        assert sum(info["torque_saturated"] for *_, info in compiled[1:]) > 0  # the saturated samples' path ran too
+    assert len(compiled) == len(python_path)
+    for k, (mine, theirs) in enumerate(zip(compiled, python_path)):
         assert _same_to_the_bit(mine, theirs), f"step {k}"
 
 
-def test_the_servo_runs_without_numba_on_the_numpy_path(run_hidden) -> None:
+def test_the_physics_modes_run_without_numba_on_the_python_path(run_hidden) -> None:
     code = (
         "import numpy as np\n"
         "from nm_gym.envs.circle_tracking import PA10CircleTrackingEnv\n"
@@ -436,11 +457,11 @@ def test_the_servo_runs_without_numba_on_the_numpy_path(run_hidden) -> None:
         "env.reset(seed=0)\n"
         "for _ in range(5):\n"
         "    obs, *_ = env.step(np.array([-0.8], dtype=np.float32))\n"
-        "print(env.tracker._kernel, bool(np.isfinite(obs).all()))\n"
+        "print(env.tracker._kernel, env.tracker.reference._compiled, bool(np.isfinite(obs).all()))\n"
     )
     out = run_hidden(["-c", code], modules=["numba"], timeout_s=120)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["None", "True"]
+    assert out.stdout.split() == ["None", "None", "True"]
 
 
 def test_a_torque_command_past_a_drive_s_limit_saturates_and_is_flagged() -> None:
