@@ -238,16 +238,15 @@ class _CompiledReference:
         """The compiled step of ``tracker`` where numba is installed and it applies (the 6R, an EllipsePath's
         formulas, C functions that reproduce the Python path's numbers: :func:`nm_gym._physics_kernels.c_functions`), else None."""
         kin, path = tracker.kin, tracker.path
-        if nm_gym.missing_modules("fast") or not tracker._fast or kin.n != 6 or not isinstance(path, EllipsePath):
+        if not tracker._fast or kin.n != 6 or not isinstance(path, EllipsePath):
             return None
         if type(path).reference_floats is not EllipsePath.reference_floats or (
             type(path).acceleration_floats is not EllipsePath.acceleration_floats
         ):
             return None  # the kernel has EllipsePath's formulas
-        from nm_gym import _physics_kernels  # the optional extra, imported only here and in servo_kernel
-
-        fn = _physics_kernels.c_functions(kin.model, kin.site_id, kin.body_id)
-        return None if fn is None else cls(_physics_kernels, fn, tracker)
+        kernels = physics_kernels()
+        fn = None if kernels is None else kernels.c_functions(kin.model, kin.site_id, kin.body_id)
+        return None if fn is None else cls(kernels, fn, tracker)
 
     def advance(self, tr: ReferenceTracker, rate: RateFunction, duration_s: float, n_substeps: int) -> bool:
         """PathTracker.advance compiled; False (``tr`` unchanged) where a check did not pass clearly."""
@@ -1149,14 +1148,27 @@ class ComputedTorqueTracker(PhysicsTracker):
         return q_end, qdot_end
 
 
-def servo_kernel() -> Callable[..., None] | None:
-    """The servo's compiled bookkeeping (:func:`nm_gym._physics_kernels.servo_samples`) where the ``fast`` extra
-    (numba) is installed, else None: :class:`ServoTracker` then makes the same operations with numpy."""
-    if nm_gym.missing_modules("fast"):
-        return None
-    from nm_gym import _physics_kernels  # the optional extra, imported only here
+_kernels: list[Any] = []  # physics_kernels()' answer, once per process
 
-    return _physics_kernels.servo_samples
+
+def physics_kernels() -> Any | None:
+    """:mod:`nm_gym._physics_kernels` where the ``fast`` extra (numba) is installed and imports, else None:
+    the physics modes then make the same operations in Python and numpy."""
+    if not _kernels:
+        module = None
+        if not nm_gym.missing_modules("fast"):
+            try:
+                from nm_gym import _physics_kernels as module  # the optional extra, imported only here
+            except ImportError:  # numba there but not importable (say, built for another numpy)
+                module = None
+        _kernels.append(module)
+    return _kernels[0]
+
+
+def servo_kernel() -> Callable[..., None] | None:
+    """The servo's compiled bookkeeping (:func:`nm_gym._physics_kernels.servo_samples`), or None (numpy)."""
+    kernels = physics_kernels()
+    return None if kernels is None else kernels.servo_samples
 
 
 def make_physics_tracker(kin: PA10Kinematics, params: EnvParams) -> PhysicsTracker:
