@@ -224,8 +224,8 @@ class ReferenceTracker(PathTracker):
 class _CompiledReference:
     """A :class:`ReferenceTracker`'s compiled control step: the C functions' addresses, its constants and scratch."""
 
-    def __init__(self, kernels: Any, fn: NDArray[np.intp], tracker: ReferenceTracker) -> None:
-        kin, path = tracker.kin, tracker.path
+    def __init__(self, kernels: Any, fn: NDArray[np.intp], tracker: ReferenceTracker, path: EllipsePath) -> None:
+        kin = tracker.kin
         self.step, self.fn = kernels.reference_step, fn
         self.model_address, self.data_address = kin.model._address, kin.data._address
         self.path_terms = np.array(path.reference_terms_m)  # (3, 3): centre, a x_a, b y_a
@@ -246,7 +246,7 @@ class _CompiledReference:
             return None  # the kernel has EllipsePath's formulas
         kernels = physics_kernels()
         fn = None if kernels is None else kernels.c_functions(kin.model, kin.site_id, kin.body_id)
-        return None if fn is None else cls(kernels, fn, tracker)
+        return None if fn is None else cls(kernels, fn, tracker, path)
 
     def advance(self, tr: ReferenceTracker, rate: RateFunction, duration_s: float, n_substeps: int) -> bool:
         """PathTracker.advance compiled; False (``tr`` unchanged) where a check did not pass clearly."""
@@ -1155,14 +1155,18 @@ def physics_kernels() -> Any | None:
     """:mod:`nm_gym._physics_kernels` where the ``fast`` extra (numba) is installed and imports, else None:
     the physics modes then make the same operations in Python and numpy."""
     if not _kernels:
-        module = None
-        if not nm_gym.missing_modules("fast"):
-            try:
-                from nm_gym import _physics_kernels as module  # the optional extra, imported only here
-            except ImportError:  # numba there but not importable (say, built for another numpy)
-                module = None
-        _kernels.append(module)
+        _kernels.append(_import_kernels())
     return _kernels[0]
+
+
+def _import_kernels() -> Any | None:
+    if nm_gym.missing_modules("fast"):
+        return None
+    try:
+        from nm_gym import _physics_kernels  # the optional extra, imported only here
+    except ImportError:  # numba there but not importable (say, built for another numpy)
+        return None
+    return _physics_kernels
 
 
 def servo_kernel() -> Callable[..., None] | None:

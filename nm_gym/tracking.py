@@ -163,7 +163,7 @@ class PathTracker:
         # abs(qdot) and abs(tau) (lists, never mutated) of the latest sample and torque fold.
         self._abs_speeds, self._abs_torques = [0.0] * kin.n, [0.0] * kin.n
         self._tip = self.tip_position_m  # at the latest `_rates` evaluation
-        self._desired = (0.0,) * 6  # the path's x_d and t_v* qdot* there (reference_floats)
+        self._desired: tuple[float, ...] = (0.0,) * 6  # the path's x_d and t_v* qdot* there (reference_floats)
         # Horizontal distance of the wrist centre to the S1 axis at the latest sample (Metres).
         self.wrist_axis_distance_m = math.inf
 
