@@ -386,6 +386,8 @@ class PathTracker:
             SingularityError: the joint rates became unbounded, or an inner step failed
                 its checks; the attributes keep the last good sample.
         """
+        # nm_gym._physics_kernels.reference_step is a compiled copy of this loop for the physics modes'
+        # reference (tests/test_physics.py holds the two to the bit): a change here is a change there.
         h = duration_s / n_substeps
         t0 = self.time_s
         g1 = self._boundary_sample(rate(t0)[1])
