@@ -62,14 +62,20 @@ The arm starts at rest where its drives hold it against gravity (:meth:`PhysicsT
 A MuJoCo warning (``mjWARN_BADQACC`` and its kin: the simulation is unstable), a
 non-finite state or a joint rate above ``singular_joint_speed`` ends the step at its last
 good sample with :class:`PhysicsUnstableError` (the env's ``physics_unstable``), never a NaN.
+
+Where numba is installed (the ``fast`` extra) the exact reference's control step and the
+servo's bookkeeping of its samples run compiled (:mod:`nm_gym._physics_kernels`: the same C
+functions and the same floating-point operations), with the same numbers to the bit; without
+numba the same code runs in Python and numpy.
 """
 
 from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from operator import gt, itemgetter, mul, ne
+from operator import gt, itemgetter, lt, mul, ne
 from typing import Any
 
 import mujoco
@@ -78,6 +84,7 @@ from mujoco import rollout as mj_rollout
 from numpy.typing import NDArray
 from scipy.linalg.lapack import dgetrf, dgetrs
 
+import nm_gym
 from nm_gym.errors import NmGymError
 from nm_gym.ik import make_tracker
 from nm_gym.kinematics import PA10Kinematics
@@ -147,8 +154,36 @@ class ReferenceTracker(PathTracker):
 
     Its joint motion (``q_rad``, ``qdot_rad_s``, ``qddot_rad_s2``, ``q_star_*``, ``det_j``) is the
     kinematic mode's to the bit (tests/test_physics.py); what it no longer keeps is the
-    metrics, ``tau_nm``, ``tracking_error_m`` and the wrist distance.
+    metrics, ``tau_nm``, ``tracking_error_m`` and the wrist distance. Where numba is installed
+    (the ``fast`` extra) a control step of the 6R along an :class:`~nm_gym.path.EllipsePath` is
+    one compiled call (:func:`nm_gym._physics_kernels.reference_step`) with the same numbers.
     """
+
+    def __init__(
+        self,
+        kin: PA10Kinematics,
+        path: EllipsePath,
+        kp_1_s: float,
+        singular_joint_speed_rad_s: float,
+        *,
+        check_det_sign: bool = True,
+    ) -> None:
+        super().__init__(kin, path, kp_1_s, singular_joint_speed_rad_s, check_det_sign=check_det_sign)
+        self._compiled = _CompiledReference.of(self)
+
+    def advance(self, rate: RateFunction, duration_s: float, n_substeps: int) -> None:
+        compiled = self._compiled
+        if compiled is None or not compiled.advance(self, rate, duration_s, n_substeps):
+            super().advance(rate, duration_s, n_substeps)  # also where a compiled step's checks did not pass clearly
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        del state["_compiled"]  # C addresses of this process: rebuilt on unpickling
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._compiled = _CompiledReference.of(self)
 
     def _sample(
         self,
@@ -184,6 +219,64 @@ class ReferenceTracker(PathTracker):
         dx, dy, dz = self._acceleration(self.q_star_rad, 0.0, jump)
         dq, _ = dgetrs(self._lu, self._piv, (dx, dy, dz, 0.0, 0.0, 0.0))
         return self.qddot_rad_s2 + dq
+
+
+class _CompiledReference:
+    """A :class:`ReferenceTracker`'s compiled control step: the C functions' addresses, its constants and scratch."""
+
+    def __init__(self, kernels: Any, fn: NDArray[np.intp], tracker: ReferenceTracker, path: EllipsePath) -> None:
+        kin = tracker.kin
+        self.step, self.fn = kernels.reference_step, fn
+        self.model_address, self.data_address = kin.model._address, kin.data._address
+        self.path_terms = np.array(path.reference_terms_m)  # (3, 3): centre, a x_a, b y_a
+        self.rd = np.array(tracker._rd)
+        self.err, self.desired, self.ints, self.out = np.zeros(6), np.zeros(6), np.zeros(4, dtype=np.int32), np.zeros(4)
+        self.rates = np.zeros(5)
+
+    @classmethod
+    def of(cls, tracker: ReferenceTracker) -> _CompiledReference | None:
+        """The compiled step of ``tracker`` where numba is installed and it applies (the 6R, an EllipsePath's
+        formulas, C functions that reproduce the Python path's numbers: :func:`nm_gym._physics_kernels.c_functions`), else None."""
+        kin, path = tracker.kin, tracker.path
+        if not tracker._fast or kin.n != 6 or not isinstance(path, EllipsePath):
+            return None
+        if type(path).reference_floats is not EllipsePath.reference_floats or (
+            type(path).acceleration_floats is not EllipsePath.acceleration_floats
+        ):
+            return None  # the kernel has EllipsePath's formulas
+        kernels = physics_kernels()
+        fn = None if kernels is None else kernels.c_functions(kin.model, kin.site_id, kin.body_id)
+        return None if fn is None else cls(kernels, fn, tracker, path)
+
+    def advance(self, tr: ReferenceTracker, rate: RateFunction, duration_s: float, n_substeps: int) -> bool:
+        """PathTracker.advance compiled; False (``tr`` unchanged) where a check did not pass clearly."""
+        h = duration_s / n_substeps
+        t0 = tr.time_s
+        rates = self.rates
+        if len(rates) != 1 + 4 * n_substeps:
+            rates = self.rates = np.zeros(1 + 4 * n_substeps)
+        # The rates at the times PathTracker.advance asks for, computed as it computes them.
+        rates[0] = rate(t0)[1]
+        for k in range(1, n_substeps + 1):
+            t_end = t0 + k * h
+            rates[4 * k - 3], rates[4 * k - 2] = rate(t_end - 0.5 * h)
+            rates[4 * k - 1], rates[4 * k] = rate(t_end)
+        kin = tr.kin
+        q, qdot, qddot, lu_t, piv = np.empty(6), np.empty(6), np.empty(6), np.empty((6, 6)), np.empty(6, dtype=np.int32)
+        status = self.step(
+            self.fn, self.model_address, self.data_address, kin._qpos, kin._qvel, kin._xpos, kin._xmat, kin._jac,
+            kin._jdot_full, kin.site_id, kin.body_id, self.path_terms, self.rd, tr.kp, tr.singular_speed, tr.check_det_sign,
+            rates, h, tr.q_rad, tr.qdot_rad_s, tr.qddot_rad_s2, tr.q_star_rad, tr.q_star_dot_rad_s, tr.q_star_ddot_rad_s2,
+            tr.det_j, tr._lu.T, tr._piv, lu_t, piv, q, qdot, qddot, self.err, self.desired, self.ints, self.out,
+        )  # fmt: skip
+        if status:
+            return False
+        q_star, q_star_dot, q_star_ddot, det_j = self.out.tolist()
+        tr.time_s, tr.q_rad, tr.qdot_rad_s, tr.qddot_rad_s2 = t0 + n_substeps * h, q, qdot, qddot
+        tr.q_star_rad, tr.q_star_dot_rad_s, tr.q_star_ddot_rad_s2, tr.det_j = q_star, q_star_dot, q_star_ddot, det_j
+        tr._lu, tr._piv = lu_t.T, piv  # as SciPy's dgesv returns them: column-major, 0-based
+        tr._desired = tuple(self.desired.tolist())
+        return True
 
 
 def make_reference(kin: PA10Kinematics, path: EllipsePath, params: EnvParams) -> PathTracker:
@@ -399,10 +492,12 @@ class PhysicsTracker:
         self.tip_position_m: tuple[float, ...] = (0.0, 0.0, 0.0)
         self.wrist_axis_distance_m = math.inf
         self._abs_speeds, self._abs_torques = [0.0] * m.nv, [0.0] * m.nv
+        # The pivots of the latest det J's LU (_commit_end) and whether they swap an odd number of rows.
+        self._det_piv, self._det_piv_odd = list(range(m.nv)), False
         # Physics-only episode figures (the env's info).
         self.torque_saturated = False  # in the latest step
         self.saturated_time_s = 0.0  # running
-        self._saturated_samples = 0  # of the latest step, set by _simulate
+        self._saturated_samples = 0  # of the latest step, set by _simulate (the servo's by _saturate)
         self.reference: PathTracker | None = None
         self.path: EllipsePath | None = None
         self.n_steps = 0
@@ -424,11 +519,11 @@ class PhysicsTracker:
         if not self.n_steps:
             return
         nv = self.model.nv
-        self._qdot_samples, self._tau_samples = self._rates_torques
+        self._qdot_samples, self._tau_samples, self._drive_forces = self._samples
         sensors = self._sensors[0]
         self._sensor_qdot, self._sensor_tau = sensors[:, 3 : 3 + nv], sensors[:, 3 + nv :]
-        self._abs_qdot, self._abs_tau = self._absolute
-        self._latest_absolute = self._absolute[:, -1]
+        self._abs_qdot, self._abs_tau, _ = self._absolute
+        self._latest_absolute = self._absolute[:2, -1]
         self._end_torque = self._tau_samples[-1]
         self._bind_drive()
 
@@ -448,6 +543,7 @@ class PhysicsTracker:
         if reference.kin is self.kin:
             raise NmGymError("the reference tracker needs kinematics of its own (it keeps its pose between steps)")
         self.reference, self.path, self.params = reference, path, params
+        self._exact_reference = isinstance(reference, ReferenceTracker) and reference.path is path
         self.singular_speed = params.singular_joint_speed
         self._gravity_removed = params.torque_measure == "gravity_removed"
         n, m = params.physics_steps, self.model
@@ -457,14 +553,17 @@ class PhysicsTracker:
             # MuJoCo's sensors at the start of each physics step (tip, joint rates, drive torques):
             # (1, N, 15), the rollout's shape.
             self._sensors = np.zeros((1, n, m.nsensordata))
-            # The joint rates and the drives' torques at the samples t_0 .. t_N, each a contiguous
-            # (N+1, 6) block: numpy's calls on a strided view of the sensors' rows cost about twice
-            # as much, and every step makes several. _absolute holds their absolute values.
-            self._rates_torques = np.zeros((2, n + 1, m.nv))
-            self._absolute = np.zeros((2, n + 1, m.nv))
+            # The joint rates, the drives' torques and the servo's forces as MuJoCo's sensors read them
+            # (at samples 1 .. N; computed torque leaves them zero) at the samples t_0 .. t_N, each a
+            # contiguous (N+1, 6) block: numpy's calls on a strided view of the sensors' rows cost about
+            # twice as much, and one call on the three blocks gives every peak the step needs, the
+            # forces' for the saturation check among them. _absolute holds their absolute values.
+            self._samples = np.zeros((3, n + 1, m.nv))
+            self._absolute = np.zeros((3, n + 1, m.nv))
             self._q = np.zeros((n + 1, m.nv))
             self._states = np.zeros((1, n, self._nstate))
             self._scratch = np.zeros((n, m.nv))
+            self._gravity_samples = np.zeros((n + 1, m.nv))  # torque_measure="gravity_removed": _gravity_rows
         self._ends, self._s_ends = np.zeros((4, m.nv)), (0.0, 0.0, 0.0, 0.0)
         self._limits_list = self.torque_limits_nm.tolist()
         self._has_interval = False
@@ -544,17 +643,19 @@ class PhysicsTracker:
         ref.advance(rate, duration_s, n_substeps)
         self._s_ends = (s0, sd0, ref.q_star_rad, ref.q_star_dot_rad_s)
         ends[2], ends[3] = ref.q_rad, ref.qdot_rad_s
-        before = self._warning_counts()
+        warnings = self._warning_numbers
+        before = _unstable_warning_counts(warnings.tolist())  # _warning_counts(), inlined as the check below
         q_end, qdot_end = self._simulate(ends)
         h, absolute = self.physics_dt_s, self._absolute
-        np.abs(self._rates_torques, out=absolute)
-        peak_speeds, peak_torques = np.maximum.reduce(absolute, axis=1).tolist()
-        if self._warning_counts() != before or not max(peak_speeds) <= self.singular_speed:  # NaN fails the comparison
+        peak_speeds, peak_torques, peak_forces = self._peaks()
+        if not all(map(lt, peak_forces, self._limits_list)):  # a force at its drive's limit (or NaN): saturated
+            peak_speeds, peak_torques = self._saturate()
+        if _unstable_warning_counts(warnings.tolist()) != before or not max(peak_speeds) <= self.singular_speed:  # NaN fails
             self._unstable(before, max(peak_speeds))
         if any(map(gt, peak_torques, self._limits_list)):  # MuJoCo 3's implicit step past a saturated limit: report the limit
             np.clip(self._tau_samples, -self.torque_limits_nm, self.torque_limits_nm, out=self._tau_samples)
-            np.abs(self._rates_torques, out=absolute)
-            peak_speeds, peak_torques = np.maximum.reduce(absolute, axis=1).tolist()
+            np.abs(self._samples, out=absolute)
+            peak_speeds, peak_torques, _ = np.maximum.reduce(absolute, axis=1).tolist()
         self._commit_state()
         latest_speeds, latest_torques = self._latest_absolute.tolist()
         power_end = sum(map(mul, latest_speeds, latest_torques))
@@ -573,7 +674,9 @@ class PhysicsTracker:
         self._q_start = self.q_rad  # the step's start (commit_end replaces q_rad; it never writes into it)
         self._commit_end(t0 + duration_s, q_end, qdot_end, self._end_torque.copy())
         self.q_star_rad, self.q_star_dot_rad_s = ref.q_star_rad, ref.q_star_dot_rad_s
-        xd, yd, zd, _, _, _ = self.path_reference(ref.q_star_rad, 0.0)
+        # x_d(q*) at the step's end: the exact reference's last evaluation was there (reference_floats' x_d
+        # does not depend on the rate).
+        xd, yd, zd, _, _, _ = ref._desired if self._exact_reference else self.path_reference(ref.q_star_rad, 0.0)
         self.tracking_error_m = math.dist(self.tip_position_m, (xd, yd, zd))
         self._fold(peak_speeds, peak_torques, latest_speeds, measured_torques, self.tracking_error_m)
         # The samples of the step whose torque command passed a drive's limit (the drive applied its limit).
@@ -615,10 +718,23 @@ class PhysicsTracker:
         """Step the plant over the interval whose reference has the end values ``ends = [q0; v0; q1; v1]`` (4, 6).
 
         Fills ``_sensors`` (MuJoCo's at each physics step's start: the tips of samples 0 .. N-1),
-        ``_rates_torques`` (the rates and the drives' saturated torques at samples 0 .. N) and
+        ``_samples`` (the rates and the drives' saturated torques at samples 0 .. N, the servo's forces) and
         (computed torque) ``_q`` (N+1, 6); the end sample's tip is the caller's. Returns the end
         state ``q, qdot``; leaves ``data`` at the end and ``_state`` at the start
         (:meth:`_commit_state` moves it).
+        """
+        raise NotImplementedError
+
+    def _peaks(self) -> list[list[float]]:
+        """The step's peaks over its samples of the absolute joint rates, torques and forces (per joint); fills ``_absolute``."""
+        np.abs(self._samples, out=self._absolute)
+        return np.maximum.reduce(self._absolute, axis=1).tolist()
+
+    def _saturate(self) -> tuple[list[float], list[float]]:
+        """A drive's force reached its limit in the step just simulated (the servo; see :meth:`advance`).
+
+        Counts the saturated samples (``_saturated_samples``), sets the torques the drives
+        applied there, and returns the step's peaks of the absolute joint rates and torques again.
         """
         raise NotImplementedError
 
@@ -635,8 +751,14 @@ class PhysicsTracker:
         return self._q[1:]
 
     def _gravity_rows(self) -> NDArray[np.float64]:
-        """The gravity term (N+1, 6) (N m) at the step's samples: the start's from the previous step, the rest computed."""
-        return np.vstack((self._gravity_last, self.interval_gravity_nm()))
+        """The gravity term (N+1, 6) (N m) at the step's samples: the start's from the previous step, the rest computed.
+
+        The rows are a buffer that the next step overwrites (its row 0 from this step's last row).
+        """
+        rows = self._gravity_samples
+        rows[0] = self._gravity_last
+        self._gravity_at(self._end_poses(), rows[1:])
+        return rows
 
     def interval_gravity_nm(self) -> NDArray[np.float64]:
         """The model's gravity term (N, 6) (N m) at the latest step's samples 1 .. N (sample 0 is the previous step's last).
@@ -645,7 +767,19 @@ class PhysicsTracker:
         every physics sample: what ``torque_measure="gravity_removed"`` reads, for a caller that
         keeps the drives' measure and wants both (the study's figures, the singularity sweep).
         """
-        return np.array([self.gravity_torque_nm(q) for q in self._end_poses()]).reshape(-1, self.model.nv)
+        out = np.empty((self.n_steps, self.model.nv))
+        self._gravity_at(self._end_poses(), out)
+        return out
+
+    def _gravity_at(self, poses: NDArray[np.float64], out: NDArray[np.float64]) -> None:
+        """:meth:`gravity_torque_nm` at each row of ``poses`` (k, 6), written into the rows of ``out`` (k, 6)."""
+        m, d = self.model, self._gravity_data
+        qpos = d.qpos
+        for q, row in zip(poses, out):
+            qpos[:] = q
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            mujoco.mj_rne(m, d, 0, row)  # gravity alone, as gravity_torque_nm says why
 
     def _drive_torque(
         self,
@@ -718,7 +852,10 @@ class PhysicsTracker:
         # det J from LAPACK's LU (numpy.linalg.det's checks cost more than the factorisation here).
         lu, piv, _ = dgetrf(kin._jac)
         det = math.prod(lu.diagonal().tolist())
-        if sum(map(ne, range(kin.n), piv.tolist())) % 2:  # the pivots' swaps (0-based rows)
+        piv_l = piv.tolist()
+        if piv_l != self._det_piv:  # along a path the pivots rarely change: their parity is counted again only then
+            self._det_piv, self._det_piv_odd = piv_l, sum(map(ne, range(kin.n), piv_l)) % 2 == 1  # 0-based rows
+        if self._det_piv_odd:
             det = -det
         wx, wy, _ = kin._wrist_xpos.tolist()  # kin.wrist_centre, without the property's call
         wrist = math.hypot(wx, wy)
@@ -756,7 +893,10 @@ class PhysicsTracker:
         Args:
             unstable: whether the latest step ended with :class:`PhysicsUnstableError`.
         """
-        gravity = self.gravity_torque_nm()
+        kin = self.kin
+        # gravity_torque_nm() at the latest sample, inlined (this runs every step).
+        mujoco.mj_rne(kin.model, kin.data, 0, self._gravity_out)
+        gravity = self._gravity_out.copy()
         return {
             "physics_unstable": bool(unstable),
             "torque_saturated": self.torque_saturated,
@@ -777,6 +917,7 @@ class PhysicsTracker:
         "_abs_qdot",
         "_abs_tau",
         "_latest_absolute",
+        "_drive_forces",
         "_end_torque",
     )
 
@@ -792,10 +933,15 @@ class PhysicsTracker:
 
 
 class ServoTracker(PhysicsTracker):
-    """``"velocity_servo"``: the drives are velocity servos; each control step runs in C (``mujoco.rollout``)."""
+    """``"velocity_servo"``: the drives are velocity servos; each control step runs in C (``mujoco.rollout``).
+
+    Where numba is installed (the ``fast`` extra) the step's bookkeeping of the rollout's samples
+    runs compiled (:func:`nm_gym._physics_kernels.servo_samples`), with the numpy path's numbers to the bit.
+    """
 
     def _init_drive(self) -> None:
         self._rollout = mj_rollout.Rollout(nthread=0)
+        self._kernel = servo_kernel()
         self._kv = self.model.actuator_gainprm[:, 0].copy()
         self._clamped_keeps_damping = saturated_drives_keep_implicit_damping(self.model)
 
@@ -815,6 +961,7 @@ class ServoTracker(PhysicsTracker):
         # which costs more than the arithmetic at this size.
         self._kv_rows = np.tile(self._kv, (n, 1))
         self._limit_rows = np.tile(self.torque_limits_nm, (n, 1))
+        self._peak_rows = np.zeros((3, self.model.nv))  # the compiled path's peaks (_peaks)
 
     def _drive_torque(
         self,
@@ -840,6 +987,7 @@ class ServoTracker(PhysicsTracker):
         "_qdot_before",
         "_qdot_after",
         "_applied",
+        "_forces",
         "_end_state",
         "_end_qpos",
         "_end_qvel",
@@ -851,6 +999,7 @@ class ServoTracker(PhysicsTracker):
         self._control_rows = self._controls[0]
         self._qdot_before, self._qdot_after = self._qdot_samples[:-1], self._qdot_samples[1:]
         self._applied = self._tau_samples[1:]
+        self._forces = self._drive_forces[1:]
         self._end_state = self._states[0, -1]
         self._end_qpos, self._end_qvel = self._end_state[self._qpos_cols], self._end_state[self._qvel_cols]
 
@@ -867,9 +1016,7 @@ class ServoTracker(PhysicsTracker):
             sensordata=self._sensors,
         )
         q_end, qdot_end = self._end_qpos.copy(), self._end_qvel.copy()
-        rates = self._qdot_samples
-        rates[:-1] = self._sensor_qdot
-        rates[-1] = qdot_end
+        self._saturated_samples = 0  # advance's peaks show a force at its limit; _saturate counts them then
         # The drives' torques: sample j >= 1 holds the torque of the step that ended there, as MuJoCo
         # applied it. The torque sensors read the force at each step's start, f = sat(kv (ctrl - kp q
         # - qdot)); implicitfast takes the servo's velocity term at the step's end, so it applied
@@ -877,19 +1024,42 @@ class ServoTracker(PhysicsTracker):
         # drops the term where f saturated (the drive applied its limit; the caller clips what MuJoCo
         # 3 applied past it). (f alone would be a poor measure: kv h qacc is large beside the torque.)
         # Sample 0 is the previous step's last.
-        forces, scratch, applied = self._sensor_tau, self._scratch, self._applied
-        # A command past a drive's limit shows as a force at the limit exactly (MuJoCo's forcerange).
-        clamped = np.greater_equal(np.abs(forces, out=scratch), self._limit_rows, out=self._clamped)
-        self._saturated_samples = int(np.count_nonzero(clamped))
+        if self._kernel is not None:  # the numpy calls below and _peaks', compiled (nm_gym._physics_kernels)
+            self._kernel(
+                self._sensors,
+                self._end_state,
+                self._qvel_cols.start,
+                self._samples,
+                self._absolute,
+                self._kv,
+                self.tau_nm,
+                self._peak_rows,
+            )
+            return q_end, qdot_end
+        rates = self._qdot_samples
+        rates[:-1] = self._sensor_qdot
+        rates[-1] = qdot_end
+        forces, scratch = self._forces, self._scratch
+        forces[:] = self._sensor_tau
         np.subtract(self._qdot_after, self._qdot_before, out=scratch)
         np.multiply(scratch, self._kv_rows, out=scratch)
-        np.subtract(forces, scratch, out=applied)
-        if self._saturated_samples:
-            self._saturated_samples = int(np.count_nonzero(clamped.any(axis=1)))
-            if not self._clamped_keeps_damping:
-                applied[clamped] = forces[clamped]
+        np.subtract(forces, scratch, out=self._applied)
         self._tau_samples[0] = self.tau_nm
         return q_end, qdot_end
+
+    def _peaks(self) -> list[list[float]]:
+        return super()._peaks() if self._kernel is None else self._peak_rows.tolist()  # the kernel's, of _simulate
+
+    def _saturate(self) -> tuple[list[float], list[float]]:
+        # A command past a drive's limit shows as a force at the limit exactly (MuJoCo's forcerange).
+        forces, applied = self._forces, self._applied
+        clamped = np.greater_equal(np.abs(forces, out=self._scratch), self._limit_rows, out=self._clamped)
+        self._saturated_samples = int(np.count_nonzero(clamped.any(axis=1)))
+        if not self._clamped_keeps_damping:
+            applied[clamped] = forces[clamped]
+        np.abs(self._samples, out=self._absolute)
+        speeds, torques, _ = np.maximum.reduce(self._absolute, axis=1).tolist()
+        return speeds, torques
 
     def _interval_q(self) -> NDArray[np.float64]:
         return np.vstack((self._q_start, self._end_poses()))
@@ -902,12 +1072,13 @@ class ServoTracker(PhysicsTracker):
 
     def __getstate__(self) -> dict:
         state = super().__getstate__()
-        del state["_rollout"]  # MuJoCo's rollout runner does not pickle: rebuilt on unpickling
+        del state["_rollout"], state["_kernel"]  # MuJoCo's rollout runner does not pickle; both rebuilt on unpickling
         return state
 
     def __setstate__(self, state: dict) -> None:
         super().__setstate__(state)
         self._rollout = mj_rollout.Rollout(nthread=0)
+        self._kernel = servo_kernel()
 
 
 class ComputedTorqueTracker(PhysicsTracker):
@@ -975,6 +1146,33 @@ class ComputedTorqueTracker(PhysicsTracker):
             self.torque_limits_nm,
         )
         return q_end, qdot_end
+
+
+_kernels: list[Any] = []  # physics_kernels()' answer, once per process
+
+
+def physics_kernels() -> Any | None:
+    """:mod:`nm_gym._physics_kernels` where the ``fast`` extra (numba) is installed and imports, else None:
+    the physics modes then make the same operations in Python and numpy."""
+    if not _kernels:
+        _kernels.append(_import_kernels())
+    return _kernels[0]
+
+
+def _import_kernels() -> Any | None:
+    if nm_gym.missing_modules("fast"):
+        return None
+    try:
+        from nm_gym import _physics_kernels  # the optional extra, imported only here
+    except ImportError:  # numba there but not importable (say, built for another numpy)
+        return None
+    return _physics_kernels
+
+
+def servo_kernel() -> Callable[..., None] | None:
+    """The servo's compiled bookkeeping (:func:`nm_gym._physics_kernels.servo_samples`), or None (numpy)."""
+    kernels = physics_kernels()
+    return None if kernels is None else kernels.servo_samples
 
 
 def make_physics_tracker(kin: PA10Kinematics, params: EnvParams) -> PhysicsTracker:
