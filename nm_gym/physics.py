@@ -84,7 +84,6 @@ from mujoco import rollout as mj_rollout
 from numpy.typing import NDArray
 from scipy.linalg.lapack import dgetrf, dgetrs
 
-import nm_gym
 from nm_gym.errors import NmGymError
 from nm_gym.ik import make_tracker
 from nm_gym.kinematics import PA10Kinematics
@@ -1160,7 +1159,9 @@ def physics_kernels() -> Any | None:
 
 
 def _import_kernels() -> Any | None:
-    if nm_gym.missing_modules("fast"):
+    from nm_gym import missing_modules  # the package's check, at first use (the package imports this module)
+
+    if missing_modules("fast"):
         return None
     try:
         from nm_gym import _physics_kernels  # the optional extra, imported only here
