@@ -140,11 +140,11 @@ def test_the_table_is_periodic_in_q_star(name: str, tables) -> None:
 def test_a_lap_whose_joints_do_not_return_is_refused(monkeypatch: pytest.MonkeyPatch, tables, kin: PA10Kinematics) -> None:
     """The check can fail: a continuation that ends a lap off the start pose has no one-lap table.
 
-    A drift of 1e-4 rad (the samples' Newton solutions are IK's and would hide it), and a wrist that
-    winds once (W2 2 pi on: the next lap would start there).
+    A drift of 1e-4 rad (the samples' Newton solutions are IK's and would hide it) is refused, also
+    on top of a whole turn; a wrist that winds once (W2 2 pi on) is the same pose, so its table holds.
     """
     path, q0, table = tables["study"]
-    for joint, drift, shown in ((0, 1e-4, "0.0001"), (5, PERIOD_RAD, "6.28")):
+    for joint, drift, shown in ((0, 1e-4, "0.0001"), (5, PERIOD_RAD + 1e-4, "0.0001"), (5, PERIOD_RAD, None)):
 
         def drifting(*args, joint=joint, drift=drift, **kwargs):
             rows = joint_path(*args, **kwargs)
@@ -152,6 +152,10 @@ def test_a_lap_whose_joints_do_not_return_is_refused(monkeypatch: pytest.MonkeyP
             return rows
 
         monkeypatch.setattr(preview, "joint_path", drifting)
+        if shown is None:
+            wound = build_table(kin, path, q0, table.start_phase_rad)
+            np.testing.assert_allclose(wound.values, table.values, rtol=1e-9, atol=1e-12)
+            continue
         with pytest.raises(NmGymError, match=f"not periodic: after one lap they are {shown} rad from the start pose"):
             build_table(kin, path, q0, table.start_phase_rad)
 
