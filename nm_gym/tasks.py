@@ -261,6 +261,12 @@ def _check_against_env(task: Task) -> None:
         raise type(exc)(f"task {task.to_dict()} cannot be followed: {exc}") from exc
 
 
+def _nested(value: Any, kind: type) -> Any:
+    """``value`` with its tuples made lists (``kind`` list) or its lists tuples (``kind`` tuple), at every depth."""
+    other = tuple if kind is list else list
+    return kind(_nested(v, kind) for v in value) if isinstance(value, other) else value
+
+
 # -- the distribution ----------------------------------------------------------------------------
 def _range(name: str, value: object, *, low: float = -math.inf) -> tuple[float, float]:
     if not isinstance(value, (tuple, list, np.ndarray)) or np.ndim(value) != 1 or len(value) != 2:
@@ -431,8 +437,7 @@ class TaskDistribution:
 
     def to_dict(self) -> dict[str, Any]:
         """Every field, JSON-ready (pairs as lists); the workspace fields only where a pose or a tilt is drawn (so the path family's dict is as written)."""
-        listed = lambda v: [listed(x) for x in v] if isinstance(v, tuple) else v  # noqa: E731
-        out = {k: listed(v) for k, v in dataclasses.asdict(self).items()}
+        out = {k: _nested(v, list) for k, v in dataclasses.asdict(self).items()}
         if self.pose_deg is None and self.plane_tilt_rad is None:
             for name in ("pose_deg", "pose_sides", "plane_tilt_rad"):
                 del out[name]
@@ -445,8 +450,7 @@ class TaskDistribution:
         unknown = sorted(set(data) - names)
         if unknown:
             raise NmGymError(f"unknown TaskDistribution fields {unknown}; known: {sorted(names)}")
-        tupled = lambda v: tuple(tupled(x) for x in v) if isinstance(v, list) else v  # noqa: E731
-        fields: dict[str, Any] = {k: tupled(v) for k, v in data.items()}
+        fields: dict[str, Any] = {k: _nested(v, tuple) for k, v in data.items()}
         return cls(**fields)
 
 

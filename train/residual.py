@@ -34,6 +34,7 @@ import itertools
 import json
 import math
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -235,7 +236,7 @@ def family_task_of_observation(observation: ArrayLike) -> Task:
     phase = math.atan2(float(obs[_SIN]), float(obs[_COS]))
     if phase < -0.5 * math.pi:
         phase += 2.0 * math.pi
-    fields = {
+    fields: dict[str, Any] = {
         "torque_cap_nm": round(float(obs[_CAP]), TASK_DECIMALS),
         "path_shape": "circle" if ratio == 1.0 else "ellipse",
         "radius_m": r,

@@ -184,7 +184,7 @@ class PA10PathFamilyVectorEnv(PA10CircleTrackingVectorEnv):
         template = self.template
         row_options = self._row_options(options, rows)
         noise = self.params.initial_qpos_noise_deg > 0.0
-        chosen: list[tuple[int, SubEnvTask, NDArray[np.float32], dict[str, Any], PreviewTable | None]] = []
+        chosen: list[tuple[int, SubEnvTask, NDArray[np.float32], NDArray[np.float32], dict[str, Any], PreviewTable | None]] = []
         for k, i in enumerate(rows.tolist()):
             seed = None if seeds is None else seeds[k]
             rng = self._rngs[i]
