@@ -211,10 +211,13 @@ class PA10Kinematics:
 
 
 def orientation_error(rot_base_tip: NDArray[np.float64], rot_desired: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``0.5 sum_i r_i x rd_i`` (3,), base frame: small-angle error from R to R_d (Radians)."""
+    """``0.5 sum_i r_i x rd_i`` (3,), base frame: small-angle error from R to R_d (Radians).
+
+    ``rot_base_tip`` may be a stack (B, 3, 3): the errors are then (3, B).
+    """
     # sum_i r_i x rd_i = vee(X^T - X) with X = R Rd^T; cheaper than np.cross on the IK path.
     x = rot_base_tip @ rot_desired.T
-    return 0.5 * np.array((x[1, 2] - x[2, 1], x[2, 0] - x[0, 2], x[0, 1] - x[1, 0]))
+    return 0.5 * np.array((x[..., 1, 2] - x[..., 2, 1], x[..., 2, 0] - x[..., 0, 2], x[..., 0, 1] - x[..., 1, 0]))
 
 
 def solve_ik(

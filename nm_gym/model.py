@@ -8,11 +8,14 @@ torque limit); :func:`set_velocity_servo` makes the drives velocity servos.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import mujoco
 import numpy as np
 from numpy.typing import NDArray
+
+from nm_gym.errors import NmGymError
 
 ASSETS_DIR = Path(__file__).resolve().parent / "assets" / "pa10"
 MODEL_XML = ASSETS_DIR / "pa10.xml"
@@ -49,6 +52,14 @@ COULOMB_FRICTION_NM = 0.0
 def active_index(names: tuple[str, ...] = ACTIVE_JOINT_NAMES) -> NDArray[np.int64]:
     """Indices of ``names`` in :data:`JOINT_NAMES` (qpos and dof order of the model)."""
     return np.array([JOINT_NAMES.index(n) for n in names], dtype=np.int64)
+
+
+def with_locked_s3(active: Sequence[float]) -> tuple[float, ...]:
+    """The 7 angles S1..W2 of the 6 active ones (S1 S2 E1 E2 W1 W2), S3 at its locked 0 (any unit)."""
+    if len(active) != len(ACTIVE_JOINT_NAMES):
+        raise NmGymError(f"expected {len(ACTIVE_JOINT_NAMES)} active joint angles ({', '.join(ACTIVE_JOINT_NAMES)}), got {len(active)}")
+    by_name = dict(zip(ACTIVE_JOINT_NAMES, (float(a) for a in active)))
+    return tuple(by_name.get(name, 0.0) for name in JOINT_NAMES)
 
 
 def load_model(

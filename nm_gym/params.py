@@ -29,7 +29,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from nm_gym.errors import NmGymError, check_bool, check_finite, check_int_in, check_non_negative, check_positive
 from nm_gym.model import DH_D_M, HOME_QPOS_DEG, JOINT_NAMES, JOINT_SPEED_LIMITS_RAD_S, JOINT_TORQUE_LIMITS_NM, limits_of
-from nm_gym.path import PATH_SHAPES
+from nm_gym.path import MAX_PLANE_TILT_RAD, PATH_SHAPES
 
 # Defaults of the keyword arguments that other modules need too (the study's settings).
 DEFAULT_RADIUS_M = 0.2
@@ -125,8 +125,6 @@ RENDER_MODES: tuple[str | None, ...] = (None, "rgb_array")
 MIN_ELLIPSE_RATIO, MAX_ELLIPSE_RATIO = 0.1, 10.0
 # |start_phase_rad| bound (Radians): one lap either way; the path is periodic.
 MAX_START_PHASE_RAD = 2.0 * math.pi
-# |plane_tilt_rad| bound (Radians): the path plane's rotation about x_a; beyond it the same plane seen from below.
-MAX_PLANE_TILT_RAD = 0.5 * math.pi
 # What crossing a joint speed or torque limit does: end the episode, or only cost (Safety-Gymnasium style).
 LIMIT_MODES: tuple[str, ...] = ("terminate", "cost")
 

@@ -69,7 +69,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.special import ellipj, ellipk, ellipkinc
 
 from nm_gym.errors import NmGymError, UnreachablePathError
-from nm_gym.kinematics import PA10Kinematics
+from nm_gym.kinematics import PA10Kinematics, orientation_error
 from nm_gym.path import (
     COARSE_CHECK_MAX_JOINT_STEP_RAD,
     COARSE_CHECK_P_DISTANCE_FRACTION,
@@ -371,11 +371,7 @@ def _newton(kin: PA10Kinematics, q_rad: FloatArray, x_d_m: FloatArray, rot_desir
     for _ in range(MAX_POLISH_ITERATIONS + 1):
         tip, rot, jac = _poses(kin, q)
         err[:, :3] = x_d_m - tip
-        # 0.5 vee(X^T - X), X = R R_d^T, per pose (nm_gym.kinematics.orientation_error).
-        x = rot @ rot_desired.T
-        err[:, 3] = 0.5 * (x[:, 1, 2] - x[:, 2, 1])
-        err[:, 4] = 0.5 * (x[:, 2, 0] - x[:, 0, 2])
-        err[:, 5] = 0.5 * (x[:, 0, 1] - x[:, 1, 0])
+        err[:, 3:] = orientation_error(rot, rot_desired).T
         worst = float(np.abs(err).max())
         if worst < POLISH_TOL:
             return q, jac

@@ -40,7 +40,7 @@ import numpy as np
 
 from nm_gym.envs.circle_tracking import check_geometry, geometry_path, start_det_sign
 from nm_gym.errors import NmGymError, check_finite, check_positive
-from nm_gym.model import ACTIVE_JOINT_NAMES, HOME_QPOS_DEG
+from nm_gym.model import ACTIVE_JOINT_NAMES, HOME_QPOS_DEG, active_index, with_locked_s3
 from nm_gym.outputs import atomic_write_text, check_output_file, refuse_existing
 from nm_gym.params import DEFAULT_CONTROL_DT_S, DEFAULT_DURATION_S, DEFAULT_RADIUS_M, DEFAULT_RAMP_TIME_S, EnvParams
 
@@ -206,6 +206,12 @@ class Task:
         return self.radius_m, self.radius_m * self.ellipse_ratio
 
     # -- JSON -----------------------------------------------------------------------------------
+    @property
+    def active_pose_deg(self) -> tuple[float, ...]:
+        """The reference pose's six active joints S1 S2 E1 E2 W1 W2 (Degrees; the home pose for ``None``)."""
+        pose = np.asarray(HOME_QPOS_DEG if self.initial_qpos_deg is None else self.initial_qpos_deg)
+        return tuple(float(a) for a in pose[active_index()])
+
     @property
     def start_det_sign(self) -> float:
         """The sign of det J at the task's start (+1.0 or -1.0): the branch its arm starts on (:mod:`nm_gym.policies`)."""
@@ -386,8 +392,7 @@ class TaskDistribution:
                 active = [
                     (-1.0 if side and sign else 1.0) * lerp(r, x) for r, x, side, sign in zip(self.pose_deg, w[:6], self.pose_sides, signs)
                 ]
-                pose = [round(float(a), 3) for a in active]
-                workspace["initial_qpos_deg"] = (pose[0], pose[1], 0.0, *pose[2:])
+                workspace["initial_qpos_deg"] = with_locked_s3([round(float(a), 3) for a in active])
             if self.plane_tilt_rad is not None:
                 workspace["plane_tilt_rad"] = round(float(lerp(self.plane_tilt_rad, w[6])), 6)
         ellipse = bool(u[0] < self.ellipse_probability)
@@ -427,9 +432,7 @@ class TaskDistribution:
         """Whether the task's reference pose is one this distribution draws (the home pose without ``pose_deg``)."""
         if self.pose_deg is None:
             return task.initial_qpos_deg is None
-        pose = task.initial_qpos_deg if task.initial_qpos_deg is not None else HOME_QPOS_DEG
-        active = [a for name, a in zip(("S1", "S2", "S3", "E1", "E2", "W1", "W2"), pose) if name != "S3"]
-        for (lo, hi), side, angle in zip(self.pose_deg, self.pose_sides, active):
+        for (lo, hi), side, angle in zip(self.pose_deg, self.pose_sides, task.active_pose_deg):
             magnitude = abs(angle) if side else angle
             if not lo - 1e-9 <= magnitude <= hi + 1e-9:
                 return False
@@ -546,12 +549,11 @@ def task_set_stats(tasks: Sequence[Task]) -> dict[str, Any]:
     if any(t.initial_qpos_deg is not None or t.plane_tilt_rad != 0.0 for t in tasks):
         tilts = [t.plane_tilt_rad for t in tasks]
         out["plane_tilt_rad"] = (min(tilts), max(tilts))
-        poses = np.array([t.initial_qpos_deg if t.initial_qpos_deg is not None else HOME_QPOS_DEG for t in tasks])
-        for j, name in enumerate(("S1", "S2", "S3", "E1", "E2", "W1", "W2")):
-            if name != "S3":
-                out[f"pose_{name}_deg"] = (float(poses[:, j].min()), float(poses[:, j].max()))
-        out["n_negative_S2"] = int(np.sum(poses[:, 1] < 0.0))
-        out["n_negative_W1"] = int(np.sum(poses[:, 5] < 0.0))
+        poses = np.array([t.active_pose_deg for t in tasks])
+        for j, name in enumerate(ACTIVE_JOINT_NAMES):
+            out[f"pose_{name}_deg"] = (float(poses[:, j].min()), float(poses[:, j].max()))
+        for name in ("S2", "W1"):  # the shoulder's and the wrist's sides
+            out[f"n_negative_{name}"] = int(np.sum(poses[:, ACTIVE_JOINT_NAMES.index(name)] < 0.0))
     return out
 
 

@@ -53,6 +53,7 @@ from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, OBS_INDEX
 from nm_gym.envs.path_tracking import ALL_OBSERVATION_FIELD_NAMES, OBSERVATION_LAYOUTS, POSE_OBSERVATION_FIELDS
 from nm_gym.envs.path_tracking import OBS_INDEX as FAMILY_OBS_INDEX
 from nm_gym.errors import NmGymError
+from nm_gym.model import with_locked_s3
 from nm_gym.params import EnvParams, rate_map
 from nm_gym.policies import NaturalMotionPower
 from nm_gym.rollout import make_env, rollout
@@ -62,19 +63,16 @@ from nm_gym.train.config import TrainConfig
 N_BASE_FIELDS = len(OBS_INDEX)
 _DET_J = OBS_INDEX["det_j_scaled"]
 _COS, _SIN = OBS_INDEX["cos_q_star"], OBS_INDEX["sin_q_star"]
-# The raw observations the benchmarks give, by length, and every field name of any of them.
-RAW_LAYOUTS, ALL_FIELD_NAMES = OBSERVATION_LAYOUTS, ALL_OBSERVATION_FIELD_NAMES
-
 
 def raw_field_names(n_raw: int) -> tuple[str, ...]:
-    """The field names of a raw benchmark observation of ``n_raw`` fields (:data:`RAW_LAYOUTS`).
+    """The field names of a raw benchmark observation of ``n_raw`` fields (:data:`OBSERVATION_LAYOUTS`).
 
     Raises:
         NmGymError: no benchmark observation has that length.
     """
-    names = RAW_LAYOUTS.get(int(n_raw))
+    names = OBSERVATION_LAYOUTS.get(int(n_raw))
     if names is None:
-        raise NmGymError(f"no benchmark observation has {n_raw} fields; known lengths: {sorted(RAW_LAYOUTS)}")
+        raise NmGymError(f"no benchmark observation has {n_raw} fields; known lengths: {sorted(OBSERVATION_LAYOUTS)}")
     return names
 
 
@@ -88,9 +86,9 @@ class ObservationFeatures:
     :func:`nm_gym.policies.phase_modulation`).
 
     Args:
-        n_raw: the raw observation's length (:data:`RAW_LAYOUTS`: 23 matched torque, 30 the
+        n_raw: the raw observation's length (:data:`OBSERVATION_LAYOUTS`: 23 matched torque, 30 the
             family, 54 the workspace).
-        drop_obs_fields: field names the agent does not see: any of :data:`ALL_FIELD_NAMES`;
+        drop_obs_fields: field names the agent does not see: any of :data:`ALL_OBSERVATION_FIELD_NAMES`;
             a name the layout lacks (a family field on a one-task benchmark) drops nothing.
         harmonics: ``J`` (>= 1; 1 adds nothing).
 
@@ -99,9 +97,9 @@ class ObservationFeatures:
     """
 
     def __init__(self, n_raw: int, drop_obs_fields: Sequence[str], harmonics: int) -> None:
-        unknown = sorted(set(drop_obs_fields) - set(ALL_FIELD_NAMES))
+        unknown = sorted(set(drop_obs_fields) - set(ALL_OBSERVATION_FIELD_NAMES))
         if unknown:
-            raise NmGymError(f"unknown observation field(s) {unknown}; known: {list(ALL_FIELD_NAMES)}")
+            raise NmGymError(f"unknown observation field(s) {unknown}; known: {list(ALL_OBSERVATION_FIELD_NAMES)}")
         if n_raw < N_BASE_FIELDS:
             raise NmGymError(
                 f"the raw observation must start with the base env's {N_BASE_FIELDS} fields, got length {n_raw}"
@@ -227,9 +225,9 @@ def family_task_of_observation(observation: ArrayLike) -> Task:
         NmGymError: not a family observation, or the fields make no valid task.
     """
     obs = np.asarray(observation, dtype=np.float64).reshape(-1)
-    names = RAW_LAYOUTS.get(obs.size)
+    names = OBSERVATION_LAYOUTS.get(obs.size)
     if names is None or obs.size == N_BASE_FIELDS:
-        family = sorted(n for n in RAW_LAYOUTS if n != N_BASE_FIELDS)
+        family = sorted(n for n in OBSERVATION_LAYOUTS if n != N_BASE_FIELDS)
         raise NmGymError(f"a family observation has {' or '.join(map(str, family))} fields, got {obs.size}")
     r = round(float(obs[_AX]), TASK_DECIMALS)
     ratio = round(float(obs[_AY]) / float(obs[_AX]), TASK_DECIMALS) if obs[_AX] > 0.0 else 1.0
@@ -247,8 +245,7 @@ def family_task_of_observation(observation: ArrayLike) -> Task:
         "ramp_time_s": round(float(obs[_RAMP]), TASK_DECIMALS),
     }
     if names[-1] == POSE_OBSERVATION_FIELDS[-1][0]:  # the pose's fields, last
-        pose = [round(float(a), POSE_DECIMALS) for a in obs[-_N_POSE:-1]]
-        fields["initial_qpos_deg"] = (pose[0], pose[1], 0.0, *pose[2:])
+        fields["initial_qpos_deg"] = with_locked_s3([round(float(a), POSE_DECIMALS) for a in obs[-_N_POSE:-1]])
         fields["plane_tilt_rad"] = round(float(obs[-1]), TASK_DECIMALS)
     try:
         return Task(**fields)  # type: ignore[arg-type]

@@ -960,17 +960,17 @@ def check_geometry(params: EnvParams) -> None:
     env.configure(params.replace(**{name: getattr(env.params, name) for name in _MODEL_FIELDS}))
 
 
+def _geometry(params: EnvParams) -> tuple[EllipsePath, NDArray[np.float64], float]:
+    """The path, nominal start pose and det J's sign there of an env of ``params``, after :func:`check_geometry`'s checks (cached)."""
+    check_geometry(params)  # leaves the geometry of params in the cache (found there, or put by configure)
+    return _geometry_cache[_geometry_key(params)]
+
+
 def geometry_path(params: EnvParams) -> EllipsePath:
-    """The path an env of ``params`` follows (base frame), after :func:`check_geometry`'s checks (cached)."""
-    check_geometry(params)
-    geometry = _geometry_cache.get(_geometry_key(params))
-    if geometry is None:  # evicted meanwhile (a full cache): the checker env holds it now
-        return _checker[0].path
-    return geometry[0]
+    """The path an env of ``params`` follows (base frame)."""
+    return _geometry(params)[0]
 
 
 def start_det_sign(params: EnvParams) -> float:
-    """The sign of det J at the nominal start of an env of ``params`` (+1.0 or -1.0), after :func:`check_geometry` (cached)."""
-    check_geometry(params)
-    geometry = _geometry_cache.get(_geometry_key(params))
-    return float(geometry[2]) if geometry is not None else _checker[0].start_det_sign
+    """The sign of det J at the nominal start of an env of ``params`` (+1.0 or -1.0)."""
+    return float(_geometry(params)[2])

@@ -23,7 +23,6 @@ from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, PA10CircleTrackingEnv
 from nm_gym.envs.circle_tracking import OBSERVATION_FIELDS as BASE_OBSERVATION_FIELDS
 from nm_gym.errors import NmGymError, check_bool
 from nm_gym.kinematics import PA10Kinematics
-from nm_gym.model import HOME_QPOS_DEG
 from nm_gym.params import EnvParams
 from nm_gym.preview import PREVIEW_OFFSETS_RAD, PreviewTable, build_table
 from nm_gym.tasks import TASK_SETS, WORKSPACE_DISTRIBUTION, WORKSPACE_TASK_SETS, Task, TaskDistribution, load_task_set
@@ -88,9 +87,9 @@ ALL_OBSERVATION_FIELD_NAMES: tuple[str, ...] = tuple(dict.fromkeys(n for names i
 
 def pose_fields(task: Task) -> NDArray[np.float32]:
     """A task's :data:`POSE_OBSERVATION_FIELDS`: its reference pose's active joints (Degrees; the home pose for None) and its plane's tilt (Radians)."""
-    pose = task.initial_qpos_deg if task.initial_qpos_deg is not None else HOME_QPOS_DEG
-    active = [a for i, a in enumerate(pose) if i != 2]  # S3 is locked
-    return np.array([*active, task.plane_tilt_rad], dtype=np.float32)
+    return np.array([*task.active_pose_deg, task.plane_tilt_rad], dtype=np.float32)
+
+
 OBS_INDEX_WITH_PREVIEW: dict[str, int] = {name: i for i, (name, _, _) in enumerate(OBSERVATION_FIELDS_WITH_PREVIEW)}
 _PREVIEW_DIVISORS = np.array([divisor for *_, divisor in PREVIEW_QUANTITY_FIELDS])
 _PREVIEW_HIGH = np.array([bound for _, _, bound in PREVIEW_OBSERVATION_FIELDS], dtype=np.float32).astype(np.float64)
@@ -634,10 +633,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
-
-
 def workspace_kwargs(kwargs: Mapping[str, Any]) -> dict[str, Any]:
     """``nm_gym/PA10Workspace-v1``'s family env arguments of a caller's: the workspace distribution
     unless a ``task``, a ``task_set`` or another ``distribution`` is given, its own held-out
@@ -659,3 +654,7 @@ def workspace_kwargs(kwargs: Mapping[str, Any]) -> dict[str, Any]:
 def make_workspace_env(**kwargs: Any) -> PA10PathTrackingEnv:
     """The entry point of ``nm_gym/PA10Workspace-v1``: the family env over the workspace (:func:`workspace_kwargs`)."""
     return PA10PathTrackingEnv(**workspace_kwargs(kwargs))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
