@@ -136,7 +136,12 @@ class PA10PathFamilyVectorEnv(PA10CircleTrackingVectorEnv):
         self._task_numbers = {name: np.zeros(n) for name in TASK_FIELDS if name not in _STR_FIELDS}
         self._task_objects = {name: np.full(n, None, dtype=object) for name in (*_STR_FIELDS, *_OPTIONAL_FIELDS)}
         self._task_missing = np.zeros(n, dtype=bool)  # singular_distance_m is None
-        self._task_workspace: dict[str, NDArray[Any]] = {name: np.full(n, None, dtype=object) for name in WORKSPACE_TASK_FIELDS}
+        # The workspace fields, column by column as SyncVectorEnv batches them (the pose a list: objects, None where
+        # absent; the tilt a float: 0 where absent), and which sub-env's task has each (set at its resets).
+        self._task_workspace: dict[str, NDArray[Any]] = {
+            name: np.full(n, None, dtype=object) if name == "initial_qpos_deg" else np.zeros(n) for name in WORKSPACE_TASK_FIELDS
+        }
+        self._task_has_workspace = {name: np.zeros(n, dtype=bool) for name in WORKSPACE_TASK_FIELDS}
         # preview=True: each sub-env's preview table (nm_gym.preview.PreviewTable's arrays, one row each).
         self.preview = self.template.preview
         self._n_obs = len(self.template.observation_fields)
@@ -218,7 +223,9 @@ class PA10PathFamilyVectorEnv(PA10CircleTrackingVectorEnv):
                 column[i] = fields[name]
             self._task_missing[i] = fields["singular_distance_m"] is None
             for name, column in self._task_workspace.items():
-                column[i] = fields.get(name)
+                has = name in fields
+                self._task_has_workspace[name][i] = has
+                column[i] = fields[name] if has else (None if column.dtype == object else 0.0)
 
     # -- observation and info -------------------------------------------------------------------
     def _float32(self, obs: FloatArray) -> NDArray[np.float32]:
@@ -256,12 +263,11 @@ class PA10PathFamilyVectorEnv(PA10CircleTrackingVectorEnv):
                     value[~present] = 0.0
             task[name], task[f"_{name}"] = value, present.copy()
         for name, column in self._task_workspace.items():
-            has = present & np.array([v is not None for v in column], dtype=bool)
+            has = present & self._task_has_workspace[name]
             if has.any():
-                first_has = column[int(np.argmax(has))]
-                value = np.full(self.num_envs, None, dtype=object) if isinstance(first_has, list) else np.zeros(self.num_envs)
-                for i in np.flatnonzero(has):
-                    value[i] = column[i]
+                value = column.copy()
+                if not has.all():
+                    value[~has] = None if column.dtype == object else 0.0
                 task[name], task[f"_{name}"] = value, has
         infos["task"], infos["_task"] = task, present.copy()
         indexed = present & (self.task_index != _NO_TASK_INDEX)
