@@ -136,7 +136,8 @@ MAX_SEARCH_BUDGET = 100_000
 CACHE_FORMAT = "nm-gym references cache 1"
 DEFAULT_CACHE_NAME = ".references-cache.json"
 # Each part's method version, saved with it: a cached part of another version is computed again.
-PART_VERSIONS: dict[str, int] = {"cs": 1, "nm3": 1, "nm_p_star": 1, "power_law": 1, "search": 1, "ceiling": 1}
+# The rules' version 2: natural motion and its power laws take the start's branch (nm_gym.policies' direction).
+PART_VERSIONS: dict[str, int] = {"cs": 1, "nm3": 2, "nm_p_star": 2, "power_law": 2, "search": 2, "ceiling": 1}
 
 
 @dataclass(frozen=True)
@@ -216,21 +217,15 @@ PART_SETTINGS: dict[str, tuple[str, ...]] = {
 PARTS: tuple[str, ...] = tuple(PART_SETTINGS)
 # The parts that depend on p* (nm_p_star is the power law at it; the power law and the search start from it).
 P_STAR_PARTS = frozenset({"nm_p_star", "power_law", "search"})
-# The parts that run natural motion or its power laws (their direction follows the start's branch).
-RULE_PARTS = frozenset({"nm3", "nm_p_star", "power_law", "search"})
 
 
-def part_key(part: str, settings: ReferenceSettings, p_star: float | None, task: Task | None = None) -> dict[str, Any]:
-    """What a cached ``part`` must have been computed with to be reused: its settings, version and p*, and for
-    a rule of a task that starts with det J < 0 the direction its natural motion takes (the rules before
-    they took the start's branch, :mod:`nm_gym.policies`, stood still there; the cache holds those as failures)."""
+def part_key(part: str, settings: ReferenceSettings, p_star: float | None) -> dict[str, Any]:
+    """What a cached ``part`` must have been computed with to be reused: its settings, version and p*."""
     values = settings.to_dict()
     key: dict[str, Any] = {name: values[name] for name in PART_SETTINGS[part]}
     key["version"] = PART_VERSIONS[part]
     if part in P_STAR_PARTS:
         key["p_star"] = p_star
-    if part in RULE_PARTS and task is not None and task.start_det_sign < 0.0:
-        key["direction"] = -1.0
     return key
 
 
@@ -658,23 +653,23 @@ class PartCache:
 # -- the documents -------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class TaskSets:
-    """The tasks of each document: the matched-torque task and the held-out sets."""
+    """The tasks of each document: the matched-torque task (always: its rules define p*) and the held-out sets.
+
+    ``written``: the documents to write (``"matched_torque"`` among them or not: a workspace run
+    takes only the study task's p*).
+    """
 
     cs1_peak_torque_nm: float
     tasks: dict[str, tuple[Task, ...]]
+    written: tuple[str, ...] = REFERENCE_SETS
 
     @classmethod
     def benchmark(cls, sets: Sequence[str] = REFERENCE_SETS) -> TaskSets:
-        """The benchmark's tasks: CS-1's peak measured here (one episode), the study's task and the held-out ``sets`` loaded."""
+        """The documents ``sets``' tasks: CS-1's peak measured here (one episode), the study's task and the held-out sets loaded."""
         peak = cs1_peak_torque_nm()
         tasks: dict[str, tuple[Task, ...]] = {"matched_torque": (Task(torque_cap_nm=matched_torque_cap_nm(peak)),)}
         tasks.update({name: tuple(load_task_set(name)) for name in sets if name != "matched_torque"})
-        return cls(peak, tasks)
-
-    @property
-    def written(self) -> tuple[str, ...]:
-        """The documents of these tasks (the study's only where it is one of them: a workspace run takes only its p*)."""
-        return tuple(self.tasks) if len(self.tasks) == 1 or set(self.tasks) >= set(REFERENCE_SETS) else tuple(n for n in self.tasks if n != "matched_torque")
+        return cls(peak, tasks, tuple(sets))
 
     @property
     def study_task(self) -> Task:
@@ -706,7 +701,7 @@ def compute_parts(
     def cached(job: Job) -> dict[str, dict[str, Any]] | None:
         out = {}
         for part in job.parts:
-            hit = cache.get(job.task, part, part_key(part, settings, state["p_star"], job.task))
+            hit = cache.get(job.task, part, part_key(part, settings, state["p_star"]))
             if hit is None:
                 return None
             out[part] = hit
@@ -716,7 +711,7 @@ def compute_parts(
         results[job.task.key()].update(parts)
         if store:
             for part, result in parts.items():
-                cache.put(job.task, part, part_key(part, settings, state["p_star"], job.task), result)
+                cache.put(job.task, part, part_key(part, settings, state["p_star"]), result)
             cache.save()
         if job.kind == "rules" and job.is_study:
             entry = parts["power_law"]["entry"]
@@ -1010,7 +1005,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(format_summary({SERVO_DOCUMENT: doc}))
         print(f"wrote {out / f'{SERVO_DOCUMENT}.json'} ({time.perf_counter() - start:.0f} s)")
         return 0
-    task_sets = TaskSets.benchmark(("matched_torque", *written))
+    task_sets = TaskSets.benchmark(written)
     cache = PartCache(cache_path)
     parts = compute_parts(task_sets, settings, cache, jobs=args.jobs, progress=not args.no_progress)
     command = "nm-gym references --workspace" if args.workspace else f"nm-gym references --search-budget {settings.search_budget}"
