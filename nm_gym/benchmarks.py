@@ -107,10 +107,6 @@ def matched_torque_cap_nm(peak_torque_nm: float) -> float:
     return round_up(peak_torque_nm, CAP_SIGNIFICANT_DIGITS)
 
 
-# The family's set its reported (test) results are on; its other is validation.
-REPORTED_TASK_SET = "test"
-
-
 def held_out_sets(env_id: str) -> tuple[str, str]:
     """A family id's held-out sets: validation (checkpoints and tuning are chosen on it), then test (its reported results).
 

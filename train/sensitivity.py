@@ -36,7 +36,7 @@ from nm_gym.benchmarks import (
     MATCHED_TORQUE_ID,
     MATCHED_TORQUE_SERVO_ID,
     PATH_FAMILY_ID,
-    REPORTED_TASK_SET,
+    held_out_sets,
     reported_document,
 )
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
@@ -68,7 +68,7 @@ RULES: dict[str, tuple[tuple[str, str], ...]] = {
 }
 RULES[MATCHED_TORQUE_SERVO_ID] = RULES[MATCHED_TORQUE_ID]
 # The family's reported tasks (the learned rows are test-set results).
-FAMILY_TASK_SET = REPORTED_TASK_SET
+FAMILY_TASK_SET = held_out_sets(PATH_FAMILY_ID)[1]
 
 
 def shipped_sets(agents_dir: Path = AGENTS_DIR) -> dict[str, dict[str, Any]]:
