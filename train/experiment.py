@@ -598,6 +598,10 @@ def format_summary(doc: Mapping[str, Any]) -> str:
             f"| {r['seed']} | {r['reported_timesteps']} | {r['score']:.3f} | {r['under_cap']}/{r['n_tasks']} | {r['mean_distance_m']:.3f} | "
             f"{r['training_episodes_over_cap']}/{r['training_episodes']} | {r['train_s']:.0f} |"
         )
+    study = [r.get("study_task") for r in doc["rows"]]
+    if study and all(run is not None for run in study):
+        lines.append("")
+        lines.append("on the study's own task: " + ", ".join(f"seed {r['seed']} {run['distance_m']:.3f} m ({run['end']})" for r, run in zip(doc["rows"], study)))
     lines.append("")
     for key, stat in doc["statistics"].items():
         if key == "seed_medians":

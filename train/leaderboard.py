@@ -180,12 +180,27 @@ def _learned_row(method: str, doc: Mapping[str, Any], best: float | None, comman
     )
 
 
+def study_task_note(name: str, doc: Mapping[str, Any]) -> list[str]:
+    """A note of a family set's seeds on the study's own task (``nm-gym experiment``'s ``study_task`` runs), against NM-p* there."""
+    runs = [r.get("study_task") for r in doc["rows"]]
+    if not runs or any(run is None for run in runs):
+        return []
+    (entry,) = references.entries("matched_torque")
+    seeds = ", ".join(f"{run['distance_m']:.3f}" for run in runs)
+    kept = sum(run["end"] == "completed" for run in runs)
+    return [
+        f"train/agents/{name} on the study's own task (its cap, pinned in this env), per seed: {seeds} m, {kept}/{len(runs)} "
+        f"under the cap; NM-p* travels {entry['nm_p_star']['distance_m']:.3f} m there"
+    ]
+
+
 def learned_rows(env_id: str, best: float | None, agents_dir: Path) -> tuple[list[Row], list[str]]:
     """The learned rows of a benchmark from the shipped results, and a note for each expected set that is missing."""
     rows, notes = [], []
     sets = {name: doc for name, doc in shipped_sets(agents_dir).items() if doc["env_id"] == env_id}
     for name, doc in sorted(sets.items()):
         rows.append(_learned_row(f"learned: {doc['algo'].upper()} (train/agents/{name})", doc, best, shown_command(doc["command"])))
+        notes.extend(study_task_note(name, doc))
     for name, doc in shipped_transfers(env_id, agents_dir).items():
         method = f"learned: {doc['algo'].upper()} (train/agents/{name}, trained on {doc['trained_on']}, run unchanged)"
         rows.append(_learned_row(method, doc, best, doc["command"]))
