@@ -344,6 +344,30 @@ def test_invalid_arguments_raise_a_clear_error(kwargs: dict, exc: type, needle: 
         PA10CircleTrackingEnv(**kwargs)
 
 
+@pytest.mark.parametrize("dynamics", ["kinematic", "velocity_servo"])
+@pytest.mark.parametrize("change", [{"radius": 1.0}, {"singular_distance_m": 0.6}])
+def test_a_refused_configure_leaves_the_env_and_its_episode_as_they_were(dynamics: str, change: dict) -> None:
+    """configure() refuses a path the arm cannot follow after its checks moved the arm: the episode goes on bit for bit."""
+    kwargs = {"duration": 3.0, "ramp": False, "dynamics": dynamics}
+    env, twin = PA10CircleTrackingEnv(**kwargs), PA10CircleTrackingEnv(**kwargs)
+    action = np.array([-0.95], dtype=np.float32)  # a slow constant rate: the episode runs to its end
+    for e in (env, twin):
+        e.reset(seed=0)
+        for _ in range(10):
+            e.step(action)
+    params = env.params
+    with pytest.raises(UnreachablePathError):
+        env.configure(params.replace(**change))
+    assert env.params is params
+    while True:
+        obs, reward, terminated, truncated, info = env.step(action)
+        obs_t, reward_t, terminated_t, truncated_t, info_t = twin.step(action)
+        assert obs.tobytes() == obs_t.tobytes() and reward == reward_t and terminated == terminated_t
+        assert info["distance_m"] == info_t["distance_m"] and info["peak_joint_torque_nm"] == info_t["peak_joint_torque_nm"]
+        if terminated or truncated:
+            break
+
+
 # Rendering tests (the only ones that need an OpenGL backend) are in tests/test_render.py.
 def test_documented_info_keys_match_the_code() -> None:
     doc = inspect.getdoc(PA10CircleTrackingEnv) or ""

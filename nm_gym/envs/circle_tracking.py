@@ -508,6 +508,8 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         Raises:
             NmGymError: ``params`` is not an ``EnvParams``, changes the model's flags, or
                 describes a path or start the arm cannot follow (the constructor's checks).
+                A refused ``params`` leaves the env as it was (its settings, its episode and
+                the kinematics' pose).
         """
         if not isinstance(params, EnvParams):
             raise NmGymError(f"params must be an EnvParams, got {params!r}")
@@ -516,6 +518,24 @@ class PA10CircleTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             changed = [f for f in _MODEL_FIELDS if getattr(params, f) != getattr(current, f)]
             if changed:
                 raise NmGymError(f"configure() keeps the model; {changed} differ from this env's (build a new env instead)")
+        # The attributes configure rebinds, and the data its checks move (the arm's pose: in a
+        # physics mode the simulated arm's state), copied in place so that the views into it stay.
+        kin = self.kin
+        saved: mujoco.MjData | None = getattr(self, "_configure_backup", None)
+        if saved is None:  # one buffer per env (allocating an MjData takes ~0.7 ms, a copy ~10 us)
+            saved = self._configure_backup = mujoco.MjData(self.model)
+        mujoco.mj_copyData(saved, self.model, kin.data)
+        before = dict(self.__dict__)
+        try:
+            self._configure(params)
+        except BaseException:
+            self.__dict__.clear()
+            self.__dict__.update(before)
+            mujoco.mj_copyData(kin.data, self.model, saved)
+            raise
+
+    def _configure(self, params: EnvParams) -> None:
+        """:meth:`configure`'s work once the model is known to stay (it rebinds attributes and moves ``kin``)."""
         self._done = True
         self.params: EnvParams = params
         p = params
