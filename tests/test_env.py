@@ -362,7 +362,7 @@ def test_a_refused_configure_leaves_the_env_and_its_episode_as_they_were(dynamic
     while True:
         obs, reward, terminated, truncated, info = env.step(action)
         obs_t, reward_t, terminated_t, truncated_t, info_t = twin.step(action)
-        assert obs.tobytes() == obs_t.tobytes() and reward == reward_t and terminated == terminated_t
+        assert obs.tobytes() == obs_t.tobytes() and reward == reward_t and (terminated, truncated) == (terminated_t, truncated_t)
         assert info["distance_m"] == info_t["distance_m"] and info["peak_joint_torque_nm"] == info_t["peak_joint_torque_nm"]
         if terminated or truncated:
             break
