@@ -7,7 +7,15 @@ from pathlib import Path
 
 import pytest
 
-from nm_gym.benchmarks import MATCHED_TORQUE_ID, MATCHED_TORQUE_SERVO_ID, PATH_FAMILY_ID
+from nm_gym import references
+from nm_gym.benchmarks import (
+    FAMILY_IDS,
+    MATCHED_TORQUE_ID,
+    MATCHED_TORQUE_SERVO_ID,
+    PATH_FAMILY_ID,
+    WORKSPACE_ID,
+    reported_document,
+)
 from nm_gym.errors import NmGymError
 from nm_gym.evaluation import score_policy
 from nm_gym.train import sensitivity
@@ -38,6 +46,19 @@ def test_a_measurement_records_each_runs_spread_and_refuses_to_overwrite(tmp_pat
         run_sensitivity([MATCHED_TORQUE_ID], str(out), k=1, noise_deg=1e-9, agents_dir=tmp_path)
 
 
+@pytest.mark.parametrize("env_id", [PATH_FAMILY_ID, WORKSPACE_ID])
+def test_a_task_family_is_measured_on_its_own_test_tasks(env_id: str, tmp_path: Path) -> None:
+    """Each family's rules run on its reported (test) tasks: task 0's tuned power law travels its references distance."""
+    doc = run_sensitivity(
+        [env_id], str(tmp_path / "s.json"), k=1, noise_deg=1e-9, max_tasks=1, workers=1, agents_dir=tmp_path / "none"
+    )
+    (entry,) = references.entries(reported_document(env_id))[:1]
+    (row,) = [r for r in doc["runs"] if r["name"] == "power-law"]
+    (task,) = row["tasks"]
+    assert task["distance_m"] == pytest.approx(entry["power_law"]["distance_m"], rel=1e-9)
+    assert doc["family_task_sets"] == {env_id: {PATH_FAMILY_ID: "test", WORKSPACE_ID: "workspace_test"}[env_id]}
+
+
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
@@ -61,7 +82,13 @@ def _shipped(env_id: str) -> list[tuple[str, dict]]:
 
 
 @pytest.mark.parametrize(
-    "env_id", [MATCHED_TORQUE_ID, MATCHED_TORQUE_SERVO_ID, pytest.param(PATH_FAMILY_ID, marks=pytest.mark.slow)]
+    "env_id",
+    [
+        MATCHED_TORQUE_ID,
+        MATCHED_TORQUE_SERVO_ID,
+        pytest.param(PATH_FAMILY_ID, marks=pytest.mark.slow),
+        pytest.param(WORKSPACE_ID, marks=pytest.mark.slow),
+    ],
 )
 def test_every_shipped_seed_reruns_to_its_row_within_its_measured_sensitivity(env_id: str) -> None:
     """A shipped seed's rerun on this machine matches its results row within the set's measured spread.
@@ -69,7 +96,7 @@ def test_every_shipped_seed_reruns_to_its_row_within_its_measured_sensitivity(en
     The tolerance is what ``nm-gym sensitivity`` measured for the set (the largest relative
     change of a seed's distance under start perturbations the size of a rounding
     difference), not a constant: another CPU or MuJoCo build is such a perturbation. Same
-    machine and versions: exact. The family reruns its default seed only (24 tasks).
+    machine and versions: exact. A task family reruns its default seed only (24 tasks).
     """
     sets = _shipped(env_id)
     assert sets, f"no shipped agent set of {env_id} (nm-gym experiment --ship creates it)"
@@ -83,7 +110,7 @@ def test_every_shipped_seed_reruns_to_its_row_within_its_measured_sensitivity(en
         tolerance = max(group["distance_rel_spread_max"], RESULTS_RESOLUTION)
         rows = (
             doc["rows"]
-            if env_id != PATH_FAMILY_ID
+            if env_id not in FAMILY_IDS
             else [r for r in doc["rows"] if r["seed"] == doc["default_seed"]["seed"]]
         )
         for row in rows:

@@ -33,9 +33,11 @@ from typing import Any
 from nm_gym import references
 from nm_gym.benchmarks import (
     BENCHMARK_IDS,
+    FAMILY_IDS,
     MATCHED_TORQUE_ID,
     MATCHED_TORQUE_SERVO_ID,
     PATH_FAMILY_ID,
+    WORKSPACE_ID,
     held_out_sets,
     reported_document,
 )
@@ -67,8 +69,9 @@ RULES: dict[str, tuple[tuple[str, str], ...]] = {
     PATH_FAMILY_ID: (("cs", "cs"), ("nm3", "nm3"), ("nm-p*", "nm_p_star"), ("power-law", "power_law")),
 }
 RULES[MATCHED_TORQUE_SERVO_ID] = RULES[MATCHED_TORQUE_ID]
-# The family's reported tasks (the learned rows are test-set results).
-FAMILY_TASK_SET = held_out_sets(PATH_FAMILY_ID)[1]
+RULES[WORKSPACE_ID] = RULES[PATH_FAMILY_ID]
+# Each task family's reported tasks (the learned rows are test-set results).
+FAMILY_TASK_SETS: dict[str, str] = {env_id: held_out_sets(env_id)[1] for env_id in FAMILY_IDS}
 
 
 def shipped_sets(agents_dir: Path = AGENTS_DIR) -> dict[str, dict[str, Any]]:
@@ -106,8 +109,8 @@ def _policy(agent: Any, job: Mapping[str, Any], entry: Mapping[str, Any], env: A
 def measure_run(payload: Mapping[str, Any], job: Mapping[str, Any]) -> dict[str, Any]:
     """One run (a scripted rule or an agent's seed) on every task: nominal and ``K`` perturbed episodes each (a JSON-ready row)."""
     env_id, k, noise = str(job["env_id"]), int(payload["k"]), float(payload["noise_deg"])
-    family = env_id == PATH_FAMILY_ID
-    kwargs: dict[str, Any] = {"task_set": FAMILY_TASK_SET} if family else {}
+    family = env_id in FAMILY_TASK_SETS
+    kwargs: dict[str, Any] = {"task_set": FAMILY_TASK_SETS[env_id]} if family else {}
     nominal_env = make_benchmark_env(env_id, **kwargs)
     noisy_env = make_benchmark_env(env_id, initial_qpos_noise_deg=noise, **kwargs)
     entries = references.entries(reported_document(env_id))[: int(payload["max_tasks"]) or None]
@@ -241,7 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"the start perturbation: initial_qpos_noise_deg of the perturbed episodes (default {DEFAULT_NOISE_DEG:g} deg)",
     )
     p.add_argument(
-        "--env", action="append", choices=BENCHMARK_IDS, help="a benchmark to measure (repeatable; default both)"
+        "--env", action="append", choices=BENCHMARK_IDS, help="a benchmark to measure (repeatable; default every one)"
     )
     p.add_argument(
         "--max-tasks", type=int, default=0, help="smoke runs: the first N family test tasks only (0: all 24)"
@@ -291,7 +294,7 @@ def run_sensitivity(
         "noise_deg": noise_deg,
         "k": k,
         "max_tasks": max_tasks or None,
-        "family_task_set": FAMILY_TASK_SET,
+        "family_task_sets": {env_id: FAMILY_TASK_SETS[env_id] for env_id in env_ids if env_id in FAMILY_TASK_SETS},
         "summary": summary(rows),
         "runs": rows,
     }
