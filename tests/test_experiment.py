@@ -22,6 +22,7 @@ from nm_gym.train import experiment
 from nm_gym.train.agent import load_agent
 from nm_gym.train.experiment import (
     ExperimentSettings,
+    cap_use,
     choose_checkpoint,
     default_seed,
     interval,
@@ -250,3 +251,12 @@ def test_a_terminated_run_leaves_no_worker_running(tmp_path: Path) -> None:
     assert not any(alive(pid) for pid in workers)
     time.sleep(1.0)
     assert len(list(tmp_path.glob("*.pid"))) == 2  # no queued item started after the signal
+
+
+def test_cap_use_is_the_median_peak_over_the_cap_of_the_tasks_that_kept_it() -> None:
+    def task(peak: float, cap: float, end: str = "completed") -> dict:
+        return {"peak_joint_torque_nm": peak, "cap_nm": cap, "end": end}
+
+    assert cap_use({"tasks": [task(0.5, 1.0), task(0.9, 1.0), task(0.8, 2.0), task(2.0, 1.0, "joint_torque_limit")]}) == 0.5
+    assert cap_use({"tasks": [task(2.0, 1.0, "joint_torque_limit")]}) is None
+    assert cap_use({"tasks": [{"peak_joint_torque_nm": 0.5, "end": "completed"}]}) is None  # no cap recorded

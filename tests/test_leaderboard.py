@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from nm_gym import references
-from nm_gym.benchmarks import BENCHMARK_IDS, MATCHED_TORQUE_ID, PATH_FAMILY_ID
+from nm_gym.benchmarks import BENCHMARK_IDS, MATCHED_TORQUE_ID, PATH_FAMILY_ID, WORKSPACE_ID
 from nm_gym.train import leaderboard as board
 from nm_gym.train.sensitivity import SENSITIVITY_FILE, shipped_sets
 
@@ -94,3 +94,16 @@ def test_the_readme_leaderboard_is_the_commands_output() -> None:
     section = re.sub(r"^```[a-z]*\n|```\n?$", "", section.strip() + "\n", flags=re.MULTILINE)
     assert section.strip() == board.leaderboard().strip()
     assert SENSITIVITY_FILE.name == "sensitivity.json"
+
+
+def test_a_family_sets_cap_use_note_is_its_seeds_median_peak_over_cap() -> None:
+    """The note's per-seed figures are the test rows' median peak/cap over the tasks kept; one-task sets have none."""
+    for name, doc in shipped_sets().items():
+        (note,) = board.cap_use_note(name, doc) or [None]
+        if doc["env_id"] not in (PATH_FAMILY_ID, WORKSPACE_ID):
+            assert note is None
+            continue
+        for row in doc["rows"]:
+            used = [t["peak_joint_torque_nm"] / t["cap_nm"] for t in row["tasks"] if t["end"] == "completed"]
+            assert f"{statistics.median(used):.3f}" in note
+        assert "tuned power law's, calibrated to it, 0.99" in note  # the references' calibration reaches the cap

@@ -439,6 +439,16 @@ def seed_medians(scores: np.ndarray, kept: np.ndarray, refs: Sequence[Mapping[st
     return out
 
 
+def cap_use(row: Mapping[str, Any]) -> float | None:
+    """The median over a seed's reported tasks that kept the cap of its peak joint torque over the cap (``None``: no such task, or no cap recorded).
+
+    How close to the cap a learned profile runs: the scripted rules are calibrated to it
+    (their peaks reach about 0.99 of it), so a median well below 1 is speed left unused.
+    """
+    used = [t["peak_joint_torque_nm"] / t["cap_nm"] for t in row["tasks"] if t.get("cap_nm") and t["end"] == "completed"]
+    return float(np.median(used)) if used else None
+
+
 def default_seed(rows: Sequence[Mapping[str, Any]]) -> int:
     """The lower median of the selection criterion (rank ``(n - 1) // 2`` ascending, ties to the lower seed)."""
     ordered = sorted(rows, key=lambda r: (r["selection"]["criterion"], r["seed"]))
@@ -590,12 +600,21 @@ def run_experiment(settings: ExperimentSettings, progress: Callable[[str], None]
 def format_summary(doc: Mapping[str, Any]) -> str:
     """A Markdown table of the seeds and the statistics."""
     lines = [
-        "| seed | reported at [steps] | score | under the cap | mean distance [m] | training episodes over the cap | train [s] |",
-        "|---|---|---|---|---|---|---|",
+        "| seed | reported at [steps] | validation score (under the cap) | score | under the cap | median peak torque / cap | mean distance [m] | training episodes over the cap | train [s] |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in doc["rows"]:
+        selection = r["selection"]
+        chosen = next((c for c in r.get("curve", ()) if c["timesteps"] == r["reported_timesteps"]), None)
+        validation = (
+            f"{selection['validation_score']:.3f} ({selection['validation_under_cap']}/{chosen['n_tasks']})"
+            if "validation_score" in selection and chosen is not None
+            else "-"
+        )
+        use = cap_use(r)
         lines.append(
-            f"| {r['seed']} | {r['reported_timesteps']} | {r['score']:.3f} | {r['under_cap']}/{r['n_tasks']} | {r['mean_distance_m']:.3f} | "
+            f"| {r['seed']} | {r['reported_timesteps']} | {validation} | {r['score']:.3f} | {r['under_cap']}/{r['n_tasks']} | "
+            f"{'-' if use is None else f'{use:.3f}'} | {r['mean_distance_m']:.3f} | "
             f"{r['training_episodes_over_cap']}/{r['training_episodes']} | {r['train_s']:.0f} |"
         )
     study = [r.get("study_task") for r in doc["rows"]]

@@ -40,6 +40,7 @@ from nm_gym.benchmarks import (
 from nm_gym.errors import NmGymError
 from nm_gym.score import normalized_score
 from nm_gym.train.agent import AGENTS_DIR
+from nm_gym.train.experiment import cap_use
 from nm_gym.train.sensitivity import SENSITIVITY_FILE, load_sensitivity, shipped_sets
 from nm_gym.train.transfer import shipped_transfers
 
@@ -194,6 +195,25 @@ def study_task_note(name: str, doc: Mapping[str, Any]) -> list[str]:
     ]
 
 
+def cap_use_note(name: str, doc: Mapping[str, Any]) -> list[str]:
+    """A note of how close a task family set's seeds run to the cap (:func:`~nm_gym.train.experiment.cap_use`, per seed)."""
+    if doc["env_id"] not in FAMILY_IDS:
+        return []
+    uses = [cap_use(row) for row in doc["rows"]]
+    if any(use is None for use in uses):
+        return []
+    seeds = ", ".join(f"{use:.3f}" for use in uses if use is not None)
+    rule = [
+        e["power_law"]["peak_joint_torque_nm"] / e["task"]["torque_cap_nm"]
+        for e in references.entries(reported_document(doc["env_id"]))
+        if e.get("power_law") and e["power_law"]["kept_limits"]
+    ]
+    tuned = f"; the tuned power law's, calibrated to it, {statistics.median(rule):.3f}" if rule else ""
+    return [
+        f"train/agents/{name}'s runs that kept the cap peaked at a median (over the test tasks) of {seeds} of it, per seed{tuned}"
+    ]
+
+
 def learned_rows(env_id: str, best: float | None, agents_dir: Path) -> tuple[list[Row], list[str]]:
     """The learned rows of a benchmark from the shipped results, and a note for each expected set that is missing."""
     rows, notes = [], []
@@ -201,6 +221,7 @@ def learned_rows(env_id: str, best: float | None, agents_dir: Path) -> tuple[lis
     for name, doc in sorted(sets.items()):
         rows.append(_learned_row(f"learned: {doc['algo'].upper()} (train/agents/{name})", doc, best, shown_command(doc["command"])))
         notes.extend(study_task_note(name, doc))
+        notes.extend(cap_use_note(name, doc))
     for name, doc in shipped_transfers(env_id, agents_dir).items():
         method = f"learned: {doc['algo'].upper()} (train/agents/{name}, trained on {doc['trained_on']}, run unchanged)"
         rows.append(_learned_row(method, doc, best, doc["command"]))
