@@ -228,3 +228,34 @@ def test_batched_ars_needs_a_row_per_episode_and_a_linear_policy() -> None:
     mlp = FeasibleStepARS("MlpPolicy", normalize(make_agent_vec_env(config, None, **SHORT), config), n_delta=2)
     with pytest.raises(NmGymError, match="linear policy"):
         linear_rows(mlp.policy, mlp.weights[None])
+
+
+@pytest.mark.parametrize("common_tasks", [True, False])
+def test_common_tasks_run_every_candidate_of_a_batch_on_one_family_task(common_tasks: bool) -> None:
+    """On the path family, equal candidates return alike with common tasks (one task per batch) and unlike without (a task each)."""
+    config = resolve_vec_env(
+        resolve_base(
+            make_config(
+                "ars",
+                {"env_id": "nm_gym/PA10PathFamily-v1", "nm_power_p": 0.2, "n_delta": 2, "n_top": 2, "common_tasks": common_tasks, "accelerator": "numpy"},
+            )
+        )
+    )
+    env = normalize(make_agent_vec_env(config, None), config)  # the family's own episodes (its tasks set their timing)
+    model = build_model(config, env, None)
+    model._setup_learn(10**6, None)
+    assert model.common_tasks is common_tasks
+    weights = th.zeros((4, model.weights.numel()), dtype=th.float32)
+    records, _ = model._batched_episodes(weights, _callback(model), live=4)
+    returns = {float(r["r"]) for r in records}
+    assert (len(returns) == 1) is common_tasks
+    again, _ = model._batched_episodes(weights, _callback(model), live=4)
+    if common_tasks:  # the next batch draws another task (its seed follows the steps taken)
+        assert {float(r["r"]) for r in again} != returns
+    with pytest.raises(NmGymError, match="seed must be an integer"):
+        env.venv.reset_alike(-1)
+
+
+def test_common_tasks_need_the_native_vector_env() -> None:
+    with pytest.raises(NmGymError, match="common_tasks"):
+        make_config("ars", {"common_tasks": True, "vec_env": "dummy"})

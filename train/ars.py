@@ -156,10 +156,13 @@ class FeasibleStepARS(ARS):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {**ARS.policy_aliases, "LinearPolicy": LeanLinearPolicy}
 
-    def __init__(self, *args: Any, feasible_steps: int = 0, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, feasible_steps: int = 0, common_tasks: bool = False, **kwargs: Any) -> None:
         if isinstance(feasible_steps, bool) or not isinstance(feasible_steps, int) or feasible_steps < 0:
             raise NmGymError(f"feasible_steps must be an integer >= 0, got {feasible_steps!r}")
+        if not isinstance(common_tasks, bool):
+            raise NmGymError(f"common_tasks must be a bool, got {common_tasks!r}")
         self.feasible_steps = feasible_steps
+        self.common_tasks = common_tasks
         # (update, halvings tried, kept: True / False) of every checked update.
         self.feasibility_log: list[tuple[int, int, bool]] = []
         super().__init__(*args, **kwargs)
@@ -217,6 +220,11 @@ class FeasibleStepARS(ARS):
         self.logger.record("train/step_halvings", halvings)
 
     # -- batched: candidates side by side ----------------------------------------------------------
+    def _common_seed(self) -> int:
+        """The reset seed every row of a batch of episodes shares: from the learner's seed and the steps taken so far (a resumed run draws as the uninterrupted one)."""
+        entropy = [int(self.seed or 0), int(self.num_timesteps)]
+        return int(np.random.SeedSequence(entropy).generate_state(1, np.uint32)[0])
+
     def _batch_env(self) -> AgentVecEnv | None:
         """The training env's rows when they run candidates side by side (an :class:`AgentVecEnv` behind the VecNormalize), else ``None``.
 
@@ -322,7 +330,8 @@ class FeasibleStepARS(ARS):
         actions = np.zeros((n, w.shape[1]), dtype=np.float32)
         env.records.recording[:] = False
         try:
-            obs = np.asarray(env.reset())  # the features, not yet normalised
+            # The features, not yet normalised; with common tasks every row starts alike (the same task).
+            obs = np.asarray(env.reset_alike(self._common_seed()) if self.common_tasks else env.reset())
             env.records.recording[:live] = True
             if update and rms is not None:  # as each candidate's evaluate_policy resets its env
                 update_statistics(rms, obs[:live])

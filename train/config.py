@@ -368,6 +368,8 @@ class ARSConfig(TrainConfig):
     """the perturbation's scale (parameter units)"""
     feasible_steps: int = _opt(3, low=0, high=20)
     """after each update the new policy's own deterministic episode must keep the constraint, else the step is halved, up to this many times, then dropped (FeasibleStepARS); 0: sb3-contrib's ARS"""
+    common_tasks: bool = False
+    """the native vector env: every episode of a batch (an update's 2 n_delta candidates, a line search's halvings) starts from one reset seed, so on a task family they all run one task, drawn anew per batch (common random numbers: the return differences are the directions', not the tasks')"""
 
     def validate(self) -> None:
         super().validate()
@@ -377,6 +379,8 @@ class ARSConfig(TrainConfig):
             )
         if self.n_top > self.n_delta:
             raise NmGymError(f"n_top must be <= n_delta ({self.n_delta}), got {self.n_top!r}")
+        if self.common_tasks and self.vec_env == "dummy":
+            raise NmGymError("common_tasks runs an update's candidates side by side on the native vector env; vec_env dummy has one env")
 
     @property
     def n_training_envs(self) -> int:

@@ -151,7 +151,7 @@ def build_model(config: TrainConfig, venv: VecNormalize, run_dir: Path | None) -
     if isinstance(config, ARSConfig):
         return FeasibleStepARS(
             name, venv, n_delta=config.n_delta, n_top=config.n_top, delta_std=config.delta_std, learning_rate=config.learning_rate,
-            zero_policy=True, feasible_steps=config.feasible_steps, **common,
+            zero_policy=True, feasible_steps=config.feasible_steps, common_tasks=config.common_tasks, **common,
         )  # fmt: skip
     raise NmGymError(f"no learner for a {type(config).__name__}")
 

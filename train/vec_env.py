@@ -293,6 +293,21 @@ class AgentVecEnv(VecEnv):
         self._start(np.ones(self.num_envs, dtype=bool), raw, infos)
         return self.features(self.raw_observations)
 
+    def reset_alike(self, seed: int) -> VecEnvObs:
+        """Reset every row from the same ``seed``: on a task family every row draws the same task (and start); returns the features.
+
+        What batched ARS's common tasks run (:class:`~nm_gym.train.ars.FeasibleStepARS`): the
+        candidates of an update differ only by their policies. Seeds set by :meth:`seed` wait for the next :meth:`reset`.
+
+        Raises:
+            NmGymError: ``seed`` is not an integer in [0, 2**32).
+        """
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= int(seed) < 2**32:
+            raise NmGymError(f"seed must be an integer in [0, 2**32), got {seed!r}")
+        raw, infos = self.vector_env.reset(seed=[int(seed)] * self.num_envs)  # type: ignore[arg-type]
+        self._start(np.ones(self.num_envs, dtype=bool), raw, infos)
+        return self.features(self.raw_observations)
+
     def _start(self, starts: NDArray[np.bool_], raw: NDArray[np.float32], infos: dict[str, Any]) -> None:
         """The rows ``starts`` begin episodes at ``raw`` (their reset info in ``infos``): the law, the cost and the records start over."""
         rows = np.flatnonzero(starts)
