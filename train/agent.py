@@ -88,7 +88,7 @@ def build_policy(config: TrainConfig, observation_space: Any, action_space: Any)
     if config.algo == "ars":
         policy = cls(observation_space, action_space, **kwargs)
     else:
-        policy = cls(observation_space, action_space, lambda _: 0.0, use_sde=bool(getattr(config, "use_sde", False)), **kwargs)
+        policy = cls(observation_space, action_space, lambda _: 0.0, use_sde=False, **kwargs)
     policy.set_training_mode(False)
     return policy
 

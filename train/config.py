@@ -272,15 +272,9 @@ class PPOConfig(SB3Config):
     """the largest gradient norm of an update (clipped above)"""
     log_std_init: float = _opt(-2.0, low=-20.0, high=5.0)
     """initial log standard deviation of the Gaussian policy (-2: exploration noise 0.14 of the action range's half-width)"""
-    use_sde: bool = False
-    """generalised state-dependent exploration (gSDE, Raffin et al. 2022): the exploration noise is a linear function of the policy's last hidden layer, its weights drawn anew every sde_sample_freq steps, so it varies smoothly along an episode instead of step by step (log_std_init is then the log std of those weights)"""
-    sde_sample_freq: int = _opt(-1, low=-1, high=100_000)
-    """use_sde: env steps between new noise weights (-1: once per rollout)"""
 
     def validate(self) -> None:
         super().validate()
-        if self.sde_sample_freq == 0:
-            raise NmGymError("sde_sample_freq must be -1 or >= 1, got 0")
         if self.n_steps * self.n_envs > 10**6:
             raise NmGymError(f"n_steps x n_envs must be at most 10**6 transitions, got {self.n_steps} x {self.n_envs}")
 

@@ -139,8 +139,7 @@ def build_model(config: TrainConfig, venv: VecNormalize, run_dir: Path | None) -
         return PPO(
             name, venv, learning_rate=config.learning_rate, n_steps=config.n_steps, batch_size=config.batch_size,
             n_epochs=config.n_epochs, gamma=config.gamma, gae_lambda=config.gae_lambda, clip_range=config.clip_range,
-            ent_coef=config.ent_coef, vf_coef=config.vf_coef, max_grad_norm=config.max_grad_norm,
-            use_sde=config.use_sde, sde_sample_freq=config.sde_sample_freq, **common,
+            ent_coef=config.ent_coef, vf_coef=config.vf_coef, max_grad_norm=config.max_grad_norm, **common,
         )  # fmt: skip
     if isinstance(config, SACConfig):
         return SAC(
