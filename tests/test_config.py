@@ -184,3 +184,14 @@ def test_bad_command_lines_exit_2_with_the_value_and_leave_no_run(
     err = capsys.readouterr().err
     assert name in err and "Traceback" not in err
     assert not (tmp_path / "runs").exists()
+
+
+RECIPES = Path(__file__).resolve().parent.parent / "train" / "recipes"
+
+
+@pytest.mark.parametrize("recipe", sorted(p.name for p in RECIPES.glob("*.json")))
+def test_every_recipe_is_a_valid_config_and_listed_with_its_command(recipe: str) -> None:
+    """A recipe is the --config of the command its README row gives (``_ars`` files: ARS, the others PPO)."""
+    algo = "ars" if recipe.endswith("_ars.json") else "ppo"
+    config_from_dict({"algo": algo, **json.loads((RECIPES / recipe).read_text())}, recipe)
+    assert f"`{recipe}`" in (RECIPES / "README.md").read_text()
