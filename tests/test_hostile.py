@@ -150,6 +150,10 @@ CASES: dict[str, list[tuple[list[str], str]]] = {
         (["--set", "family", "--env", nm_gym.PATH_FAMILY_ID, "--task-set", "test", "--out", "{tmp}/t.json"], "'test'"),
         (["--set", "family", "--env", nm_gym.PATH_FAMILY_ID, "--task-set", "workspace_hidden", "--out", "{tmp}/t.json"], "workspace_hidden"),
         (["--set", "matched_torque", "--env", "nm_gym/PA10MatchedTorqueServo-v1", "--task-set", "test", "--out", "{tmp}/t.json"], "--task-set"),
+        (["--set", "workspace", "--env", nm_gym.WORKSPACE_ID, "--calibrate", "11", "--out", "{tmp}/t.json"], "--calibrate"),
+        (["--set", "workspace", "--env", nm_gym.WORKSPACE_ID, "--calibrate", "x", "--out", "{tmp}/t.json"], "'x'"),
+        (["--set", "matched_torque", "--env", "nm_gym/PA10MatchedTorqueServo-v1", "--calibrate", "2", "--out", "{tmp}/t.json"], "--calibrate"),
+        (["--set", "workspace", "--env", nm_gym.WORKSPACE_ID, "--calibrate", "2", "--task-set", "workspace_validation", "--out", "{tmp}/t.json"], "chosen on"),
     ],
 }
 

@@ -5,12 +5,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import gymnasium as gym
 import pytest
 
-from nm_gym.benchmarks import MATCHED_TORQUE_ID, MATCHED_TORQUE_SERVO_ID, PATH_FAMILY_ID
+from nm_gym.benchmarks import MATCHED_TORQUE_ID, MATCHED_TORQUE_SERVO_ID, PATH_FAMILY_ID, WORKSPACE_ID
 from nm_gym.errors import NmGymError
 from nm_gym.evaluation import score_policy
-from nm_gym.train.agent import AGENTS_DIR, load_agent
+from nm_gym.rollout import rollout
+from nm_gym.train.agent import AGENTS_DIR, CalibratedAgentPolicy, TrimmedAgentPolicy, load_agent
+from nm_gym.train.experiment import score_agent
 from nm_gym.train.transfer import main, shipped_transfers, transfer, transfer_file
 
 
@@ -70,3 +73,32 @@ def test_the_shipped_transfer_is_what_the_command_computes(servo_transfer: dict)
     rows = shipped["matched_torque"]["rows"]
     # A learned policy feeds its running peaks back: its episodes move more across machines than a rule's (nm-gym sensitivity).
     assert [r["score"] for r in rows] == pytest.approx([r["score"] for r in servo_transfer["rows"]], rel=1e-6)
+
+
+def test_a_calibrated_agent_runs_its_best_kept_probe_and_reaches_nearer_the_cap() -> None:
+    """On a validation task: the calibrated episode is the probe of the trim it chose (bit for bit), kept the cap, and peaks nearer it."""
+    agent_dir = AGENTS_DIR / "workspace" / "41"
+    report = score_agent(agent_dir, WORKSPACE_ID, "workspace_validation", max_tasks=1, calibration_probes=3)
+    plain = score_agent(agent_dir, WORKSPACE_ID, "workspace_validation", max_tasks=1)
+    (task,), (before,) = report["tasks"], plain["tasks"]
+    assert report["calibration_probe_episodes"] == 3 and task["trim"] > 1.0  # the agent left speed unused here
+    assert task["end"] == before["end"] == "completed"
+    assert before["peak_joint_torque_nm"] < task["peak_joint_torque_nm"] <= task["cap_nm"]
+    assert task["distance_m"] > before["distance_m"]
+    bench = gym.make(WORKSPACE_ID, task_set="workspace_validation")
+    trimmed = TrimmedAgentPolicy(load_agent(agent_dir), task["trim"])
+    assert rollout(bench, trimmed, seed=0, options={"task_index": 0}).metrics.distance_m == task["distance_m"]
+    with pytest.raises(NmGymError, match="calibration probes"):
+        CalibratedAgentPolicy(load_agent(agent_dir), 0)
+
+
+@pytest.mark.parametrize(
+    ("set_name", "env_id", "task_set", "needle"),
+    [
+        ("matched_torque", MATCHED_TORQUE_SERVO_ID, None, "--calibrate runs a family's set on its own tasks"),
+        ("family", PATH_FAMILY_ID, "validation", "chosen on"),
+    ],
+)
+def test_bad_calibrated_runs_are_refused_by_name(set_name: str, env_id: str, task_set: str | None, needle: str) -> None:
+    with pytest.raises(NmGymError, match=needle):
+        transfer(set_name, env_id, reps=200, task_set=task_set, calibration_probes=2, progress=False)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +39,11 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 from torch import nn
 
+from nm_gym.benchmarks import FAMILY_IDS
+from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 from nm_gym.errors import NmGymError
+from nm_gym.rollout import rollout
+from nm_gym.tasks import Task
 from nm_gym.train.ars import FeasibleStepARS
 from nm_gym.train.config import (
     RUN_NAME_PATTERN,
@@ -51,7 +56,7 @@ from nm_gym.train.config import (
     read_json_file,
 )
 from nm_gym.train.envs import CLIP_OBS, NORM_EPSILON, make_benchmark_env
-from nm_gym.train.residual import ObservationFeatures, ResidualLaw
+from nm_gym.train.residual import ObservationFeatures, ResidualLaw, family_task_of_observation, matched_torque_task
 
 AGENTS_DIR = Path(__file__).resolve().parent / "agents"
 # The shipped agent sets (train/agents/NAME/), written by nm-gym experiment --ship NAME.
@@ -282,8 +287,14 @@ class Agent:
         """The benchmark id the agent was trained on."""
         return self.config.env_id
 
-    def policy(self) -> AgentPolicy:
-        """A new policy on the benchmark env's raw observation (SB3's ``predict``; its own per-row state)."""
+    def policy(self, calibration_probes: int = 0) -> AgentPolicy:
+        """A new policy on the benchmark env's raw observation (SB3's ``predict``; its own per-row state).
+
+        ``calibration_probes`` > 0: :class:`CalibratedAgentPolicy`, the agent's gain trimmed
+        to each task by that many probe episodes at most.
+        """
+        if calibration_probes:
+            return CalibratedAgentPolicy(self, calibration_probes)
         return AgentPolicy(self)
 
     def actions(self, raw_observations: NDArray[np.float32]) -> NDArray[np.float32]:
@@ -360,8 +371,114 @@ class AgentPolicy:
         if episode_start is not None:
             starts = np.asarray(episode_start, dtype=bool).reshape(-1)
             if starts.any() or batch.shape[0] != self.law.n_rows:
-                self.law.reset(batch, starts)
+                self._start(batch, starts)
         elif batch.shape[0] != self.law.n_rows:
-            self.law.reset(batch)
+            self._start(batch, None)
         env_actions = self.law.act(batch, self.agent.actions(batch))
         return (env_actions[0] if single else env_actions), state
+
+    def _start(self, batch: NDArray[np.float32], starts: NDArray[np.bool_] | None) -> None:
+        """New episodes in the rows ``starts`` (``None``: every row) of ``batch``: the law starts them over."""
+        self.law.reset(batch, starts)
+
+
+# The fraction of the cap and of the joint speed limits a calibration probe aims at (the torque
+# about quadratic in the path rate, the speeds linear; the agent's reaction to its own speed is
+# what the next probe measures), and the most probes a task may take.
+CALIBRATION_TARGET = 0.995
+MAX_CALIBRATION_PROBES = 10
+
+
+class CalibratedAgentPolicy(AgentPolicy):
+    """The agent with its base's gain trimmed per task, so that its run peaks just under the task's cap and speed limits.
+
+    The scripted rivals are calibrated per task by runs of the rule on it (NM-3's ``b``, the
+    power law's ``k``); this does the same for the learned profile. Before the first episode
+    of a task (the task its first observation states, as the residual's base reads it),
+    probe episodes of the agent in the benchmark env pinned to that task (limits measured,
+    not enforced) scale the trim ``t`` of the residual's gain, from ``t = 1`` (the agent as
+    trained): ``t <- t min_j min(sqrt(target limit_tau_j / peak_tau_j), target limit_w_j /
+    peak_w_j)``, ``target`` :data:`CALIBRATION_TARGET`. The largest ``t`` whose probe kept
+    every limit is used (the episode the policy then runs from the same start is that
+    probe's); where none did, the smallest tried. Trims are cached per task and policy;
+    each probe is one episode of the task.
+
+    Raises:
+        NmGymError: ``probes`` not an integer in [1, :data:`MAX_CALIBRATION_PROBES`].
+    """
+
+    def __init__(self, agent: Agent, probes: int) -> None:
+        if isinstance(probes, bool) or not isinstance(probes, int) or not 1 <= probes <= MAX_CALIBRATION_PROBES:
+            raise NmGymError(f"calibration probes must be an integer in [1, {MAX_CALIBRATION_PROBES}], got {probes!r}")
+        super().__init__(agent)
+        self.probes = probes
+        self.trims: dict[str, float] = {}  # task key -> trim
+        self.probe_episodes = 0
+
+    def _start(self, batch: NDArray[np.float32], starts: NDArray[np.bool_] | None) -> None:
+        super()._start(batch, starts)
+        rows = np.arange(batch.shape[0]) if starts is None else np.flatnonzero(starts)
+        for i in rows:
+            self.law.gain[i] *= self.trim(batch[i])
+
+    def task_of(self, observation: NDArray[np.float32]) -> Task:
+        """The task an episode's first observation states (the residual's base reads the same)."""
+        config = self.agent.config
+        if config.env_id in FAMILY_IDS:
+            return family_task_of_observation(observation)
+        return matched_torque_task(config.env_id)
+
+    def trim(self, observation: NDArray[np.float32]) -> float:
+        """The trim of the task ``observation`` (an episode's first) states: cached, else calibrated by probes."""
+        task = self.task_of(observation)
+        key = task.key()
+        if key not in self.trims:
+            self.trims[key] = self._calibrate(task)
+        return self.trims[key]
+
+    def _calibrate(self, task: Task) -> float:
+        env_id = self.agent.config.env_id
+        kwargs: dict[str, Any] = {"task": task.to_dict()} if env_id in FAMILY_IDS else {}
+        env = make_benchmark_env(env_id, limit_mode="cost", **kwargs)
+        try:
+            params = env.unwrapped.params
+            torque_limits, speed_limits = params.joint_torque_limits_nm, params.joint_speed_limits_rad_s
+            trim, best, smallest = 1.0, None, 1.0
+            for _ in range(self.probes):
+                probe = TrimmedAgentPolicy(self.agent, trim)
+                last: dict[str, Any] = {}
+                rollout(env, probe, seed=0, on_info=last.update)  # the last step's info: its limit flags
+                self.probe_episodes += 1
+                metrics = getattr(env.unwrapped, "base_env", env.unwrapped).tracker.metrics  # a family env's task env
+                tau = np.asarray(metrics.joint_peak_torques_nm, dtype=np.float64)
+                speeds = np.asarray(metrics.joint_peak_speeds_rad_s, dtype=np.float64)
+                kept = not any(bool(last.get(flag, False)) for flag in LIMIT_FLAGS)
+                if kept and (best is None or trim > best):
+                    best = trim
+                smallest = min(smallest, trim)
+                scale = np.inf
+                if torque_limits is not None:
+                    scale = min(
+                        scale, float(np.min(np.sqrt(CALIBRATION_TARGET * torque_limits / np.maximum(tau, 1e-12))))
+                    )
+                if speed_limits is not None:
+                    scale = min(scale, float(np.min(CALIBRATION_TARGET * speed_limits / np.maximum(speeds, 1e-12))))
+                if not math.isfinite(scale):
+                    break
+                trim *= scale
+            return best if best is not None else smallest
+        finally:
+            env.close()
+
+
+class TrimmedAgentPolicy(AgentPolicy):
+    """The agent with every episode's residual gain multiplied by ``trim`` (a calibration probe)."""
+
+    def __init__(self, agent: Agent, trim: float) -> None:
+        super().__init__(agent)
+        self.trim_factor = float(trim)
+
+    def _start(self, batch: NDArray[np.float32], starts: NDArray[np.bool_] | None) -> None:
+        super()._start(batch, starts)
+        rows = np.arange(batch.shape[0]) if starts is None else np.flatnonzero(starts)
+        self.law.gain[rows] *= self.trim_factor

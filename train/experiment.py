@@ -74,7 +74,15 @@ from nm_gym.outputs import check_output_dir, refuse_existing, write_results
 from nm_gym.rollout import rollout
 from nm_gym.score import normalized_score
 from nm_gym.tasks import Task
-from nm_gym.train.agent import AGENT_FILES, AGENTS_DIR, CONFIG_FILE, DEFAULT_FILE, RESULTS_FILE, load_agent
+from nm_gym.train.agent import (
+    AGENT_FILES,
+    AGENTS_DIR,
+    CONFIG_FILE,
+    DEFAULT_FILE,
+    RESULTS_FILE,
+    CalibratedAgentPolicy,
+    load_agent,
+)
 from nm_gym.train.config import (
     CONFIG_CLASSES,
     RUN_NAME_PATTERN,
@@ -219,19 +227,29 @@ def study_task_run(agent_dir: Path, env_id: str) -> dict[str, Any]:
     return {"distance_m": m.distance_m, "peak_joint_torque_nm": m.peak_joint_torque_nm, "end": end, "score": m.score}
 
 
-def score_agent(agent_dir: Path, env_id: str, task_set: str | None, max_tasks: int = 0) -> dict[str, Any]:
+def score_agent(
+    agent_dir: Path, env_id: str, task_set: str | None, max_tasks: int = 0, calibration_probes: int = 0
+) -> dict[str, Any]:
     """The benchmark report (:meth:`nm_gym.evaluation.ScoreReport.to_dict`, tasks without their dicts) of an agent directory.
 
     ``max_tasks`` > 0 (smoke runs): the first tasks of the set only, each episode as
     :func:`nm_gym.evaluation.score_policy` runs it (``rollout(env, policy, seed=0,
-    options={"task_index": i})``).
+    options={"task_index": i})``). ``calibration_probes`` > 0: the agent calibrated to each
+    task (:class:`~nm_gym.train.agent.CalibratedAgentPolicy`); the report adds the probe
+    episodes run and each task's trim.
     """
     agent = load_agent(agent_dir)
+    policy = agent.policy(calibration_probes)
     if max_tasks and task_set is not None:
-        report = _first_tasks(agent.policy(), env_id, task_set, max_tasks, str(agent_dir))
+        report = _first_tasks(policy, env_id, task_set, max_tasks, str(agent_dir))
     else:
-        report = score_policy(agent.policy(), env_id, task_set, name=str(agent_dir)).to_dict()
-    report["tasks"] = [{k: v for k, v in t.items() if k != "task"} for t in report["tasks"]]
+        report = score_policy(policy, env_id, task_set, name=str(agent_dir)).to_dict()
+    tasks = [{k: v for k, v in t.items() if k != "task"} for t in report.get("tasks", [])]
+    if isinstance(policy, CalibratedAgentPolicy):
+        report["calibration_probe_episodes"] = policy.probe_episodes
+        for row, entry in zip(tasks, references.entries(task_set or reported_document(env_id))):
+            row["trim"] = policy.trims.get(Task.from_dict(entry["task"]).key())
+    report["tasks"] = tasks
     return report
 
 

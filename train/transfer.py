@@ -31,9 +31,9 @@ from nm_gym.benchmarks import BENCHMARK_IDS, FAMILY_IDS, held_out_sets, reported
 from nm_gym.errors import NmGymError, int_argument
 from nm_gym.outputs import check_output_file, refuse_existing, results_unchanged, write_results
 from nm_gym.progress import progress_bar
-from nm_gym.train.agent import AGENTS_DIR
+from nm_gym.train.agent import AGENTS_DIR, MAX_CALIBRATION_PROBES
 from nm_gym.train.config import read_json_file
-from nm_gym.train.experiment import DEFAULT_REPS, RESULTS_DIGITS, format_seed_medians, score_agent, statistics
+from nm_gym.train.experiment import DEFAULT_REPS, RESULTS_DIGITS, cap_use, format_seed_medians, score_agent, statistics
 from nm_gym.train.sensitivity import shipped_sets
 
 TRANSFER_FORMAT = 1
@@ -41,10 +41,17 @@ TRANSFER_KIND = "nm-gym transfer"
 TRANSFER_PREFIX = "transfer_"
 
 
-def transfer_file(set_name: str, env_id: str, agents_dir: Path = AGENTS_DIR, task_set: str | None = None) -> Path:
-    """Where a set's transfer to ``env_id`` ships: ``agents_dir/NAME/transfer_<the id's name>[_<task set>].json``."""
+CALIBRATED_PREFIX = "calibrated_"
+
+
+def transfer_file(
+    set_name: str, env_id: str, agents_dir: Path = AGENTS_DIR, task_set: str | None = None, calibrated: bool = False
+) -> Path:
+    """Where a set's transfer to ``env_id`` ships: ``agents_dir/NAME/transfer_<the id's name>[_<task set>].json``
+    (calibrated: ``calibrated_<the id's name>_<task set>.json``)."""
     suffix = "" if task_set is None else f"_{task_set}"
-    return agents_dir / set_name / f"{TRANSFER_PREFIX}{env_id.split('/')[-1]}{suffix}.json"
+    prefix = CALIBRATED_PREFIX if calibrated else TRANSFER_PREFIX
+    return agents_dir / set_name / f"{prefix}{env_id.split('/')[-1]}{suffix}.json"
 
 
 def transfer(
@@ -54,9 +61,14 @@ def transfer(
     agents_dir: Path = AGENTS_DIR,
     *,
     task_set: str | None = None,
+    calibration_probes: int = 0,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Every seed of a shipped set on ``env_id`` (a family's: on its ``task_set``), unchanged: the rows and their statistics (JSON-ready).
+
+    ``calibration_probes`` > 0: each seed's agent calibrated to each task by that many probe
+    episodes at most (:class:`~nm_gym.train.agent.CalibratedAgentPolicy`), on a family's own
+    id, on its reported set (``task_set`` None) or another of its sets.
 
     Raises:
         NmGymError: an unknown set or id, the set's own id (without a task set), a family
@@ -69,7 +81,15 @@ def transfer(
     source = sets[set_name]
     if env_id not in BENCHMARK_IDS:
         raise NmGymError(f"--env must be a benchmark id {list(BENCHMARK_IDS)}, got {env_id!r}")
-    if task_set is not None:
+    if calibration_probes:
+        if env_id != source["env_id"] or env_id not in FAMILY_IDS:
+            raise NmGymError(f"--calibrate runs a family's set on its own tasks: {set_name!r} was trained on {source['env_id']}, got --env {env_id}")
+        reported = held_out_sets(env_id)[1]
+        task_set = reported if task_set is None else task_set
+        reported_document(env_id, task_set)  # one of the id's sets, or the refusal naming them
+        if task_set == held_out_sets(env_id)[0]:
+            raise NmGymError(f"--task-set {task_set!r} is the one the set's checkpoints were chosen on; give {reported!r} or another")
+    elif task_set is not None:
         if env_id != source["env_id"] or env_id not in FAMILY_IDS:
             raise NmGymError(f"--task-set runs a family's set on another of its own sets: {set_name!r} was trained on {source['env_id']}, got --env {env_id}")
         reported_document(env_id, task_set)  # one of the id's sets, or the refusal naming them
@@ -83,7 +103,9 @@ def transfer(
     rows = []
     with progress_bar(total=len(source["rows"]), desc=f"{set_name} on {env_id}", unit="seed", enabled=progress) as bar:
         for row in source["rows"]:
-            report = score_agent(agents_dir / set_name / str(row["agent"]), env_id, task_set)
+            report = score_agent(
+                agents_dir / set_name / str(row["agent"]), env_id, task_set, calibration_probes=calibration_probes
+            )
             rows.append(
                 {
                     "seed": int(row["seed"]),
@@ -93,10 +115,23 @@ def transfer(
                     "mean_distance_m": report["mean_distance_m"],
                     "under_cap": report["under_cap"],
                     "n_tasks": report["n_tasks"],
+                    **({"calibration_probe_episodes": report["calibration_probe_episodes"]} if calibration_probes else {}),
                     "tasks": report["tasks"],
                 }
             )
             bar.update(1)
+    command = f"nm-gym transfer --set {set_name} --env {env_id}" + ("" if task_set is None else f" --task-set {task_set}")
+    if calibration_probes:
+        command += f" --calibrate {calibration_probes}"
+        protocol = (
+            f"each seed's shipped agent (chosen on {held_out_sets(env_id)[0]} as shipped), its gain trimmed to each task of "
+            f"{task_set} by at most {calibration_probes} probe episodes of itself there (as the scripted rules are calibrated), "
+            "then that task's episode (nothing chosen, nothing trained)"
+        )
+    elif task_set is None:
+        protocol = "each seed's shipped agent, unchanged, on the benchmark's deterministic episode (nothing chosen, nothing trained)"
+    else:
+        protocol = f"each seed's shipped agent (chosen on {held_out_sets(env_id)[0]} as shipped), unchanged, on every task of {task_set} (nothing chosen, nothing trained)"
     return {
         "format": TRANSFER_FORMAT,
         "kind": TRANSFER_KIND,
@@ -104,11 +139,10 @@ def transfer(
         "trained_on": source["env_id"],
         "set": set_name,
         "algo": source["algo"],
-        "command": f"nm-gym transfer --set {set_name} --env {env_id}" + ("" if task_set is None else f" --task-set {task_set}"),
+        "command": command,
         "task_set": task_set,
-        "protocol": "each seed's shipped agent, unchanged, on the benchmark's deterministic episode (nothing chosen, nothing trained)"
-        if task_set is None
-        else f"each seed's shipped agent (chosen on {held_out_sets(env_id)[0]} as shipped), unchanged, on every task of {task_set} (nothing chosen, nothing trained)",
+        "calibration_probes": calibration_probes,
+        "protocol": protocol,
         "rows": rows,
         "statistics": statistics(rows, env_id, reps),
     }
@@ -134,9 +168,17 @@ def shipped_transfers(env_id: str, agents_dir: Path = AGENTS_DIR) -> dict[str, d
 
 def format_summary(doc: dict[str, Any]) -> str:
     """One line per seed and the statistics."""
-    lines = [f"{doc['set']} ({doc['algo']}, trained on {doc['trained_on']}) on {doc['env_id']}, unchanged:"]
+    probes = doc.get("calibration_probes", 0)
+    how = f"calibrated to each task (at most {probes} probe episodes)" if probes else "unchanged"
+    lines = [f"{doc['set']} ({doc['algo']}, trained on {doc['trained_on']}) on {doc['env_id']}{'' if doc['task_set'] is None else ' ' + doc['task_set']}, {how}:"]
     for r in doc["rows"]:
-        lines.append(f"  seed {r['seed']}: score {r['score']:.3f}, {r['under_cap']}/{r['n_tasks']} under the cap, distance {r['mean_distance_m']:.3f} m")
+        line = f"  seed {r['seed']}: score {r['score']:.3f}, {r['under_cap']}/{r['n_tasks']} under the cap, distance {r['mean_distance_m']:.3f} m"
+        use = cap_use(r)
+        if use is not None:
+            line += f", median peak torque / cap {use:.3f}"
+        if "calibration_probe_episodes" in r:
+            line += f", {r['calibration_probe_episodes']} probe episodes"
+        lines.append(line)
     s = doc["statistics"]
     for key in ("score", "mean_distance_m", "under_cap_share", "vs_strongest", "vs_nm3"):
         stat = s.get(key)
@@ -155,15 +197,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--set", required=True, help="a shipped agent set (train/agents/NAME)")
     parser.add_argument("--env", required=True, choices=BENCHMARK_IDS, help="the benchmark to run it on")
     parser.add_argument("--task-set", default=None, help="a family set's other reported task set (the workspace's workspace_hidden)")
-    parser.add_argument("--out", default="", help="the results file (default train/agents/NAME/transfer_<ID>[_<TASK SET>].json)")
+    parser.add_argument(
+        "--calibrate",
+        type=int_argument("--calibrate", 0, MAX_CALIBRATION_PROBES),
+        default=0,
+        help=f"trim each seed's gain to each task by at most this many probe episodes of the agent there (1-{MAX_CALIBRATION_PROBES}; on a family's own id, its reported set unless --task-set; 0: unchanged)",
+    )
+    parser.add_argument("--out", default="", help="the results file (default train/agents/NAME/transfer_<ID>[_<TASK SET>].json; calibrated: calibrated_<ID>_<TASK SET>.json)")
     parser.add_argument("--reps", type=int_argument("--reps", 100, 1_000_000), default=DEFAULT_REPS, help="rliable's bootstrap replications")
     parser.add_argument("--force", action="store_true", help="replace an existing results file whose results differ")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     try:
-        out = Path(args.out) if args.out else transfer_file(args.set, args.env, task_set=args.task_set)
+        task_set = args.task_set
+        if args.calibrate and task_set is None and args.env in FAMILY_IDS:
+            task_set = held_out_sets(args.env)[1]  # the reported set
+        out = Path(args.out) if args.out else transfer_file(args.set, args.env, task_set=task_set, calibrated=bool(args.calibrate))
         check_output_file("--out", str(out))
-        doc = transfer(args.set, args.env, args.reps, task_set=args.task_set, progress=not args.no_progress)
+        doc = transfer(
+            args.set, args.env, args.reps, task_set=task_set, calibration_probes=args.calibrate, progress=not args.no_progress
+        )
         if out.exists() and not results_unchanged(out, doc, RESULTS_DIGITS):
             refuse_existing("--out", out, args.force)
     except NmGymError as exc:
