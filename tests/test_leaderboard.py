@@ -99,7 +99,7 @@ def test_the_readme_leaderboard_is_the_commands_output() -> None:
 def test_a_family_sets_cap_use_note_is_its_seeds_median_peak_over_cap() -> None:
     """The note's per-seed figures are the test rows' median peak/cap over the tasks kept; one-task sets have none."""
     for name, doc in shipped_sets().items():
-        (note,) = board.cap_use_note(name, doc) or [None]
+        (note,) = board.cap_use_note(f"train/agents/{name}", doc) or [None]
         if doc["env_id"] not in (PATH_FAMILY_ID, WORKSPACE_ID):
             assert note is None
             continue

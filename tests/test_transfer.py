@@ -14,7 +14,7 @@ from nm_gym.evaluation import score_policy
 from nm_gym.rollout import rollout
 from nm_gym.train.agent import AGENTS_DIR, CalibratedAgentPolicy, TrimmedAgentPolicy, load_agent
 from nm_gym.train.experiment import score_agent
-from nm_gym.train.transfer import main, shipped_transfers, transfer, transfer_file
+from nm_gym.train.transfer import main, shipped_calibrations, shipped_transfers, transfer, transfer_file
 
 
 @pytest.fixture(scope="module")
@@ -102,3 +102,16 @@ def test_a_calibrated_agent_runs_its_best_kept_probe_and_reaches_nearer_the_cap(
 def test_bad_calibrated_runs_are_refused_by_name(set_name: str, env_id: str, task_set: str | None, needle: str) -> None:
     with pytest.raises(NmGymError, match=needle):
         transfer(set_name, env_id, reps=200, task_set=task_set, calibration_probes=2, progress=False)
+
+
+def test_shipped_calibrations_are_read_for_a_family_only_and_a_bad_file_is_named(tmp_path: Path) -> None:
+    assert shipped_calibrations(MATCHED_TORQUE_ID) == {}
+    shipped = tmp_path / "workspace"
+    shipped.mkdir()
+    (shipped / "results.json").write_text((AGENTS_DIR / "workspace" / "results.json").read_text())
+    assert shipped_calibrations(WORKSPACE_ID, tmp_path) == {}  # nothing calibrated shipped
+    bad = transfer_file("workspace", WORKSPACE_ID, tmp_path, task_set="workspace_test", calibrated=True)
+    assert bad.name == "calibrated_PA10Workspace-v1_workspace_test.json"
+    bad.write_text(json.dumps({"kind": "nm-gym transfer", "env_id": WORKSPACE_ID, "statistics": {}}))
+    with pytest.raises(NmGymError, match=r"calibrated_PA10Workspace-v1_workspace_test\.json"):
+        shipped_calibrations(WORKSPACE_ID, tmp_path)

@@ -42,7 +42,7 @@ from nm_gym.score import normalized_score
 from nm_gym.train.agent import AGENTS_DIR
 from nm_gym.train.experiment import cap_use
 from nm_gym.train.sensitivity import SENSITIVITY_FILE, load_sensitivity, shipped_sets
-from nm_gym.train.transfer import shipped_transfers
+from nm_gym.train.transfer import shipped_calibrations, shipped_transfers
 
 # (references key, the row's name, nm-gym score's --policy) of the scripted rows.
 SCRIPTED: tuple[tuple[str, str, str], ...] = (
@@ -195,8 +195,8 @@ def study_task_note(name: str, doc: Mapping[str, Any]) -> list[str]:
     ]
 
 
-def cap_use_note(name: str, doc: Mapping[str, Any]) -> list[str]:
-    """A note of how close a task family set's seeds run to the cap (:func:`~nm_gym.train.experiment.cap_use`, per seed)."""
+def cap_use_note(label: str, doc: Mapping[str, Any]) -> list[str]:
+    """A note of how close a task family set's seeds (``label``: which runs) run to the cap (:func:`~nm_gym.train.experiment.cap_use`, per seed)."""
     if doc["env_id"] not in FAMILY_IDS:
         return []
     uses = [cap_use(row) for row in doc["rows"]]
@@ -210,7 +210,7 @@ def cap_use_note(name: str, doc: Mapping[str, Any]) -> list[str]:
     ]
     tuned = f"; the tuned power law's, calibrated to it, {statistics.median(rule):.3f}" if rule else ""
     return [
-        f"train/agents/{name}'s runs that kept the cap peaked at a median (over the test tasks) of {seeds} of it, per seed{tuned}"
+        f"{label}: its runs that kept the cap peaked at a median (over the test tasks) of {seeds} of it, per seed{tuned}"
     ]
 
 
@@ -221,7 +221,14 @@ def learned_rows(env_id: str, best: float | None, agents_dir: Path) -> tuple[lis
     for name, doc in sorted(sets.items()):
         rows.append(_learned_row(f"learned: {doc['algo'].upper()} (train/agents/{name})", doc, best, shown_command(doc["command"])))
         notes.extend(study_task_note(name, doc))
-        notes.extend(cap_use_note(name, doc))
+        notes.extend(cap_use_note(f"train/agents/{name}", doc))
+    for name, doc in shipped_calibrations(env_id, agents_dir).items():
+        method = (
+            f"learned + calibrated: {doc['algo'].upper()} (train/agents/{name}, its gain trimmed to each task by at most "
+            f"{doc['calibration_probes']} probe episodes)"
+        )
+        rows.append(_learned_row(method, doc, best, doc["command"]))
+        notes.extend(cap_use_note(f"train/agents/{name} calibrated", doc))
     for name, doc in shipped_transfers(env_id, agents_dir).items():
         method = f"learned: {doc['algo'].upper()} (train/agents/{name}, trained on {doc['trained_on']}, run unchanged)"
         rows.append(_learned_row(method, doc, best, doc["command"]))

@@ -166,6 +166,33 @@ def shipped_transfers(env_id: str, agents_dir: Path = AGENTS_DIR) -> dict[str, d
     return out
 
 
+def shipped_calibrations(env_id: str, agents_dir: Path = AGENTS_DIR) -> dict[str, dict[str, Any]]:
+    """``{set name: its calibrated run}`` of the shipped sets of a task family ``env_id`` on its reported tasks (``nm-gym transfer --calibrate``).
+
+    Raises:
+        NmGymError: a malformed file, naming it.
+    """
+    if env_id not in FAMILY_IDS:
+        return {}
+    reported = held_out_sets(env_id)[1]
+    out = {}
+    for name, source in sorted(shipped_sets(agents_dir).items()):
+        path = transfer_file(name, env_id, agents_dir, task_set=reported, calibrated=True)
+        if source["env_id"] != env_id or not path.is_file():
+            continue
+        doc = read_json_file(path, "calibrated results")
+        if (
+            not isinstance(doc, dict)
+            or doc.get("kind") != TRANSFER_KIND
+            or doc.get("env_id") != env_id
+            or not doc.get("calibration_probes")
+            or "statistics" not in doc
+        ):
+            raise NmGymError(f"{str(path)!r} is not nm-gym transfer --calibrate's results on {env_id}")
+        out[name] = doc
+    return out
+
+
 def format_summary(doc: dict[str, Any]) -> str:
     """One line per seed and the statistics."""
     probes = doc.get("calibration_probes", 0)
