@@ -214,13 +214,14 @@ def candidates(run_dir: Path) -> list[tuple[int, Path]]:
     return sorted(out.items())
 
 
-def study_task_run(agent_dir: Path, env_id: str) -> dict[str, Any]:
+def study_task_run(agent_dir: Path, env_id: str, calibration_probes: int = 0) -> dict[str, Any]:
     """An agent's deterministic episode on the study's own task (``nm_gym/PA10MatchedTorque-v1``'s: the home pose, the
-    study's circle, CS-1's peak torque as the cap) pinned in the family ``env_id``, scored by that task's references."""
+    study's circle, CS-1's peak torque as the cap) pinned in the family ``env_id``, scored by that task's references
+    (``calibration_probes`` > 0: the agent calibrated to it first, :class:`~nm_gym.train.agent.CalibratedAgentPolicy`)."""
     task = Task.from_dict(matched_torque_entry()["task"])
     env = gym.make(env_id, task=task)
     try:
-        m = rollout(env, load_agent(agent_dir).policy(), seed=0).metrics
+        m = rollout(env, load_agent(agent_dir).policy(calibration_probes), seed=0).metrics
     finally:
         env.close()
     end = next((flag for flag in LIMIT_FLAGS if getattr(m, flag)), "completed")

@@ -228,6 +228,7 @@ def learned_rows(env_id: str, best: float | None, agents_dir: Path) -> tuple[lis
             f"{doc['calibration_probes']} probe episodes)"
         )
         rows.append(_learned_row(method, doc, best, doc["command"]))
+        notes.extend(study_task_note(f"{name} calibrated", doc))
         notes.extend(cap_use_note(f"train/agents/{name} calibrated", doc))
     for name, doc in shipped_transfers(env_id, agents_dir).items():
         method = f"learned: {doc['algo'].upper()} (train/agents/{name}, trained on {doc['trained_on']}, run unchanged)"

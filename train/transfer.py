@@ -33,7 +33,15 @@ from nm_gym.outputs import check_output_file, refuse_existing, results_unchanged
 from nm_gym.progress import progress_bar
 from nm_gym.train.agent import AGENTS_DIR, MAX_CALIBRATION_PROBES
 from nm_gym.train.config import read_json_file
-from nm_gym.train.experiment import DEFAULT_REPS, RESULTS_DIGITS, cap_use, format_seed_medians, score_agent, statistics
+from nm_gym.train.experiment import (
+    DEFAULT_REPS,
+    RESULTS_DIGITS,
+    cap_use,
+    format_seed_medians,
+    score_agent,
+    statistics,
+    study_task_run,
+)
 from nm_gym.train.sensitivity import shipped_sets
 
 TRANSFER_FORMAT = 1
@@ -103,9 +111,10 @@ def transfer(
     rows = []
     with progress_bar(total=len(source["rows"]), desc=f"{set_name} on {env_id}", unit="seed", enabled=progress) as bar:
         for row in source["rows"]:
-            report = score_agent(
-                agents_dir / set_name / str(row["agent"]), env_id, task_set, calibration_probes=calibration_probes
-            )
+            agent_dir = agents_dir / set_name / str(row["agent"])
+            report = score_agent(agent_dir, env_id, task_set, calibration_probes=calibration_probes)
+            # A calibrated workspace set on its reported tasks also runs the study's own task (as nm-gym experiment does).
+            study = "study_task" in row and calibration_probes and task_set == held_out_sets(env_id)[1]
             rows.append(
                 {
                     "seed": int(row["seed"]),
@@ -116,6 +125,7 @@ def transfer(
                     "under_cap": report["under_cap"],
                     "n_tasks": report["n_tasks"],
                     **({"calibration_probe_episodes": report["calibration_probe_episodes"]} if calibration_probes else {}),
+                    **({"study_task": study_task_run(agent_dir, env_id, calibration_probes)} if study else {}),
                     "tasks": report["tasks"],
                 }
             )
@@ -206,6 +216,12 @@ def format_summary(doc: dict[str, Any]) -> str:
         if "calibration_probe_episodes" in r:
             line += f", {r['calibration_probe_episodes']} probe episodes"
         lines.append(line)
+    study = [r.get("study_task") for r in doc["rows"]]
+    if study and all(run is not None for run in study):
+        lines.append(
+            "  on the study's own task: "
+            + ", ".join(f"seed {r['seed']} {run['distance_m']:.3f} m ({run['end']})" for r, run in zip(doc["rows"], study))
+        )
     s = doc["statistics"]
     for key in ("score", "mean_distance_m", "under_cap_share", "vs_strongest", "vs_nm3"):
         stat = s.get(key)
