@@ -40,7 +40,7 @@ from stable_baselines3.common.running_mean_std import RunningMeanStd
 from torch import nn
 
 from nm_gym.benchmarks import FAMILY_IDS
-from nm_gym.envs.circle_tracking import LIMIT_FLAGS
+from nm_gym.envs.circle_tracking import LIMIT_FLAGS, PA10CircleTrackingEnv
 from nm_gym.errors import NmGymError
 from nm_gym.rollout import rollout
 from nm_gym.tasks import Task
@@ -440,8 +440,11 @@ class CalibratedAgentPolicy(AgentPolicy):
         env_id = self.agent.config.env_id
         kwargs: dict[str, Any] = {"task": task.to_dict()} if env_id in FAMILY_IDS else {}
         env = make_benchmark_env(env_id, limit_mode="cost", **kwargs)
+        # The task's base env (a family env's, or the one-task benchmark's own): its settings and its tracker's per-joint peaks.
+        unwrapped: Any = env.unwrapped
+        base: PA10CircleTrackingEnv = getattr(unwrapped, "base_env", unwrapped)
         try:
-            params = env.unwrapped.params
+            params = base.params
             torque_limits, speed_limits = params.joint_torque_limits_nm, params.joint_speed_limits_rad_s
             trim, best, smallest = 1.0, None, 1.0
             for _ in range(self.probes):
@@ -449,7 +452,7 @@ class CalibratedAgentPolicy(AgentPolicy):
                 last: dict[str, Any] = {}
                 rollout(env, probe, seed=0, on_info=last.update)  # the last step's info: its limit flags
                 self.probe_episodes += 1
-                metrics = getattr(env.unwrapped, "base_env", env.unwrapped).tracker.metrics  # a family env's task env
+                metrics = base.tracker.metrics
                 tau = np.asarray(metrics.joint_peak_torques_nm, dtype=np.float64)
                 speeds = np.asarray(metrics.joint_peak_speeds_rad_s, dtype=np.float64)
                 kept = not any(bool(last.get(flag, False)) for flag in LIMIT_FLAGS)
