@@ -14,6 +14,7 @@ from nm_gym.evaluation import score_policy
 from nm_gym.rollout import rollout
 from nm_gym.train.agent import AGENTS_DIR, CalibratedAgentPolicy, TrimmedAgentPolicy, load_agent
 from nm_gym.train.experiment import score_agent
+from nm_gym.train.sensitivity import load_sensitivity
 from nm_gym.train.transfer import main, shipped_calibrations, shipped_transfers, transfer, transfer_file
 
 
@@ -115,3 +116,25 @@ def test_shipped_calibrations_are_read_for_a_family_only_and_a_bad_file_is_named
     bad.write_text(json.dumps({"kind": "nm-gym transfer", "env_id": WORKSPACE_ID, "statistics": {}}))
     with pytest.raises(NmGymError, match=r"calibrated_PA10Workspace-v1_workspace_test\.json"):
         shipped_calibrations(WORKSPACE_ID, tmp_path)
+
+
+@pytest.mark.parametrize("task_set", ["workspace_test", "workspace_hidden"])
+def test_the_shipped_calibrated_runs_rerun_to_their_rows(task_set: str) -> None:
+    """The default seed's calibrated run on a shipped set's first two tasks reruns to its rows: trims, distances, ends.
+
+    Same machine and versions: exact; elsewhere within the set's measured sensitivity (a
+    trim follows its probes' peaks, which move as a distance does), floored at the results'
+    8 significant digits.
+    """
+    path = transfer_file("workspace", WORKSPACE_ID, task_set=task_set, calibrated=True)
+    doc = json.loads(path.read_text())
+    default = json.loads((AGENTS_DIR / "workspace" / "default.json").read_text())["seed"]
+    (row,) = [r for r in doc["rows"] if r["seed"] == default]
+    measured = load_sensitivity()
+    group = (measured or {}).get("summary", {}).get(WORKSPACE_ID, {}).get("agents:workspace")
+    tolerance = max(group["distance_rel_spread_max"] if group else 0.0, 1e-7)
+    report = score_agent(AGENTS_DIR / "workspace" / row["agent"], WORKSPACE_ID, task_set, max_tasks=2, calibration_probes=doc["calibration_probes"])
+    for task, expected in zip(report["tasks"], row["tasks"][:2], strict=True):
+        assert task["trim"] == pytest.approx(expected["trim"], rel=max(tolerance, 1e-7))
+        assert task["distance_m"] == pytest.approx(expected["distance_m"], rel=tolerance)
+        assert task["end"] == expected["end"]
