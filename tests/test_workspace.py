@@ -154,3 +154,31 @@ def test_natural_motion_moves_forward_on_either_branch_and_the_study_s_branch_is
         NaturalMotion(1.0, direction=0.5)
     env.close()
     study.close()
+
+
+def test_a_drawn_task_without_a_preview_is_redrawn_and_a_pinned_one_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A draw whose lap the preview's IK cannot follow (seen in training: d = 5 mm) is redrawn; the draws that pass are the same stream."""
+    from nm_gym.envs import path_tracking
+    from nm_gym.errors import UnreachablePathError
+
+    plain = make_workspace_env()
+    plain.reset(seed=11)
+    first = plain.task  # the first draw of seed 11, which builds
+    real, refused = path_tracking.build_table, []
+
+    def failing_once(kin, path, q0, phase):  # type: ignore[no-untyped-def]
+        if not refused:
+            refused.append(True)
+            raise NmGymError("the path crosses a singularity near q* = 1 rad")
+        return real(kin, path, q0, phase)
+
+    env = make_workspace_env()  # its constructor's placeholder task builds as before
+    monkeypatch.setattr(path_tracking, "build_table", failing_once)
+    env.reset(seed=11)
+    assert refused and env.task != first  # the first draw refused, the next one taken
+    again = make_workspace_env()
+    again.reset(seed=11)
+    assert again.task == first  # without a failure the stream is as before (the failing env's cache is its own)
+    refused.clear()
+    with pytest.raises(UnreachablePathError, match="has no preview"):
+        PA10PathTrackingEnv(task=first, preview=True, task_pose=True)

@@ -21,11 +21,19 @@ from nm_gym import references
 from nm_gym.benchmarks import RENDER_ARGUMENTS
 from nm_gym.envs.circle_tracking import DET_J_SCALE_M3, PA10CircleTrackingEnv
 from nm_gym.envs.circle_tracking import OBSERVATION_FIELDS as BASE_OBSERVATION_FIELDS
-from nm_gym.errors import NmGymError, check_bool
+from nm_gym.errors import NmGymError, UnreachablePathError, check_bool
 from nm_gym.kinematics import PA10Kinematics
 from nm_gym.params import EnvParams
 from nm_gym.preview import PREVIEW_OFFSETS_RAD, PreviewTable, build_table
-from nm_gym.tasks import TASK_SETS, WORKSPACE_DISTRIBUTION, WORKSPACE_TASK_SETS, Task, TaskDistribution, load_task_set
+from nm_gym.tasks import (
+    MAX_TASK_DRAWS,
+    TASK_SETS,
+    WORKSPACE_DISTRIBUTION,
+    WORKSPACE_TASK_SETS,
+    Task,
+    TaskDistribution,
+    load_task_set,
+)
 
 # (name, unit, bound) of the fields appended to the base env's 23.
 TASK_OBSERVATION_FIELDS: tuple[tuple[str, str, float], ...] = (
@@ -426,7 +434,28 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         try:
             return build_table(kin, base.path, start_qpos_rad, base.params.start_phase_rad)
         except NmGymError as exc:
-            raise NmGymError(f"task {task.to_dict()} has no preview (preview=True): {exc}") from exc
+            raise UnreachablePathError(f"task {task.to_dict()} has no preview (preview=True): {exc}") from exc
+
+    def _drawn_task(self) -> Task:
+        """A task of the distribution the env can run: a draw whose path the preview's IK cannot follow along its lap
+        (preview=True; the distribution's own check samples the lap more coarsely) is redrawn, as the distribution
+        redraws one the env refuses, up to :data:`~nm_gym.tasks.MAX_TASK_DRAWS` times.
+
+        Raises:
+            NmGymError: no draw passed (naming the last reason).
+        """
+        reason = ""
+        for _ in range(MAX_TASK_DRAWS):
+            task = self.distribution.sample(self.np_random)
+            if not self.preview:
+                return task
+            try:
+                self._set_task(task)
+            except UnreachablePathError as exc:
+                reason = str(exc)
+                continue
+            return task
+        raise NmGymError(f"no task of {self.distribution} in {MAX_TASK_DRAWS} draws has a preview: {reason}")
 
     def _set_task(self, task: Task) -> None:
         if getattr(self, "task", None) == task:
@@ -521,7 +550,7 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             self._next_index = (self._next_index + 1) % len(self.set_tasks)
             task = self.set_tasks[self.task_index]
         else:
-            task = self.distribution.sample(self.np_random)
+            task = self._drawn_task()
         self._set_task(task)
         # The base env's own generator drives its start noise: seed it from ours.
         base_seed = int(self.np_random.integers(2**31 - 1))
