@@ -56,7 +56,7 @@ from nm_gym.train.config import (
     read_json_file,
 )
 from nm_gym.train.envs import CLIP_OBS, NORM_EPSILON, make_benchmark_env
-from nm_gym.train.residual import ObservationFeatures, ResidualLaw, family_task_of_observation, matched_torque_task
+from nm_gym.train.residual import ObservationFeatures, ResidualLaw, task_reader
 
 AGENTS_DIR = Path(__file__).resolve().parent / "agents"
 # The shipped agent sets (train/agents/NAME/), written by nm-gym experiment --ship NAME.
@@ -389,7 +389,25 @@ CALIBRATION_TARGET = 0.995
 MAX_CALIBRATION_PROBES = 10
 
 
-class CalibratedAgentPolicy(AgentPolicy):
+class TrimmedAgentPolicy(AgentPolicy):
+    """The agent with every episode's residual gain multiplied by a trim: ``trim`` (a calibration probe), or each task's (:meth:`trim_of`)."""
+
+    def __init__(self, agent: Agent, trim: float = 1.0) -> None:
+        super().__init__(agent)
+        self.trim_factor = float(trim)
+
+    def trim_of(self, observation: NDArray[np.float32]) -> float:
+        """The trim of the episode whose first observation this is."""
+        return self.trim_factor
+
+    def _start(self, batch: NDArray[np.float32], starts: NDArray[np.bool_] | None) -> None:
+        super()._start(batch, starts)
+        rows = np.arange(batch.shape[0]) if starts is None else np.flatnonzero(starts)
+        for i in rows:
+            self.law.gain[i] *= self.trim_of(batch[i])
+
+
+class CalibratedAgentPolicy(TrimmedAgentPolicy):
     """The agent with its base's gain trimmed per task, so that its run peaks just under the task's cap and speed limits.
 
     The scripted rivals are calibrated per task by runs of the rule on it (NM-3's ``b``, the
@@ -414,21 +432,9 @@ class CalibratedAgentPolicy(AgentPolicy):
         self.probes = probes
         self.trims: dict[str, float] = {}  # task key -> trim
         self.probe_episodes = 0
+        self.task_of = task_reader(agent.config.env_id)  # the task an episode's first observation states
 
-    def _start(self, batch: NDArray[np.float32], starts: NDArray[np.bool_] | None) -> None:
-        super()._start(batch, starts)
-        rows = np.arange(batch.shape[0]) if starts is None else np.flatnonzero(starts)
-        for i in rows:
-            self.law.gain[i] *= self.trim(batch[i])
-
-    def task_of(self, observation: NDArray[np.float32]) -> Task:
-        """The task an episode's first observation states (the residual's base reads the same)."""
-        config = self.agent.config
-        if config.env_id in FAMILY_IDS:
-            return family_task_of_observation(observation)
-        return matched_torque_task(config.env_id)
-
-    def trim(self, observation: NDArray[np.float32]) -> float:
+    def trim_of(self, observation: NDArray[np.float32]) -> float:
         """The trim of the task ``observation`` (an episode's first) states: cached, else calibrated by probes."""
         task = self.task_of(observation)
         key = task.key()
@@ -472,16 +478,3 @@ class CalibratedAgentPolicy(AgentPolicy):
             return best if best is not None else smallest
         finally:
             env.close()
-
-
-class TrimmedAgentPolicy(AgentPolicy):
-    """The agent with every episode's residual gain multiplied by ``trim`` (a calibration probe)."""
-
-    def __init__(self, agent: Agent, trim: float) -> None:
-        super().__init__(agent)
-        self.trim_factor = float(trim)
-
-    def _start(self, batch: NDArray[np.float32], starts: NDArray[np.bool_] | None) -> None:
-        super()._start(batch, starts)
-        rows = np.arange(batch.shape[0]) if starts is None else np.flatnonzero(starts)
-        self.law.gain[rows] *= self.trim_factor

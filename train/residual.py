@@ -259,6 +259,13 @@ def matched_torque_task(env_id: str) -> Task:
     return Task.from_dict(matched_torque_entry(_document(env_id))["task"])
 
 
+def task_reader(env_id: str) -> Callable[[NDArray[np.float32]], Task]:
+    """The task an episode's first observation states on a benchmark id: a family's from its fields (:func:`family_task_of_observation`), a one-task benchmark's own (:func:`matched_torque_task`)."""
+    if env_id in FAMILY_IDS:
+        return family_task_of_observation
+    return lambda observation: matched_torque_task(env_id)
+
+
 def _document(env_id: str) -> str:
     """The references document of a one-task benchmark id."""
     if env_id in FAMILY_IDS:
@@ -350,13 +357,7 @@ class ResidualLaw:
         """The law of a resolved config (:func:`resolve_base`: ``nm_power_p`` set)."""
         if config.nm_power_p is None:
             raise NmGymError("the config's base is not resolved (nm_power_p none): resolve_base(config) first")
-        task_of: Callable[[NDArray[np.float32]], Task] | None = None
-        if config.nm_power_k is None:
-            task_of = (
-                family_task_of_observation
-                if config.env_id in FAMILY_IDS
-                else (lambda obs: matched_torque_task(config.env_id))
-            )
+        task_of = task_reader(config.env_id) if config.nm_power_k is None else None
         return cls(
             p=config.nm_power_p,
             k=config.nm_power_k,
