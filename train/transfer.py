@@ -56,7 +56,9 @@ def transfer_file(
     set_name: str, env_id: str, agents_dir: Path = AGENTS_DIR, task_set: str | None = None, calibrated: bool = False
 ) -> Path:
     """Where a set's transfer to ``env_id`` ships: ``agents_dir/NAME/transfer_<the id's name>[_<task set>].json``
-    (calibrated: ``calibrated_<the id's name>_<task set>.json``)."""
+    (calibrated: ``calibrated_<the id's name>_<task set>.json``, the family's reported set unless ``task_set``)."""
+    if calibrated and task_set is None and env_id in FAMILY_IDS:
+        task_set = held_out_sets(env_id)[1]
     suffix = "" if task_set is None else f"_{task_set}"
     prefix = CALIBRATED_PREFIX if calibrated else TRANSFER_PREFIX
     return agents_dir / set_name / f"{prefix}{env_id.split('/')[-1]}{suffix}.json"
@@ -158,6 +160,25 @@ def transfer(
     }
 
 
+def _shipped_document(path: Path, env_id: str, calibrated: bool) -> dict[str, Any]:
+    """A shipped transfer (``calibrated``: calibrated) document of ``env_id``, checked.
+
+    Raises:
+        NmGymError: a malformed file, naming it.
+    """
+    doc = read_json_file(path, "calibrated results" if calibrated else "transfer results")
+    if (
+        not isinstance(doc, dict)
+        or doc.get("kind") != TRANSFER_KIND
+        or doc.get("env_id") != env_id
+        or bool(doc.get("calibration_probes")) != calibrated
+        or "statistics" not in doc
+    ):
+        command = "nm-gym transfer --calibrate" if calibrated else "nm-gym transfer"
+        raise NmGymError(f"{str(path)!r} is not {command}'s results on {env_id}")
+    return doc
+
+
 def shipped_transfers(env_id: str, agents_dir: Path = AGENTS_DIR) -> dict[str, dict[str, Any]]:
     """``{set name: its transfer document}`` of the shipped sets run on ``env_id``.
 
@@ -167,12 +188,8 @@ def shipped_transfers(env_id: str, agents_dir: Path = AGENTS_DIR) -> dict[str, d
     out = {}
     for name in sorted(shipped_sets(agents_dir)):
         path = transfer_file(name, env_id, agents_dir)  # to another benchmark's one task (a family's other sets: not its table's)
-        if not path.is_file():
-            continue
-        doc = read_json_file(path, "transfer results")
-        if not isinstance(doc, dict) or doc.get("kind") != TRANSFER_KIND or doc.get("env_id") != env_id or "statistics" not in doc:
-            raise NmGymError(f"{str(path)!r} is not nm-gym transfer's results on {env_id}")
-        out[name] = doc
+        if path.is_file():
+            out[name] = _shipped_document(path, env_id, calibrated=False)
     return out
 
 
@@ -184,22 +201,11 @@ def shipped_calibrations(env_id: str, agents_dir: Path = AGENTS_DIR) -> dict[str
     """
     if env_id not in FAMILY_IDS:
         return {}
-    reported = held_out_sets(env_id)[1]
     out = {}
     for name, source in sorted(shipped_sets(agents_dir).items()):
-        path = transfer_file(name, env_id, agents_dir, task_set=reported, calibrated=True)
-        if source["env_id"] != env_id or not path.is_file():
-            continue
-        doc = read_json_file(path, "calibrated results")
-        if (
-            not isinstance(doc, dict)
-            or doc.get("kind") != TRANSFER_KIND
-            or doc.get("env_id") != env_id
-            or not doc.get("calibration_probes")
-            or "statistics" not in doc
-        ):
-            raise NmGymError(f"{str(path)!r} is not nm-gym transfer --calibrate's results on {env_id}")
-        out[name] = doc
+        path = transfer_file(name, env_id, agents_dir, calibrated=True)
+        if source["env_id"] == env_id and path.is_file():
+            out[name] = _shipped_document(path, env_id, calibrated=True)
     return out
 
 
@@ -252,13 +258,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     try:
-        task_set = args.task_set
-        if args.calibrate and task_set is None and args.env in FAMILY_IDS:
-            task_set = held_out_sets(args.env)[1]  # the reported set
-        out = Path(args.out) if args.out else transfer_file(args.set, args.env, task_set=task_set, calibrated=bool(args.calibrate))
+        out = Path(args.out) if args.out else transfer_file(args.set, args.env, task_set=args.task_set, calibrated=bool(args.calibrate))
         check_output_file("--out", str(out))
         doc = transfer(
-            args.set, args.env, args.reps, task_set=task_set, calibration_probes=args.calibrate, progress=not args.no_progress
+            args.set, args.env, args.reps, task_set=args.task_set, calibration_probes=args.calibrate, progress=not args.no_progress
         )
         if out.exists() and not results_unchanged(out, doc, RESULTS_DIGITS):
             refuse_existing("--out", out, args.force)
