@@ -30,7 +30,7 @@ import argparse
 import dataclasses
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from nm_gym.envs.circle_tracking import check_geometry, geometry_path, start_det_sign
-from nm_gym.errors import NmGymError, check_finite, check_positive
+from nm_gym.errors import NmGymError, UnreachablePathError, check_finite, check_positive
 from nm_gym.model import ACTIVE_JOINT_NAMES, HOME_QPOS_DEG, active_index, with_locked_s3
 from nm_gym.outputs import atomic_write_text, check_output_file, refuse_existing
 from nm_gym.params import DEFAULT_CONTROL_DT_S, DEFAULT_DURATION_S, DEFAULT_RADIUS_M, DEFAULT_RAMP_TIME_S, EnvParams
@@ -363,8 +363,15 @@ class TaskDistribution:
         if abs(steps - round(steps)) > 1e-9 * steps:
             raise NmGymError(f"duration_step_s must be a whole number of control steps ({DEFAULT_CONTROL_DT_S} s), got {self.duration_step_s!r}")
 
-    def sample(self, rng: np.random.Generator, *, max_draws: int = MAX_TASK_DRAWS) -> Task:
+    def sample(
+        self, rng: np.random.Generator, *, max_draws: int = MAX_TASK_DRAWS, accept: Callable[[Task], None] | None = None
+    ) -> Task:
         """One task drawn with ``rng``, redrawn (up to ``max_draws`` times) while the env rejects it.
+
+        ``accept``: a further check of a valid draw (the family env's preview table, which
+        follows the lap more finely than the task's own check); an
+        :class:`~nm_gym.errors.UnreachablePathError` it raises rejects the draw like the
+        task's own checks.
 
         Raises:
             NmGymError: ``rng`` is not a Generator, or no draw passed (naming the reasons).
@@ -375,9 +382,18 @@ class TaskDistribution:
         for _ in range(max_draws):
             fields = self._draw(rng)
             try:
-                return Task(**fields)
+                task = Task(**fields)
             except NmGymError as exc:
                 reasons.append(str(exc).split(": ", 1)[-1][:120])
+                continue
+            if accept is None:
+                return task
+            try:
+                accept(task)
+            except UnreachablePathError as exc:
+                reasons.append(str(exc).split(": ", 1)[-1][:120])
+                continue
+            return task
         raise NmGymError(f"no valid task in {max_draws} draws from {self}: {'; '.join(sorted(set(reasons)))}")
 
     def _draw(self, rng: np.random.Generator) -> dict[str, Any]:

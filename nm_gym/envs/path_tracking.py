@@ -26,7 +26,6 @@ from nm_gym.kinematics import PA10Kinematics
 from nm_gym.params import EnvParams
 from nm_gym.preview import PREVIEW_OFFSETS_RAD, PreviewTable, build_table
 from nm_gym.tasks import (
-    MAX_TASK_DRAWS,
     TASK_SETS,
     WORKSPACE_DISTRIBUTION,
     WORKSPACE_TASK_SETS,
@@ -436,27 +435,6 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         except NmGymError as exc:
             raise UnreachablePathError(f"task {task.to_dict()} has no preview (preview=True): {exc}") from exc
 
-    def _drawn_task(self) -> Task:
-        """A task of the distribution the env can run: a draw whose path the preview's IK cannot follow along its lap
-        (preview=True; the distribution's own check samples the lap more coarsely) is redrawn, as the distribution
-        redraws one the env refuses, up to :data:`~nm_gym.tasks.MAX_TASK_DRAWS` times.
-
-        Raises:
-            NmGymError: no draw passed (naming the last reason).
-        """
-        reason = ""
-        for _ in range(MAX_TASK_DRAWS):
-            task = self.distribution.sample(self.np_random)
-            if not self.preview:
-                return task
-            try:
-                self._set_task(task)
-            except UnreachablePathError as exc:
-                reason = str(exc)
-                continue
-            return task
-        raise NmGymError(f"no task of {self.distribution} in {MAX_TASK_DRAWS} draws has a preview: {reason}")
-
     def _set_task(self, task: Task) -> None:
         if getattr(self, "task", None) == task:
             return  # the base env already holds this task (its episode ends at the next reset)
@@ -550,7 +528,8 @@ class PA10PathTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             self._next_index = (self._next_index + 1) % len(self.set_tasks)
             task = self.set_tasks[self.task_index]
         else:
-            task = self._drawn_task()
+            # preview=True: a draw whose lap the preview's IK cannot follow (finer than the task's own check) is redrawn too.
+            task = self.distribution.sample(self.np_random, accept=self._set_task if self.preview else None)
         self._set_task(task)
         # The base env's own generator drives its start noise: seed it from ours.
         base_seed = int(self.np_random.integers(2**31 - 1))
