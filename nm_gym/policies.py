@@ -10,7 +10,8 @@ policy runs on every registered id:
 * :class:`NaturalMotion` (NM, Nenchev 2007): ``qdot* = s b det J`` (study eq. 8), with
   det J read from the observation (``det_j_scaled * DET_J_SCALE_M3``, in m^3).
 * :class:`NaturalMotionPower` (NM-p, ours): ``qdot* = s k sgn(det J) |det J|^(1-p)``, the
-  power-law family between NM (``p = 0``, ``b = k``) and CS (``p = 1``, rate ``k``).
+  power-law family between NM (``p = 0``, ``b = k``) and CS (``p = 1``, rate ``k``); with a
+  ``ramp_floor`` it divides the env's ramp out of its command.
 
 ``s`` (``direction``, +1 or -1) is the sign of det J at the episode's start: the branch the
 arm starts on. Nenchev's natural motion moves along the null space of the augmented
@@ -22,7 +23,11 @@ with the wrist on its other side has det J < 0 along the whole path and needs ``
   :mod:`nm_gym.baselines.search`): NM-p times ``exp(sum_j a_j cos(j q*) + b_j sin(j q*))``.
 
 The command is the path rate *before* the env's quintic start/stop ramp: the env
-multiplies every command by ``rho(t)`` itself, so neither policy ramps.
+multiplies every command by ``rho(t)`` itself, so no policy ramps. NM-p with ``ramp_floor =
+f > 0`` commands ``qdot* / max(rho, f)`` (``rho`` the observation's ramp factor), so it runs at
+its own rate inside the ramps wherever ``rho >= f`` and comes to rest with ``rho`` below it,
+as the ramp-aware time-optimal ceiling may (a rule the ramp scales covers half its steady
+distance over each ramp).
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ from nm_gym.params import EnvParams, rates_to_actions
 _DEFAULTS = EnvParams()  # the env's default action mapping
 _OBS_DIM = len(OBSERVATION_FIELDS)
 _DET_J_INDEX = OBS_INDEX["det_j_scaled"]
+_RAMP_INDEX = OBS_INDEX["ramp_factor"]
 
 
 def _direction(direction: object) -> float:
@@ -233,10 +239,13 @@ class NaturalMotionPower(_ScriptedPolicy):
         p: exponent in [0, 1] (dimensionless).
         max_path_rate: the env's ``max_path_rate`` (rad/s).
         signed_rate: the env's ``signed_rate``.
+        direction: the sign of det J on the start's branch.
+        ramp_floor: in [0, 1]; > 0: the command is divided by ``max(rho, ramp_floor)``,
+            ``rho`` the observation's ramp factor (module docstring); 0: not divided.
 
     Raises:
-        NmGymError: ``k`` or ``p`` is not finite, ``p`` is outside [0, 1], or ``k < 0``
-            with ``signed_rate=False``.
+        NmGymError: ``k`` or ``p`` is not finite, ``p`` is outside [0, 1], ``k < 0``
+            with ``signed_rate=False``, or ``ramp_floor`` outside [0, 1].
     """
 
     def __init__(
@@ -246,9 +255,14 @@ class NaturalMotionPower(_ScriptedPolicy):
         max_path_rate: float = _DEFAULTS.max_path_rate,
         signed_rate: bool = _DEFAULTS.signed_rate,
         direction: float = 1.0,
+        ramp_floor: float = 0.0,
     ) -> None:
         super().__init__(max_path_rate, signed_rate)
         gain, power = check_finite("k", k), check_finite("p", p)
+        floor = check_finite("ramp_floor", ramp_floor)
+        if not 0.0 <= floor <= 1.0:
+            raise NmGymError(f"ramp_floor must lie in [0, 1] (0: the ramp scales the command), got {ramp_floor!r}")
+        self.ramp_floor = floor
         if not 0.0 <= power <= 1.0:
             raise NmGymError(f"p must lie in [0, 1] (0: NM, 1: CS), got {p!r}")
         if gain < 0.0 and not self.signed_rate:
@@ -258,18 +272,26 @@ class NaturalMotionPower(_ScriptedPolicy):
         self._signed_k = gain * self.direction  # k itself on the study's branch (times 1.0: exact)
 
     @classmethod
-    def from_env(cls, env: Any, k: float, p: float, direction: float | None = None) -> NaturalMotionPower:
+    def from_env(
+        cls, env: Any, k: float, p: float, direction: float | None = None, ramp_floor: float = 0.0
+    ) -> NaturalMotionPower:
         """An NM-p policy with ``env``'s action mapping and start branch (``env`` may be wrapped; ``direction`` given: that branch)."""
-        return cls(k, p, **cls._mapping_of(env), direction=_direction_of(env) if direction is None else direction)
+        return cls(
+            k, p, **cls._mapping_of(env), direction=_direction_of(env) if direction is None else direction, ramp_floor=ramp_floor
+        )
 
     def commanded_rate(self, observation: ArrayLike) -> NDArray[np.float64]:
         det_j = NaturalMotion.det_j_m3(observation)
-        return self._signed_k * np.sign(det_j) * np.abs(det_j) ** (1.0 - self.p)
+        rate = self._signed_k * np.sign(det_j) * np.abs(det_j) ** (1.0 - self.p)
+        if self.ramp_floor > 0.0:
+            rho = np.asarray(observation, dtype=np.float64).reshape(-1, _OBS_DIM)[:, _RAMP_INDEX]
+            rate = rate / np.maximum(rho, self.ramp_floor)
+        return rate
 
     def __repr__(self) -> str:
         return (
             f"NaturalMotionPower(k={self.k!r}, p={self.p!r}, max_path_rate={self.max_path_rate!r}, "
-            f"signed_rate={self.signed_rate!r}, direction={self.direction!r})"
+            f"signed_rate={self.signed_rate!r}, direction={self.direction!r}, ramp_floor={self.ramp_floor!r})"
         )
 
 

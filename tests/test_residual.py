@@ -58,6 +58,21 @@ def test_the_zero_action_is_the_base_nm_p_schedule_step_for_step() -> None:
     env.close()
 
 
+def test_with_a_ramp_floor_the_zero_action_is_the_power_law_with_its_ramp_divided_out() -> None:
+    config = resolve_base(make_config("ars", {"ramp_floor": 0.125}))
+    env = make_agent_env(config)
+    base = NaturalMotionPower(config.nm_gain_fraction * config.nm_power_k, config.nm_power_p, ramp_floor=0.125)
+    env.reset(seed=0)
+    rates = []
+    for _ in range(300):  # 15 s: the whole start ramp, through rho = 1/8 at 3.4 s
+        expected = base.predict(env.raw_observation)[0]
+        _, _, _, _, info = env.step(np.zeros(1, np.float32))
+        assert info["command_rad_s"] == env.unwrapped.action_to_rate(expected)
+        rates.append(info["command_rad_s"])
+    assert max(rates) > 7.0 * rates[-1] > 0.0  # the command was up to 8x the base's at the ramp's start
+    env.close()
+
+
 def test_the_log_gain_follows_the_target_low_passed_and_rate_limited() -> None:
     law = _law()
     obs = np.zeros((1, 23), np.float32)
@@ -77,6 +92,26 @@ def test_the_log_gain_follows_the_target_low_passed_and_rate_limited() -> None:
     assert law.log_gain[0] == pytest.approx(math.log(0.25), abs=1e-6) and law.log_gain[0] >= math.log(0.25)
     with pytest.raises(NmGymError, match="finite"):
         law.act(obs, [[math.nan]])
+
+
+def test_the_ramp_floor_divides_the_ramp_out_of_the_command_and_zero_leaves_it() -> None:
+    obs = np.zeros((4, 23), np.float32)
+    obs[:, OBS_INDEX["det_j_scaled"]] = 1.1  # det J = 0.011 m^3
+    rho = np.array([0.0, 0.05, 0.5, 1.0], np.float32)
+    obs[:, OBS_INDEX["ramp_factor"]] = rho
+    plain, divided = _law(), _law(ramp_floor=0.1)
+    for law in (plain, divided):
+        law.reset(obs)
+        law.act(obs, np.zeros((4, 1)))
+    base = 0.95 * 4.0 * 0.011**0.7
+    np.testing.assert_allclose(plain.command_rad_s, base, rtol=1e-6)  # the ramp is the env's, not the law's
+    floor_or_rho = np.maximum(rho.astype(np.float64), 0.1)
+    np.testing.assert_allclose(divided.command_rad_s, base / floor_or_rho, rtol=1e-6)
+    # The env runs qdot* = rho c: the base's own rate from rho = floor on, rest at rho = 0.
+    np.testing.assert_allclose(rho * divided.command_rad_s, base * np.array([0.0, 0.5, 1.0, 1.0]), rtol=1e-6)
+    for bad in (-0.1, 1.5, math.nan):
+        with pytest.raises(NmGymError, match="ramp_floor"):
+            _law(ramp_floor=bad)
 
 
 def test_rows_of_a_batch_are_independent_episodes() -> None:

@@ -130,6 +130,8 @@ class TrainConfig:
     """upper bound of l (what the action +1 targets)"""
     log_gain_smoothing: float = _opt(0.05, low=0.0, high=1.0, open_low=True)
     """fraction of its distance to the action's target that l moves per step, before the log_gain_step limit (a first-order low pass: exploration noise averages out in ~1/smoothing steps)"""
+    ramp_floor: float = _opt(0.0, low=0.0, high=1.0)
+    """the base divides out the env's start/stop ramp: c = f k sgn(det J) |det J|^(1-p) exp(l) / max(rho, ramp_floor), rho the observed ramp factor (the env's qdot* = rho c), so the path rate is the unramped base's wherever rho >= ramp_floor and falls to rest with rho below it; 0: off (the ramp scales the base)"""
     drop_obs_fields: list[str] = field(
         default_factory=lambda: list(DEFAULT_DROP_OBS_FIELDS), metadata=_meta(choices=ALL_OBSERVATION_FIELD_NAMES)
     )

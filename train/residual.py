@@ -11,7 +11,11 @@ log_gain_min`` below); ``l`` moves by ``log_gain_smoothing`` x its distance to t
 per control step, by at most ``log_gain_step``, and stays in ``[log_gain_min,
 log_gain_max]``. ``l = 0`` at every episode's start, so the zero action is the base, and
 the command stays smooth (det J is smooth and ``l`` rate-limited). det J comes from the
-latest raw observation (``det_j_scaled * DET_J_SCALE_M3``).
+latest raw observation (``det_j_scaled * DET_J_SCALE_M3``). With ``ramp_floor`` > 0 the
+command is divided by ``max(rho, ramp_floor)``, ``rho`` the observation's ramp factor: the env
+runs ``qdot* = rho c``, so its start/stop ramp no longer slows the base where ``rho >=
+ramp_floor`` (the ramp-aware ceiling runs at full speed inside the ramps too; a rule scaled
+by the ramp covers half its steady distance there).
 
 :class:`ResidualLaw` is that state machine for a batch of rows (one per env or episode,
 each reset on its own). The training env (:class:`nm_gym.train.envs.AgentEnv`) and a
@@ -63,6 +67,7 @@ from nm_gym.train.config import TrainConfig
 N_BASE_FIELDS = len(OBS_INDEX)
 _DET_J = OBS_INDEX["det_j_scaled"]
 _COS, _SIN = OBS_INDEX["cos_q_star"], OBS_INDEX["sin_q_star"]
+_RAMP_FACTOR = OBS_INDEX["ramp_factor"]
 
 def raw_field_names(n_raw: int) -> tuple[str, ...]:
     """The field names of a raw benchmark observation of ``n_raw`` fields (:data:`OBSERVATION_LAYOUTS`).
@@ -302,6 +307,8 @@ class ResidualLaw:
         k: the base's gain ((rad/s)/m^(3(1-p))) before ``fraction``; ``None``: per task,
             :func:`task_nm_power_gain` of ``task_of_observation(first observation)``.
         fraction: ``nm_gain_fraction`` (> 0).
+        ramp_floor: ``ramp_floor`` in [0, 1]: the command is divided by ``max(rho, ramp_floor)``,
+            ``rho`` the observation's ramp factor; 0: not divided.
         log_gain_step, log_gain_min, log_gain_max, smoothing: the log gain's rate limit,
             range and low pass (module docstring).
         task_of_observation: the task of an episode's first observation (needed when ``k`` is ``None``).
@@ -321,6 +328,7 @@ class ResidualLaw:
         log_gain_min: float,
         log_gain_max: float,
         smoothing: float,
+        ramp_floor: float = 0.0,
         task_of_observation: Callable[[NDArray[np.float32]], Task] | None = None,
         max_path_rate_rad_s: float = EnvParams().max_path_rate,
     ) -> None:
@@ -344,6 +352,9 @@ class ResidualLaw:
             float(log_gain_max),
         )
         self.smoothing = float(smoothing)
+        if not (isinstance(ramp_floor, (int, float)) and 0.0 <= ramp_floor <= 1.0):
+            raise NmGymError(f"ramp_floor must lie in [0, 1], got {ramp_floor!r}")
+        self.ramp_floor = float(ramp_floor)
         self.task_of_observation = task_of_observation
         self.max_path_rate_rad_s = float(max_path_rate_rad_s)
         self._scale, self._offset = rate_map(self.max_path_rate_rad_s, False)
@@ -366,6 +377,7 @@ class ResidualLaw:
             log_gain_min=config.log_gain_min,
             log_gain_max=config.log_gain_max,
             smoothing=config.log_gain_smoothing,
+            ramp_floor=config.ramp_floor,
             task_of_observation=task_of,
             max_path_rate_rad_s=action_map_rad_s(config.env_id),
         )
@@ -438,6 +450,9 @@ class ResidualLaw:
         else:
             powers = map(math.pow, np.abs(det_j).tolist(), itertools.repeat(1.0 - self.p))
             base = np.copysign(np.fromiter(powers, np.float64, n), det_j)
+        if self.ramp_floor > 0.0:
+            # The env runs qdot* = rho c: dividing by rho (IEEE division, the same on every CPU) undoes its ramp.
+            base = base / np.maximum(obs[:, _RAMP_FACTOR].astype(np.float64), self.ramp_floor)
         self.log_gain = log_gain
         self.command_rad_s = self.gain * base * exp_l
         # nm_gym.params.rates_to_actions: (c - offset) / scale clipped to [-1, 1], then float32.
