@@ -31,6 +31,12 @@ stored gain keeps them on every machine. Per task:
   a grid of ``p`` then bounded Brent, each ``p``'s ``k`` calibrated as above, seeded with
   the task's NM-3 (``p = 0``) and NM-p*, within :attr:`ReferenceSettings.power_law_max_episodes`
   episodes; ``episodes`` counts them). On the study's task this is NM-p*;
+* ``ramp_power_law``: the power law with the env's start/stop ramp divided out of its command,
+  ``qdot* = k sgn(det J) |det J|^(1-p) / max(rho, f)`` (``rho`` the observed ramp factor, ``f``
+  :attr:`ReferenceSettings.ramp_floor`; :class:`~nm_gym.policies.NaturalMotionPower`'s
+  ``ramp_floor``), ``p`` and ``k`` tuned per task as ``power_law``'s (seeded with no known
+  point: a grid of ``p`` from scratch, the same budget). A rule the ramp scales covers half
+  its steady distance over each ramp; the ramp-aware ceiling does not, nor does this;
 * ``search``: the black-box CEM search of :mod:`nm_gym.baselines.search` warm-started at
   the task's power law (:attr:`ReferenceSettings.search_budget` episodes), **the
   matched-torque task only** (``null`` on the family's tasks);
@@ -47,6 +53,11 @@ Each part of a task's entry is cached as soon as it is computed (``--cache``; by
 ``OUT/.references-cache.json``, deleted once the documents are written), with the settings it
 depends on (:data:`PART_SETTINGS`): an interrupted run resumes where it stopped, and a part
 whose settings changed is computed again. ``--jobs`` runs tasks in parallel processes.
+``--reuse`` first takes every part the documents already in ``--out`` hold (the study task's
+from ``matched_torque.json``) whose settings and method version are this run's, as the cache
+would (documents record ``part_versions``; one without them was written with
+:data:`UNRECORDED_PART_VERSIONS`): a new rule is computed without running the others again, and
+their entries are written back as they were.
 """
 
 from __future__ import annotations
@@ -137,7 +148,9 @@ CACHE_FORMAT = "nm-gym references cache 1"
 DEFAULT_CACHE_NAME = ".references-cache.json"
 # Each part's method version, saved with it: a cached part of another version is computed again.
 # The rules' version 2: natural motion and its power laws take the start's branch (nm_gym.policies' direction).
-PART_VERSIONS: dict[str, int] = {"cs": 1, "nm3": 2, "nm_p_star": 2, "power_law": 2, "search": 2, "ceiling": 1}
+PART_VERSIONS: dict[str, int] = {"cs": 1, "nm3": 2, "nm_p_star": 2, "power_law": 2, "search": 2, "ceiling": 1, "ramp_power_law": 1}
+# The versions of the documents written before they recorded them (2026-12-18, before ramp_power_law).
+UNRECORDED_PART_VERSIONS: dict[str, int] = {"cs": 1, "nm3": 2, "nm_p_star": 2, "power_law": 2, "search": 2, "ceiling": 1}
 
 
 @dataclass(frozen=True)
@@ -160,6 +173,8 @@ class ReferenceSettings:
         search_seed: its random seed.
         ceiling_fit_iterations: the ceiling's re-plans at most.
         ceiling_fit_rtol: the ceiling's re-plan resolution (its cap scales are ``(1 + rtol)^-j``).
+        ramp_floor: ``ramp_power_law``'s ``f`` in (0, 1]: it divides its command by ``max(rho, f)``
+            (1/8: the rule reaches its own rate an eighth of the way up the ramp, 3.4 s into a 15 s ramp).
     """
 
     cs_rate_rad_s: float = STUDY_CS_RATE_RAD_S
@@ -175,6 +190,7 @@ class ReferenceSettings:
     search_seed: int = 0
     ceiling_fit_iterations: int = 8
     ceiling_fit_rtol: float = DEFAULT_FIT_RTOL
+    ramp_floor: float = 0.125
 
     def __post_init__(self) -> None:
         for name in ("cs_rate_rad_s", "tolerance", "keep_margin", "power_law_xatol", "search_initial_std", "ceiling_fit_rtol"):
@@ -195,6 +211,8 @@ class ReferenceSettings:
                 raise NmGymError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
         if self.search_budget < self.search_population:
             raise NmGymError(f"search_budget ({self.search_budget}) must be at least one generation ({self.search_population} episodes)")
+        if isinstance(self.ramp_floor, bool) or not (isinstance(self.ramp_floor, (int, float)) and 0.0 < self.ramp_floor <= 1.0):
+            raise NmGymError(f"ramp_floor must be a number in (0, 1], got {self.ramp_floor!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form."""
@@ -213,6 +231,9 @@ PART_SETTINGS: dict[str, tuple[str, ...]] = {
         "search_budget", "search_fourier", "search_population", "search_initial_std", "search_seed",
     ),
     "ceiling": ("ceiling_fit_iterations", "ceiling_fit_rtol"),
+    "ramp_power_law": (
+        "cs_rate_rad_s", "tolerance", "keep_margin", "power_law_grid_points", "power_law_xatol", "power_law_max_episodes", "ramp_floor",
+    ),
 }
 PARTS: tuple[str, ...] = tuple(PART_SETTINGS)
 # The parts that depend on p* (nm_p_star is the power law at it; the power law and the search start from it).
@@ -417,10 +438,10 @@ class TaskEnvs:
         guess = initial_b_guess(self.free_env, self.settings.cs_rate_rad_s)
         return self.gain(lambda env, b: NaturalMotion.from_env(env, b), guess)
 
-    def nm_power(self, p: float, k_guess: float | None = None) -> GainUnderLimits:
-        """NM-p at ``p`` with its gain under the task's cap and limits (first guess: NM-p starting at CS's rate)."""
+    def nm_power(self, p: float, k_guess: float | None = None, ramp_floor: float = 0.0) -> GainUnderLimits:
+        """NM-p at ``p`` (``ramp_floor``: its ramp divided out) with its gain under the task's cap and limits (first guess: NM-p starting at CS's rate)."""
         guess = initial_k_guess(self.free_env, self.settings.cs_rate_rad_s, p) if k_guess is None else k_guess
-        return self.gain(lambda env, k: NaturalMotionPower.from_env(env, k, p), guess)
+        return self.gain(lambda env, k: NaturalMotionPower.from_env(env, k, p, ramp_floor=ramp_floor), guess)
 
 
 def _run_entry(run: TaskRun) -> dict[str, Any]:
@@ -448,11 +469,14 @@ def _point(gain: GainUnderLimits) -> PowerLawPoint:
     return PowerLawPoint(gain.k, gain.run.metrics, gain.n_episodes, {"gain": gain})
 
 
-def power_law_search(envs: TaskEnvs, known: Mapping[float, GainUnderLimits]) -> tuple[float, GainUnderLimits | None, int, dict[str, Any]]:
+def power_law_search(
+    envs: TaskEnvs, known: Mapping[float, GainUnderLimits], ramp_floor: float = 0.0
+) -> tuple[float, GainUnderLimits | None, int, dict[str, Any]]:
     """The task's power law: ``p`` and ``k`` tuned under its cap and limits (:func:`best_power_law`).
 
     Each ``p``'s ``k`` starts from the nearest ``p`` evaluated so far, rescaled to the same
-    start rate. ``known``: points already run (NM-3 at ``p = 0``, NM-p* at ``p*``).
+    start rate. ``known``: points already run (NM-3 at ``p = 0``, NM-p* at ``p*``), of the same
+    rule. ``ramp_floor`` > 0: the power law with its ramp divided out (``ramp_power_law``).
 
     Returns:
         ``(p, its gain or None, episodes run, the search's record)``.
@@ -466,7 +490,7 @@ def power_law_search(envs: TaskEnvs, known: Mapping[float, GainUnderLimits]) -> 
             near = min(done, key=lambda q: abs(q - p))
             k_near = cast(float, done[near].k)
             guess = initial_k_guess(envs.free_env, s.cs_rate_rad_s, p) * k_near / initial_k_guess(envs.free_env, s.cs_rate_rad_s, near)
-        gain = envs.nm_power(p, guess)
+        gain = envs.nm_power(p, guess, ramp_floor)
         if gain.k is not None:
             done[p] = gain
         return _point(gain)
@@ -513,6 +537,16 @@ def rules_part(envs: TaskEnvs, p_star: float | None, is_study: bool) -> dict[str
         entry = out["power_law"]["entry"]
         out["nm_p_star"] = {"entry": None if entry is None else {k: v for k, v in entry.items() if k != "episodes"}}
     return out
+
+
+def ramp_power_law_part(envs: TaskEnvs) -> dict[str, Any]:
+    """``ramp_power_law`` of one task: the power law with its ramp divided out, ``p`` and ``k`` tuned from scratch."""
+    floor = envs.settings.ramp_floor
+    p, best, n, record = power_law_search(envs, {}, ramp_floor=floor)
+    if best is None or best.run is None:
+        return {"entry": None, "note": "no p has a gain that keeps the task's limits", "record": record}
+    entry = {"p": p, "k": best.k, "ramp_floor": floor, **_run_entry(best.run), "limited_by": best.limited_by, "episodes": n}
+    return {"entry": entry, "record": record}
 
 
 def search_part(task: Task, settings: ReferenceSettings, power_law: Mapping[str, Any]) -> dict[str, Any]:
@@ -588,9 +622,13 @@ def ceiling_part(task: Task, settings: ReferenceSettings) -> dict[str, Any]:
 
 
 # -- jobs ----------------------------------------------------------------------------------------
+# The parts of a "rules" job (the study task's define p*).
+RULES_PARTS: tuple[str, ...] = ("cs", "nm3", "nm_p_star", "power_law")
+
+
 @dataclass(frozen=True)
 class Job:
-    """One unit of work: ``kind`` ``"rules"``, ``"search"`` or ``"ceiling"`` of a task.
+    """One unit of work: ``kind`` ``"rules"``, ``"ramp"``, ``"search"`` or ``"ceiling"`` of a task.
 
     ``is_study``: the task is the study's (its rules define p*); ``name`` labels the progress bar.
     """
@@ -602,7 +640,12 @@ class Job:
 
     @property
     def parts(self) -> tuple[str, ...]:
-        return {"rules": ("cs", "nm3", "nm_p_star", "power_law"), "search": ("search",), "ceiling": ("ceiling",)}[self.kind]
+        return {
+            "rules": RULES_PARTS,
+            "ramp": ("ramp_power_law",),
+            "search": ("search",),
+            "ceiling": ("ceiling",),
+        }[self.kind]
 
 
 def run_job(job: Job, settings: ReferenceSettings, p_star: float | None, power_law: Mapping[str, Any] | None) -> dict[str, dict[str, Any]]:
@@ -613,6 +656,9 @@ def run_job(job: Job, settings: ReferenceSettings, p_star: float | None, power_l
         if power_law is None:
             return {"search": {"entry": None, "note": "the task has no power law to start from"}}
         return {"search": search_part(job.task, settings, power_law)}
+    if job.kind == "ramp":
+        with TaskEnvs(job.task, settings) as envs:
+            return {"ramp_power_law": ramp_power_law_part(envs)}
     with TaskEnvs(job.task, settings) as envs:
         return rules_part(envs, p_star, job.is_study)
 
@@ -648,6 +694,51 @@ class PartCache:
     def save(self) -> None:
         if self.path is not None:
             atomic_write_text(self.path, json.dumps({"format": CACHE_FORMAT, "parts": self.parts}) + "\n")
+
+
+def reuse_documents(cache: PartCache, out: Path, names: Sequence[str], settings: ReferenceSettings) -> int:
+    """Put into ``cache`` every part the documents ``names`` in ``out`` hold that this run would compute alike; the parts put.
+
+    A part is taken when the document's settings hold this run's values of the part's
+    :data:`PART_SETTINGS` and its method version (``settings["part_versions"]``, else
+    :data:`UNRECORDED_PART_VERSIONS`) is :data:`PART_VERSIONS`'. A missing document is skipped;
+    a malformed one is refused (:func:`nm_gym.references.check_document`). The parts that start
+    from p* are keyed by the document's p*, the study task's own rules (``matched_torque``) by
+    none, as :func:`compute_parts` looks them up; an entry is put as ``{"entry", "note"}``, what
+    :func:`task_entry` writes back.
+    """
+    ours = settings.to_dict()
+    put = 0
+    for name in names:
+        path = out / f"{name}.json"
+        if not path.is_file():
+            continue
+        try:
+            doc = check_document(json.loads(path.read_text()), str(path))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise NmGymError(f"--reuse: {path} cannot be read: {exc}") from exc
+        theirs = doc.get("settings", {})
+        versions = theirs.get("part_versions", UNRECORDED_PART_VERSIONS)
+        # compute_parts looks up the study task's rules before p* is known (they define it), every other part after.
+        study_rules = name == "matched_torque"
+        same = [
+            part
+            for part in PARTS
+            if versions.get(part) == PART_VERSIONS[part] and all(theirs.get(k) == ours[k] for k in PART_SETTINGS[part])
+        ]
+        for entry in doc["tasks"]:
+            task = Task.from_dict(entry["task"])
+            if task.key() != entry["key"]:
+                raise NmGymError(f"--reuse: {path} has an entry whose key is not its task's: {entry['key']!r}")
+            notes = entry.get("notes", {})
+            for part in same:
+                if part not in entry:
+                    continue
+                result = {"entry": entry[part], **({"note": notes[part]} if part in notes else {})}
+                p_star = None if study_rules and part in RULES_PARTS else theirs.get("p_star")
+                cache.put(task, part, part_key(part, settings, p_star), result)
+                put += 1
+    return put
 
 
 # -- the documents -------------------------------------------------------------------------------
@@ -720,9 +811,10 @@ def compute_parts(
     study_rules = Job("rules", study, f"{names[study.key()]} rules", is_study=True)
     waiting = [Job("search", study, f"{names[study.key()]} search")] if with_study else []  # these need p* first
     waiting += [Job("rules", t, f"{names[t.key()]} rules") for t in unique if t != study]
+    ramps = [Job("ramp", t, f"{names[t.key()]} ramp power law") for t in unique]
     ceilings = [Job("ceiling", t, f"{names[t.key()]} ceiling") for t in unique]
     pending: list[Job] = []
-    with progress_bar(total=1 + len(waiting) + len(ceilings), desc="references", unit="job", enabled=progress) as bar:
+    with progress_bar(total=1 + len(waiting) + len(ramps) + len(ceilings), desc="references", unit="job", enabled=progress) as bar:
 
         def take(new: list[Job]) -> None:
             for job in new:
@@ -749,7 +841,7 @@ def compute_parts(
             bar.update(1)
             release()
 
-        take([study_rules, *ceilings])
+        take([study_rules, *ramps, *ceilings])
         release()
         if jobs <= 1:
             while pending:
@@ -802,7 +894,7 @@ def task_score(entry: Mapping[str, Any], rule: str) -> float | None:
     return normalized_score(float(run["distance_m"]), float(ceiling["distance_m"]), bool(run["kept_limits"]))
 
 
-SUMMARY_RULES: tuple[str, ...] = ("cs", "nm3", "nm_p_star", "power_law", "search")
+SUMMARY_RULES: tuple[str, ...] = ("cs", "nm3", "nm_p_star", "power_law", "ramp_power_law", "search")
 
 
 def summary(entries: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
@@ -822,7 +914,7 @@ def summary(entries: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
             "mean_score": statistics.fmean(scores) if scores else None,
         }
     ratios: dict[str, float] = {}
-    for rule in ("cs", "nm_p_star", "power_law", "search", "ceiling"):
+    for rule in ("cs", "nm_p_star", "power_law", "ramp_power_law", "search", "ceiling"):
         values = []
         for e in entries:
             run, nm3 = e.get(rule), e.get("nm3")
@@ -848,6 +940,8 @@ def build_documents(
         "calibration": "gain calibrated with the joint speed and torque limits off to a peak torque of cap / (1 + tolerance), then lowered to the largest gain whose task-env run keeps every limit with keep_margin, to tolerance",
         "power_law": f"grid of {settings.power_law_grid_points} p then bounded Brent (xatol {settings.power_law_xatol}), each p's k calibrated as above, seeded with NM-3 and NM-p*; at most {settings.power_law_max_episodes} episodes per task",
         "ceiling": "ramp-aware time-optimal plan (toppra) under the cap, the PA-10's joint speed limits and the ramps, re-planned under caps scaled by (1 + ceiling_fit_rtol)^-j until its run keeps them, replayed in the task's env",
+        "ramp_power_law": f"the power law with the ramp divided out of its command (qdot* = k sgn(det J) |det J|^(1-p) / max(rho, {settings.ramp_floor})), p and k tuned as power_law's from no known point, at most {settings.power_law_max_episodes} episodes per task",
+        "part_versions": dict(PART_VERSIONS),
     }
     docs: dict[str, dict[str, Any]] = {}
     for name in task_sets.written:
@@ -979,6 +1073,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help=f"write {', '.join(f'{n}.json' for n in WORKSPACE_REFERENCE_SETS)} only (the held-out tasks of {WORKSPACE_ID}; the study task's rules run again for p*)",
     )
+    parser.add_argument(
+        "--reuse",
+        action="store_true",
+        help="first take every part the documents already in --out hold whose settings and method version are this run's "
+        "(the study task's from matched_torque.json): a new rule is computed without running the others again",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
@@ -989,6 +1089,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.servo and args.workspace:
         parser.error("give --servo or --workspace, not both")
+    if args.servo and args.reuse:
+        parser.error("--reuse takes the kinematic documents' parts; the servo document is computed as a whole")
     written = (SERVO_DOCUMENT,) if args.servo else WORKSPACE_REFERENCE_SETS if args.workspace else REFERENCE_SETS
     try:
         out = check_output_dir("--out", args.out)
@@ -1007,6 +1109,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     task_sets = TaskSets.benchmark(written)
     cache = PartCache(cache_path)
+    if args.reuse:
+        try:
+            n = reuse_documents(cache, out, ("matched_torque", *written), settings)
+        except NmGymError as exc:
+            parser.error(str(exc))
+        print(f"--reuse: {n} part(s) taken from the documents in {out}")
     parts = compute_parts(task_sets, settings, cache, jobs=args.jobs, progress=not args.no_progress)
     command = "nm-gym references --workspace" if args.workspace else f"nm-gym references --search-budget {settings.search_budget}"
     docs = build_documents(task_sets, settings, parts, command)

@@ -24,8 +24,10 @@ the env's ``info["score"]`` (:mod:`nm_gym.score`); the report's ``score`` is the
 average normalised score). The scripted rules take their numbers from the task's shipped
 references (:mod:`nm_gym.references`): ``cs`` (the study's constant rate), ``nm3`` (natural
 motion calibrated to the task's cap), ``nm-p*`` (the power law with the study task's ``p``,
-``k`` held under the task's cap and limits), ``power-law`` (``p`` and ``k`` tuned per task)
-and ``search`` (the black-box search's schedule, the matched-torque task only).
+``k`` held under the task's cap and limits), ``power-law`` (``p`` and ``k`` tuned per task),
+``ramp-power-law`` (the same with the env's ramp divided out of its command, ``p`` and ``k``
+tuned per task; where the references hold it) and ``search`` (the black-box search's
+schedule, the matched-torque task only).
 """
 
 from __future__ import annotations
@@ -59,7 +61,7 @@ from nm_gym.rollout import EpisodeMetrics, Policy, rollout
 from nm_gym.tasks import TASK_SETS, Task
 from nm_gym.vector import default_accelerator, sub_env_info
 
-SCRIPTED_POLICIES: tuple[str, ...] = ("cs", "nm3", "nm-p*", "power-law", "search")
+SCRIPTED_POLICIES: tuple[str, ...] = ("cs", "nm3", "nm-p*", "power-law", "ramp-power-law", "search")
 # Significant digits of a score file's floats: far above the episode-to-episode noise of
 # scripted runs across machines (~1e-12 relative) and below every figure printed.
 SCORE_FILE_DIGITS = 10
@@ -176,7 +178,7 @@ def reference_policy(name: str, entry: dict[str, Any], env: gym.Env) -> Policy:
         raise NmGymError(f"policy must be one of {list(SCRIPTED_POLICIES)}, got {name!r}")
     if name == "cs":
         return ConstantSpeed.from_env(env, STUDY_CS_RATE_RAD_S)
-    key = {"nm3": "nm3", "nm-p*": "nm_p_star", "power-law": "power_law", "search": "search"}[name]
+    key = {"nm3": "nm3", "nm-p*": "nm_p_star", "power-law": "power_law", "ramp-power-law": "ramp_power_law", "search": "search"}[name]
     run = entry.get(key)
     if not run:
         raise NmGymError(f"the references of task {entry['task']} have no {name!r} rule")
@@ -186,7 +188,7 @@ def reference_policy(name: str, entry: dict[str, Any], env: gym.Env) -> Policy:
         return NaturalMotion.from_env(env, run["b"], direction)
     if name == "search":
         return PhaseModulatedNMPower.from_env(env, run["k"], run["p"], run["a"], run["b"], direction)
-    return NaturalMotionPower.from_env(env, run["k"], run["p"], direction)
+    return NaturalMotionPower.from_env(env, run["k"], run["p"], direction, ramp_floor=float(run.get("ramp_floor", 0.0)))
 
 
 def _end(metrics: EpisodeMetrics) -> str:

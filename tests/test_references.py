@@ -34,6 +34,7 @@ from nm_gym.benchmarks import (
     cs1_peak_torque_nm,
 )
 from nm_gym.errors import NmGymError
+from nm_gym.outputs import write_results
 from nm_gym.evaluation import reference_policy
 from nm_gym.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower
 from nm_gym.rollout import EpisodeMetrics, rollout
@@ -294,6 +295,8 @@ def test_the_jobs_run_in_order_p_star_flows_and_an_interrupted_run_resumes(tmp_p
         if job.kind == "search":
             return {"search": {"entry": {"k": power_law["k"], "distance_m": 5.0, "peak_joint_torque_nm": 0.2, "kept_limits": True}}}
         run = {"distance_m": 2.0, "peak_joint_torque_nm": 0.2, "kept_limits": True}
+        if job.kind == "ramp":
+            return {"ramp_power_law": {"entry": {"p": 0.5, "k": 2.0, "ramp_floor": settings.ramp_floor, **run, "episodes": 1}}}
         law = {"p": 0.4 if job.is_study else p_star, "k": 3.0, **run}
         return {"cs": {"entry": run}, "nm3": {"entry": {"b": 1.0, **run}}, "nm_p_star": {"entry": law}, "power_law": {"entry": {**law, "episodes": 1}}}
 
@@ -301,15 +304,48 @@ def test_the_jobs_run_in_order_p_star_flows_and_an_interrupted_run_resumes(tmp_p
     cache = refs.PartCache(tmp_path / "cache.json")
     with pytest.raises(KeyboardInterrupt):
         refs.compute_parts(task_sets, SETTINGS, cache, progress=False)
-    # The study's rules first, then (p* known) its search and the other rules, the ceilings last.
-    assert [c[0] for c in calls] == ["rules", "search", "rules", "ceiling", "ceiling"]
-    assert calls[2] == ("rules", 0.4, 0.4)
+    # The study's rules first, the ramp power laws (no p*), then (p* known) its search and the other rules, the ceilings last.
+    assert [c[0] for c in calls] == ["rules", "ramp", "ramp", "search", "rules", "ceiling", "ceiling"]
+    assert calls[4] == ("rules", 0.4, 0.4)
     calls.clear()
     parts = refs.compute_parts(task_sets, SETTINGS, refs.PartCache(tmp_path / "cache.json"), progress=False)
     assert calls == [("ceiling", 0.4, 0.4)]  # only what the interruption lost
     docs = refs.build_documents(task_sets, SETTINGS, parts, "test")
     assert docs["validation"]["settings"]["p_star"] == 0.4 and docs["matched_torque"]["tasks"][0]["search"]["k"] == 3.0
     assert docs["matched_torque"]["settings"]["cs1_peak_torque_nm"] == 0.29 and docs["test"]["tasks"][0]["search"] is None
+    assert docs["test"]["tasks"][0]["ramp_power_law"]["p"] == 0.5 and docs["test"]["settings"]["part_versions"] == refs.PART_VERSIONS
+
+    # --reuse: the documents written give every part back; a changed setting recomputes only the parts that depend on it.
+    out = tmp_path / "docs"
+    out.mkdir()
+    for name, doc in docs.items():
+        write_results(out / f"{name}.json", doc, refs.REFERENCES_DIGITS)
+    monkeypatch.setattr(refs, "run_job", _no_run)
+    fresh = refs.PartCache(None)
+    assert refs.reuse_documents(fresh, out, ("matched_torque", "validation", "test"), SETTINGS) == 3 * len(refs.PARTS)
+    again = refs.build_documents(task_sets, SETTINGS, refs.compute_parts(task_sets, SETTINGS, fresh, progress=False), "test")
+    assert all(again[name]["tasks"] == json.loads(json.dumps(docs[name]["tasks"])) for name in docs)  # entries written back as they were
+    monkeypatch.setattr(refs, "run_job", fake_job)
+    calls.clear()
+    floor = refs.ReferenceSettings(ramp_floor=0.25)
+    refs.reuse_documents(some := refs.PartCache(None), out, ("matched_torque", "validation", "test"), floor)
+    refs.compute_parts(task_sets, floor, some, progress=False)
+    assert sorted(c[0] for c in calls) == ["ramp", "ramp"]
+    # A document of another method version (or one of before the versions were recorded, at UNRECORDED_PART_VERSIONS) gives back only what matches.
+    doc = json.loads((out / "test.json").read_text())
+    doc["settings"]["part_versions"] = {**refs.PART_VERSIONS, "power_law": 1}
+    (out / "test.json").write_text(json.dumps(doc))
+    other_only = refs.PartCache(None)
+    refs.reuse_documents(other_only, out, ("test",), SETTINGS)
+    assert set(other_only.parts[other.key()]) == set(refs.PARTS) - {"power_law"}
+    del doc["settings"]["part_versions"]
+    (out / "test.json").write_text(json.dumps(doc))
+    before = refs.PartCache(None)
+    refs.reuse_documents(before, out, ("test",), SETTINGS)
+    assert set(before.parts[other.key()]) == set(refs.UNRECORDED_PART_VERSIONS)  # the new rule is computed
+    (out / "test.json").write_text("{not json")
+    with pytest.raises(NmGymError, match="test.json"):
+        refs.reuse_documents(refs.PartCache(None), out, ("test",), SETTINGS)
 
 
 # -- the command line --------------------------------------------------------------------------
@@ -337,6 +373,7 @@ def test_existing_documents_are_refused_before_any_run(tmp_path: Path, monkeypat
         (["--jobs", "0"], "--jobs"),
         (["--jobs", "100000"], "--jobs"),
         (["--search-budget", "many"], "'many'"),
+        (["--servo", "--reuse"], "--reuse"),
     ],
 )
 def test_bad_arguments_exit_2_naming_the_value(argv: list[str], needle: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
@@ -350,7 +387,10 @@ def test_bad_arguments_exit_2_naming_the_value(argv: list[str], needle: str, tmp
 
 
 def test_the_settings_are_bounded() -> None:
-    for fields in ({"search_budget": 10**9}, {"power_law_grid_points": 2}, {"keep_margin": 0.0}, {"search_budget": 10, "search_population": 40}):
+    for fields in (
+        {"search_budget": 10**9}, {"power_law_grid_points": 2}, {"keep_margin": 0.0}, {"search_budget": 10, "search_population": 40},
+        {"ramp_floor": 0.0}, {"ramp_floor": 1.5}, {"ramp_floor": True},
+    ):
         with pytest.raises(NmGymError):
             refs.ReferenceSettings(**fields)  # type: ignore[arg-type]
 
@@ -381,3 +421,17 @@ def test_a_power_law_search_at_a_tiny_budget_beats_nm3_and_keeps_the_limits() ->
     tried = parts["power_law"]["record"]["tried"]
     assert {0.0, 0.5, 1.0} <= {t["p"] for t in tried}
     assert json.loads(json.dumps(parts))  # JSON-ready
+
+
+@pytest.mark.slow  # some 120 episodes of a 20 s task
+def test_the_power_law_with_its_ramp_divided_out_goes_further_and_keeps_the_limits() -> None:
+    settings = refs.ReferenceSettings(power_law_grid_points=3, power_law_max_episodes=40)
+    with refs.TaskEnvs(SHORT_STUDY, settings) as envs:
+        plain = refs.rules_part(envs, None, is_study=True)["power_law"]["entry"]
+        part = refs.ramp_power_law_part(envs)
+    law = part["entry"]
+    assert law["kept_limits"] and law["ramp_floor"] == settings.ramp_floor and 0.0 <= law["p"] <= 1.0
+    # Its ramps (5 s of a 20 s task) no longer halve its distance there.
+    assert law["distance_m"] > 1.05 * plain["distance_m"]
+    replay = _replay(SHORT_STUDY, lambda env: NaturalMotionPower.from_env(env, law["k"], law["p"], ramp_floor=law["ramp_floor"]))
+    assert replay.distance_m == pytest.approx(law["distance_m"], rel=1e-9) and replay.completed

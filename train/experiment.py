@@ -108,8 +108,8 @@ BOOTSTRAP_SEED = 0
 # The scripted rules a learned agent is compared with, per benchmark (the strongest of them per task).
 STRONGEST_CANDIDATES: dict[str, tuple[str, ...]] = {
     MATCHED_TORQUE_ID: ("nm_p_star", "power_law", "search"),
-    PATH_FAMILY_ID: ("power_law",),
-    WORKSPACE_ID: ("power_law",),
+    PATH_FAMILY_ID: ("power_law", "ramp_power_law"),
+    WORKSPACE_ID: ("power_law", "ramp_power_law"),
     MATCHED_TORQUE_SERVO_ID: ("nm_p_star", "power_law", "search"),
 }
 # The config fields each seed sets (the rest is the experiment's config).
@@ -394,6 +394,7 @@ def reference_scores(env_id: str, task_set: str | None) -> list[dict[str, Any]]:
                 "nm3": _reference_score(entry.get("nm3"), ceiling),
                 "strongest_rule": best,
                 "strongest": None if best is None else known[best],
+                "rules": known,
             }
         )
     return out
@@ -451,6 +452,15 @@ def seed_medians(scores: np.ndarray, kept: np.ndarray, refs: Sequence[Mapping[st
         denominators = np.array([refs[i][key] for i in columns])
         per_seed = np.median(scores[:, columns] / denominators[None, :], axis=1)
         out[name] = {**interval(per_seed[:, None], "iqm", reps), "per_seed": per_seed.tolist(), "n_tasks": len(columns)}
+    # Each candidate rule on its own (the targets name the tuned power law), where its references hold it.
+    over_rules: dict[str, Any] = {}
+    for rule in sorted({r for ref in refs for r in ref.get("rules", {})}):
+        columns = [i for i, ref in enumerate(refs) if (ref.get("rules", {}).get(rule) or 0.0) > 0.0]
+        denominators = np.array([refs[i]["rules"][rule] for i in columns])
+        per_seed = np.median(scores[:, columns] / denominators[None, :], axis=1)
+        over_rules[rule] = {**interval(per_seed[:, None], "iqm", reps), "per_seed": per_seed.tolist(), "n_tasks": len(columns)}
+    if len(over_rules) > 1:
+        out["over_rules"] = over_rules
     per_seed = np.median(scores, axis=1)
     out["over_ceiling"] = {**interval(per_seed[:, None], "iqm", reps), "per_seed": per_seed.tolist()}
     under = kept.sum(axis=1)
@@ -661,6 +671,9 @@ def format_seed_medians(medians: Mapping[str, Any]) -> str:
         if stat:
             seeds = ", ".join(f"{v:.3f}" for v in stat["per_seed"])
             lines.append(f"{name}: IQM {stat['iqm']:.3f} [{stat['ci'][0]:.3f}, {stat['ci'][1]:.3f}] (per seed {seeds})")
+    for rule, stat in medians.get("over_rules", {}).items():
+        seeds = ", ".join(f"{v:.3f}" for v in stat["per_seed"])
+        lines.append(f"  median learned / {rule}: IQM {stat['iqm']:.3f} [{stat['ci'][0]:.3f}, {stat['ci'][1]:.3f}] (per seed {seeds}; {stat['n_tasks']} tasks)")
     under = medians["under_cap"]
     lines.append(f"tasks under the cap per seed: {under['per_seed']} of {under['n_tasks']} (median seed {under['median_seed']:g})")
     return "\n".join(lines)

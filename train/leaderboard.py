@@ -50,6 +50,7 @@ SCRIPTED: tuple[tuple[str, str, str], ...] = (
     ("nm3", "NM-3 (natural motion, b at the cap)", "nm3"),
     ("nm_p_star", "NM-p* (the study task's p*, k at the cap)", "nm-p*"),
     ("power_law", "power law (p and k tuned per task)", "power-law"),
+    ("ramp_power_law", "power law over the ramp (the ramp divided out, p and k tuned per task)", "ramp-power-law"),
     ("search", "search (phase-modulated NM-p, CEM)", "search"),
 )
 # The shipped sets' expected names and the command that creates each (what the table says while one is missing).
@@ -60,7 +61,7 @@ EXPECTED_SETS: dict[str, tuple[str, str]] = {
         "matched_torque_servo",
         f"nm-gym experiment --algo ars --seeds 32-39 --config '{{\"env_id\": \"{MATCHED_TORQUE_SERVO_ID}\", \"total_timesteps\": 400000}}' --ship matched_torque_servo",
     ),
-    WORKSPACE_ID: ("workspace", "nm-gym experiment --algo ppo --seeds 40-47 --config @train/recipes/workspace.json --ship workspace"),
+    WORKSPACE_ID: ("workspace", "nm-gym experiment --algo ppo --seeds 40-47 --config @train/recipes/workspace_ramp.json --ship workspace"),
 }
 # Where the leaderboard's sensitivity file ships (as the message names it, the same on every machine).
 SHIPPED_SENSITIVITY = "train/agents/sensitivity.json"
@@ -124,6 +125,8 @@ def scripted_rows(env_id: str) -> tuple[list[Row], float | None, list[str]]:
         runs = [e.get(key) for e in entries]
         if all(r is None for r in runs) and key == "search" and env_id in FAMILY_IDS:
             continue  # the search is the matched-torque task's only
+        if all(key not in e for e in entries) and key in references.OPTIONAL_ENTRY_RUNS:
+            continue  # documents written before the rule was added
         if any(r is None for r in runs) or any(c is None for c in ceilings):
             notes.append(f"{name}: not in the shipped references of every task (nm-gym references regenerates them)")
             continue

@@ -23,7 +23,11 @@ and an ``ENTRY`` (distances in m, torques in N m, gains in the policies' units):
      "nm_p_star": {"p", "k", "distance_m", "peak_joint_torque_nm", "kept_limits"},
      "power_law": {"p", "k", "distance_m", "peak_joint_torque_nm", "kept_limits", "episodes"},
      "search":    {"k", "p", "a", "b", "distance_m", "peak_joint_torque_nm", "kept_limits", "episodes"} or null,
-     "ceiling":   {"distance_m"} or null}
+     "ceiling":   {"distance_m"} or null,
+     "ramp_power_law": {"p", "k", "ramp_floor", "distance_m", "peak_joint_torque_nm", "kept_limits", "episodes"} or null}
+
+``ramp_power_law`` (the power law with the env's ramp divided out of its command) is in the
+documents written since it was added (the workspace's); an entry without it has not run it.
 
 Every run is one deterministic episode in the task's own env (cap and PA-10 limits on):
 ``kept_limits`` says it ran its whole duration without crossing them. ``ceiling`` is the
@@ -51,6 +55,8 @@ REFERENCE_SETS: tuple[str, ...] = (
 REFERENCES_FORMAT = 1
 # The runs every entry holds (the baselines a learned profile is measured against).
 ENTRY_RUNS: tuple[str, ...] = ("cs", "nm3", "nm_p_star", "power_law", "search", "ceiling")
+# Runs an entry may hold: added after some documents were written.
+OPTIONAL_ENTRY_RUNS: tuple[str, ...] = ("ramp_power_law",)
 
 
 @functools.cache
