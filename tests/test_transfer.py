@@ -6,13 +6,16 @@ import json
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from nm_gym.benchmarks import MATCHED_TORQUE_ID, MATCHED_TORQUE_SERVO_ID, PATH_FAMILY_ID, WORKSPACE_ID
 from nm_gym.errors import NmGymError
 from nm_gym.evaluation import score_policy
 from nm_gym.rollout import rollout
-from nm_gym.train.agent import AGENTS_DIR, CalibratedAgentPolicy, TrimmedAgentPolicy, load_agent
+from nm_gym.train.agent import AGENTS_DIR, CalibratedAgentPolicy, TrimmedAgentPolicy, load_agent, torque_trim
 from nm_gym.train.experiment import score_agent
 from nm_gym.train.sensitivity import load_sensitivity
 from nm_gym.train.transfer import main, shipped_calibrations, shipped_transfers, transfer, transfer_file
@@ -91,6 +94,27 @@ def test_a_calibrated_agent_runs_its_best_kept_probe_and_reaches_nearer_the_cap(
     assert rollout(bench, trimmed, seed=0, options={"task_index": 0}).metrics.distance_m == task["distance_m"]
     with pytest.raises(NmGymError, match="calibration probes"):
         CalibratedAgentPolicy(load_agent(agent_dir), 0)
+
+
+def test_the_torque_trim_steps_up_by_the_square_root_and_down_by_the_ratio_of_the_worst_joint() -> None:
+    assert torque_trim(np.array([4.0, 9.0, 1.0 + 3e-16])) == 1.0  # the worst joint's: sqrt(1) = 1
+    assert torque_trim(np.array([4.0, 9.0])) == 2.0
+    assert torque_trim(np.array([0.81, 4.0])) == 0.81  # over the target: the ratio, not its root 0.9
+
+
+@given(
+    exponent=st.floats(1.0, 2.0),
+    trim=st.floats(0.05, 20.0),
+    scale=st.floats(0.01, 100.0),
+)
+def test_a_torque_trim_step_never_overshoots_a_peak_that_grows_as_a_power_between_one_and_two(
+    exponent: float, trim: float, scale: float
+) -> None:
+    """With a peak ``c t^a`` (``a`` in [1, 2]: the quadratic rate term, the linear acceleration term) the next probe lands at or under the target."""
+    target = 1.0
+    peak = scale * trim**exponent
+    stepped = trim * torque_trim(np.array([target / peak]))
+    assert scale * stepped**exponent <= target * (1.0 + 1e-9)
 
 
 @pytest.mark.parametrize(

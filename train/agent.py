@@ -389,6 +389,20 @@ CALIBRATION_TARGET = 0.995
 MAX_CALIBRATION_PROBES = 10
 
 
+def torque_trim(ratios: NDArray[np.float64]) -> float:
+    """The trim factor of a probe whose joints' torque limits over their peaks (times the target) are ``ratios`` (6,).
+
+    ``min_j f(r_j)``, ``f(r) = sqrt(r)`` for ``r >= 1`` and ``r`` below: with gravity off the
+    torque is about quadratic in the path rate, but a path rate that rises fast (inside the
+    ramps, the base divided by the ramp factor) adds the acceleration's torque, linear in it. For
+    a peak growing as ``t^a`` with ``a`` in [1, 2] either step lands at or below the target: a
+    step down by ``sqrt(r)`` would overshoot it where the linear term dominates (it did, four
+    probes in a row, on a task whose peak sat at the end of the ramp's division).
+    """
+    r = np.asarray(ratios, dtype=np.float64)
+    return float(np.min(np.where(r >= 1.0, np.sqrt(r), r)))
+
+
 class TrimmedAgentPolicy(AgentPolicy):
     """The agent with every episode's residual gain multiplied by a trim: ``trim`` (a calibration probe), or each task's (:meth:`trim_of`)."""
 
@@ -415,8 +429,9 @@ class CalibratedAgentPolicy(TrimmedAgentPolicy):
     of a task (the task its first observation states, as the residual's base reads it),
     probe episodes of the agent in the benchmark env pinned to that task (limits measured,
     not enforced) scale the trim ``t`` of the residual's gain, from ``t = 1`` (the agent as
-    trained): ``t <- t min_j min(sqrt(target limit_tau_j / peak_tau_j), target limit_w_j /
-    peak_w_j)``, ``target`` :data:`CALIBRATION_TARGET`. The largest ``t`` whose probe kept
+    trained): ``t <- t min(torque_trim(target limit_tau / peak_tau), min_j target limit_w_j /
+    peak_w_j)``, ``target`` :data:`CALIBRATION_TARGET` (:func:`torque_trim`: the square root of
+    the worst joint's ratio up, the ratio itself down). The largest ``t`` whose probe kept
     every limit is used (the episode the policy then runs from the same start is that
     probe's); where none did, the smallest tried. Trims are cached per task and policy;
     each probe is one episode of the task.
@@ -467,9 +482,7 @@ class CalibratedAgentPolicy(TrimmedAgentPolicy):
                 smallest = min(smallest, trim)
                 scale = np.inf
                 if torque_limits is not None:
-                    scale = min(
-                        scale, float(np.min(np.sqrt(CALIBRATION_TARGET * torque_limits / np.maximum(tau, 1e-12))))
-                    )
+                    scale = min(scale, torque_trim(CALIBRATION_TARGET * torque_limits / np.maximum(tau, 1e-12)))
                 if speed_limits is not None:
                     scale = min(scale, float(np.min(CALIBRATION_TARGET * speed_limits / np.maximum(speeds, 1e-12))))
                 if not math.isfinite(scale):
