@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str | None, str]] = {
     "leaderboard": ("nm_gym.train.leaderboard", "train", "the standing table of each benchmark id from the shipped results"),
     "sensitivity": ("nm_gym.train.sensitivity", "train", "the spread of shipped agents' and scripted rules' results under tiny start perturbations"),
     "transfer": ("nm_gym.train.transfer", "train", "a shipped agent set run unchanged on another one-task benchmark (the servo mode, say)"),
+    "restate": ("nm_gym.train.restate", "train", "recompute results files' statistics from their rows against the shipped references"),
 }
 
 

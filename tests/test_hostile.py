@@ -109,6 +109,8 @@ CASES: dict[str, list[tuple[list[str], str]]] = {
         (["--algo", "ars", "--run-name", "../../x"], "../../x"),
         (["--algo", "ars", "--drop-obs-fields", '"det_j_scaled"'], "det_j_scaled"),
         (["--algo", "ars", "--tensorboard", "maybe"], "maybe"),
+        (["--algo", "ppo", "--ramp-floor", "1.5"], "ramp_floor"),
+        (["--algo", "ppo", "--ramp-floor", "nan"], "ramp_floor"),
         (["--algo", "ars", "--runs-dir", "/proc/no/such"], "/proc/no/such"),
         (["--resume"], "--resume"),
         (["--resume", "{tmp}/no_run"], "no_run"),
@@ -140,6 +142,11 @@ CASES: dict[str, list[tuple[list[str], str]]] = {
     "modes": [
         (["--out", "/proc/no/such"], "/proc/no/such"),
         (["--bogus"], "--bogus"),
+    ],
+    "restate": [
+        (["{tmp}/none.json"], "none.json"),
+        (["/proc/version"], "/proc/version"),
+        (["/proc/version", "--reps", "0"], "--reps"),
     ],
     "transfer": [
         (["--set", "nope", "--env", "nm_gym/PA10MatchedTorqueServo-v1", "--out", "{tmp}/t.json"], "nope"),
