@@ -34,8 +34,8 @@ from nm_gym.benchmarks import (
     cs1_peak_torque_nm,
 )
 from nm_gym.errors import NmGymError
-from nm_gym.outputs import write_results
 from nm_gym.evaluation import reference_policy
+from nm_gym.outputs import write_results
 from nm_gym.policies import ConstantSpeed, NaturalMotion, NaturalMotionPower
 from nm_gym.rollout import EpisodeMetrics, rollout
 from nm_gym.tasks import Task, load_task_set
@@ -344,7 +344,7 @@ def test_the_jobs_run_in_order_p_star_flows_and_an_interrupted_run_resumes(tmp_p
     refs.reuse_documents(before, out, ("test",), SETTINGS)
     assert set(before.parts[other.key()]) == set(refs.UNRECORDED_PART_VERSIONS)  # the new rule is computed
     (out / "test.json").write_text("{not json")
-    with pytest.raises(NmGymError, match="test.json"):
+    with pytest.raises(NmGymError, match=r"test\.json"):
         refs.reuse_documents(refs.PartCache(None), out, ("test",), SETTINGS)
 
 
