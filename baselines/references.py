@@ -1111,7 +1111,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     cache = PartCache(cache_path)
     if args.reuse:
         try:
-            n = reuse_documents(cache, out, ("matched_torque", *written), settings)
+            n = reuse_documents(cache, out, tuple(dict.fromkeys(("matched_torque", *written))), settings)
         except NmGymError as exc:
             parser.error(str(exc))
         print(f"--reuse: {n} part(s) taken from the documents in {out}")
