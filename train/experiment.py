@@ -22,8 +22,9 @@ al. 2021; IQM with 95 % stratified-bootstrap confidence intervals) of the per-se
 benchmark score (the mean over its tasks of ``info["score"]``), the per-seed mean
 distance, learned / NM-3 and learned / the strongest scripted rule of each task (the
 scores' ratio, per seed and task: a task the learned episode fails counts 0; the
-strongest of ``nm_p_star``, ``power_law``, ``search`` on the matched-torque task,
-``power_law`` on the family), and the share of episodes under the cap. ``OUT/results.png``
+strongest of ``nm_p_star``, ``power_law``, ``ramp_power_law``, ``search`` on the
+matched-torque task, ``power_law`` and ``ramp_power_law`` on the families, each where the
+references hold it; each candidate's own ratio too), and the share of episodes under the cap. ``OUT/results.png``
 draws them. The default seed is fixed by a rule stated in advance: the lower median of
 the selection criterion (matched torque: the final model's score; family: the chosen
 checkpoint's validation score).
@@ -107,7 +108,7 @@ CONFIDENCE = 0.95
 BOOTSTRAP_SEED = 0
 # The scripted rules a learned agent is compared with, per benchmark (the strongest of them per task).
 STRONGEST_CANDIDATES: dict[str, tuple[str, ...]] = {
-    MATCHED_TORQUE_ID: ("nm_p_star", "power_law", "search"),
+    MATCHED_TORQUE_ID: ("nm_p_star", "power_law", "ramp_power_law", "search"),
     PATH_FAMILY_ID: ("power_law", "ramp_power_law"),
     WORKSPACE_ID: ("power_law", "ramp_power_law"),
     MATCHED_TORQUE_SERVO_ID: ("nm_p_star", "power_law", "search"),
