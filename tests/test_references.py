@@ -423,15 +423,22 @@ def test_a_power_law_search_at_a_tiny_budget_beats_nm3_and_keeps_the_limits() ->
     assert json.loads(json.dumps(parts))  # JSON-ready
 
 
-@pytest.mark.slow  # some 120 episodes of a 20 s task
+@pytest.mark.slow  # some 100 episodes of a 30 s task
 def test_the_power_law_with_its_ramp_divided_out_goes_further_and_keeps_the_limits() -> None:
+    """On long ramps (12 s at each end of 30 s, as the workspace's tasks) the division pays (1.52x here).
+
+    On short ones it need not: at this test's search budget, on a 20 s task with 5 s ramps at a
+    cap of 0.3 N m, it travelled 0.82 m against the power law's 1.26 m (its path rate rises
+    within the first 1.2 s of the ramp), which is why the rule is a candidate beside the power
+    law, not in its place.
+    """
+    task = Task(torque_cap_nm=0.5, duration_s=30.0, ramp_time_s=12.0)
     settings = refs.ReferenceSettings(power_law_grid_points=3, power_law_max_episodes=40)
-    with refs.TaskEnvs(SHORT_STUDY, settings) as envs:
+    with refs.TaskEnvs(task, settings) as envs:
         plain = refs.rules_part(envs, None, is_study=True)["power_law"]["entry"]
         part = refs.ramp_power_law_part(envs)
     law = part["entry"]
     assert law["kept_limits"] and law["ramp_floor"] == settings.ramp_floor and 0.0 <= law["p"] <= 1.0
-    # Its ramps (5 s of a 20 s task) no longer halve its distance there.
-    assert law["distance_m"] > 1.05 * plain["distance_m"]
-    replay = _replay(SHORT_STUDY, lambda env: NaturalMotionPower.from_env(env, law["k"], law["p"], ramp_floor=law["ramp_floor"]))
+    assert law["distance_m"] > 1.3 * plain["distance_m"]  # the ramps no longer halve its distance there
+    replay = _replay(task, lambda env: NaturalMotionPower.from_env(env, law["k"], law["p"], ramp_floor=law["ramp_floor"]))
     assert replay.distance_m == pytest.approx(law["distance_m"], rel=1e-9) and replay.completed

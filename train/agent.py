@@ -392,12 +392,14 @@ MAX_CALIBRATION_PROBES = 10
 def torque_trim(ratios: NDArray[np.float64]) -> float:
     """The trim factor of a probe whose joints' torque limits over their peaks (times the target) are ``ratios`` (6,).
 
-    ``min_j f(r_j)``, ``f(r) = sqrt(r)`` for ``r >= 1`` and ``r`` below: with gravity off the
-    torque is about quadratic in the path rate, but a path rate that rises fast (inside the
-    ramps, the base divided by the ramp factor) adds the acceleration's torque, linear in it. For
-    a peak growing as ``t^a`` with ``a`` in [1, 2] either step lands at or below the target: a
-    step down by ``sqrt(r)`` would overshoot it where the linear term dominates (it did, four
-    probes in a row, on a task whose peak sat at the end of the ramp's division).
+    ``min_j f(r_j)``, ``f(r) = sqrt(r)`` for ``r >= 1`` and ``r`` below. With gravity off the
+    torque of a scripted rule is about quadratic in its gain, but a learned profile reacts to
+    its own torque (it observes the running peak and the cap's margin), so its peak can move
+    far less than the trim: on a workspace test task the square-root steps down went 0.917 ->
+    0.912 -> 0.908 while the peak stayed at 0.5518, 0.5517, 0.5515 N m, over the 0.549 N m cap,
+    for all four probes. Stepping down by the ratio itself reached under it; stepping up by its
+    square root keeps the next probe at or under the target for any peak growing as ``t^a``,
+    ``a`` in [1, 2], and either step does for the quadratic rule.
     """
     r = np.asarray(ratios, dtype=np.float64)
     return float(np.min(np.where(r >= 1.0, np.sqrt(r), r)))
