@@ -138,6 +138,7 @@ CASES: dict[str, list[tuple[list[str], str]]] = {
         (["--out", "{tmp}/s.json", "--workers", "0"], "workers must be"),
         (["--out", "/proc/no/such.json"], "/proc/no/such.json"),
         (["--out", "{tmp}/s.json", "--env", "nm_gym/PA10CircleTracking-v1"], "PA10CircleTracking-v1"),
+        (["--out", "{tmp}/s.json", "--update"], "s.json"),
     ],
     "modes": [
         (["--out", "/proc/no/such"], "/proc/no/such"),

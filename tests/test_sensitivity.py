@@ -46,6 +46,26 @@ def test_a_measurement_records_each_runs_spread_and_refuses_to_overwrite(tmp_pat
         run_sensitivity([MATCHED_TORQUE_ID], str(out), k=1, noise_deg=1e-9, agents_dir=tmp_path)
 
 
+def test_an_update_measures_its_benchmarks_anew_and_keeps_the_others(tmp_path: Path) -> None:
+    out = tmp_path / "s.json"
+    none = tmp_path / "no_agents"
+    first = run_sensitivity([MATCHED_TORQUE_ID], str(out), k=1, noise_deg=1e-9, workers=1, agents_dir=none, command="first")
+    with pytest.raises(NmGymError, match="k, noise_deg, max_tasks"):
+        run_sensitivity([WORKSPACE_ID], str(out), k=1, noise_deg=1e-9, max_tasks=1, agents_dir=none, update=True)
+    assert json.loads(out.read_text())["command"] == "first"  # a refused update leaves the file
+    second = run_sensitivity([MATCHED_TORQUE_ID], str(out), k=2, noise_deg=1e-9, workers=1, agents_dir=none, force=True, command="k2")
+    updated = run_sensitivity([MATCHED_TORQUE_ID], str(out), k=2, noise_deg=1e-9, workers=1, agents_dir=none, command="again", update=True)
+    assert "kept" not in updated and updated["runs"] == second["runs"]  # every benchmark measured anew: nothing kept
+    assert first["k"] == 1
+    task = {"distance_rel_spread": 1e-9, "peak_torque_rel_spread": 1e-9, "end_changed": 0}
+    kept_run = {"env_id": WORKSPACE_ID, "kind": "rule", "name": "cs", "tasks": [task]}
+    other = {"kind": "nm-gym sensitivity", "k": 2, "noise_deg": 1e-9, "max_tasks": None, "command": "elsewhere", "runs": [kept_run]}
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    merged = run_sensitivity([MATCHED_TORQUE_ID], str(tmp_path / "other.json"), k=2, noise_deg=1e-9, workers=1, agents_dir=none, command="new", update=True)
+    assert merged["kept"] == {"command": "elsewhere", "benchmarks": [WORKSPACE_ID]}
+    assert {r["env_id"] for r in merged["runs"]} == {WORKSPACE_ID, MATCHED_TORQUE_ID}
+
+
 @pytest.mark.parametrize("env_id", [PATH_FAMILY_ID, WORKSPACE_ID])
 def test_a_task_family_is_measured_on_its_own_test_tasks(env_id: str, tmp_path: Path) -> None:
     """Each family's rules run on its reported (test) tasks: task 0's tuned power law travels its references distance."""

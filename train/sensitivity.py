@@ -64,9 +64,12 @@ RULES: dict[str, tuple[tuple[str, str], ...]] = {
         ("nm3", "nm3"),
         ("nm-p*", "nm_p_star"),
         ("power-law", "power_law"),
+        ("ramp-power-law", "ramp_power_law"),
         ("search", "search"),
     ),
-    PATH_FAMILY_ID: (("cs", "cs"), ("nm3", "nm3"), ("nm-p*", "nm_p_star"), ("power-law", "power_law")),
+    PATH_FAMILY_ID: (
+        ("cs", "cs"), ("nm3", "nm3"), ("nm-p*", "nm_p_star"), ("power-law", "power_law"), ("ramp-power-law", "ramp_power_law"),
+    ),
 }
 RULES[MATCHED_TORQUE_SERVO_ID] = RULES[MATCHED_TORQUE_ID]
 RULES[WORKSPACE_ID] = RULES[PATH_FAMILY_ID]
@@ -251,6 +254,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     p.add_argument("--force", action="store_true", help="replace an existing --out")
+    p.add_argument(
+        "--update",
+        action="store_true",
+        help="measure the --env benchmarks anew into the existing --out, keeping its other benchmarks' runs (same --k, --noise-deg, --max-tasks)",
+    )
     return p
 
 
@@ -264,11 +272,16 @@ def run_sensitivity(
     force: bool = False,
     agents_dir: Path = AGENTS_DIR,
     command: str = "",
+    update: bool = False,
 ) -> dict[str, Any]:
     """Measure every run (:func:`jobs`) and write the document; returns it.
 
+    ``update``: ``out`` must be a sensitivity document of the same ``k``, ``noise_deg`` and
+    ``max_tasks``; its runs of the benchmarks not in ``env_ids`` are kept (``kept`` names the
+    command that measured them), those of ``env_ids`` measured anew.
+
     Raises:
-        NmGymError: a bad argument or output path (before any episode).
+        NmGymError: a bad argument or output path, or an ``update`` of another document (before any episode).
     """
     for name, value, low, high in (("k", k, 1, 100), ("max_tasks", max_tasks, 0, 24), ("workers", workers, 1, 16)):
         if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
@@ -276,7 +289,18 @@ def run_sensitivity(
     if not (isinstance(noise_deg, float) and math.isfinite(noise_deg) and 0.0 < noise_deg <= 1e-3):
         raise NmGymError(f"noise_deg must be in (0, 1e-3] deg (a tiny perturbation), got {noise_deg!r}")
     check_output_file("--out", out)
-    refuse_existing("--out", out, force)
+    kept: list[dict[str, Any]] = []
+    earlier: dict[str, Any] = {}
+    if update:
+        earlier = read_json_file(out, "--update's sensitivity document")
+        if not isinstance(earlier, dict) or earlier.get("kind") != "nm-gym sensitivity" or not isinstance(earlier.get("runs"), list):
+            raise NmGymError(f"--update: {out!r} is not a sensitivity document")
+        theirs = (earlier.get("k"), earlier.get("noise_deg"), earlier.get("max_tasks"))
+        if theirs != (k, noise_deg, max_tasks or None):
+            raise NmGymError(f"--update: {out!r} was measured with k, noise_deg, max_tasks = {theirs}, not {(k, noise_deg, max_tasks or None)}")
+        kept = [row for row in earlier["runs"] if row.get("env_id") not in env_ids]
+    else:
+        refuse_existing("--out", out, force)
     todo = jobs(env_ids, agents_dir)
     rows = run_pool(
         measure_run,
@@ -286,7 +310,8 @@ def run_sensitivity(
         lambda r: print(f"{r['env_id']} {r['name']} {r.get('seed', '')}: done"),
         one_per_process=False,
     )
-    rows = sorted(rows, key=lambda r: (r["env_id"], r["kind"], r["name"], r.get("seed", -1)))
+    rows = sorted([*kept, *rows], key=lambda r: (r["env_id"], r["kind"], r["name"], r.get("seed", -1)))
+    measured = sorted({r["env_id"] for r in rows})
     doc = {
         "format": SENSITIVITY_FORMAT,
         "kind": "nm-gym sensitivity",
@@ -294,10 +319,15 @@ def run_sensitivity(
         "noise_deg": noise_deg,
         "k": k,
         "max_tasks": max_tasks or None,
-        "family_task_sets": {env_id: FAMILY_TASK_SETS[env_id] for env_id in env_ids if env_id in FAMILY_TASK_SETS},
+        "family_task_sets": {env_id: FAMILY_TASK_SETS[env_id] for env_id in measured if env_id in FAMILY_TASK_SETS},
         "summary": summary(rows),
         "runs": rows,
     }
+    if kept:
+        doc["kept"] = {
+            "command": earlier.get("kept", {}).get("command", earlier.get("command", "")),
+            "benchmarks": sorted({r["env_id"] for r in kept}),
+        }
     write_results(out, doc, DIGITS)
     return doc
 
@@ -324,7 +354,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         doc = run_sensitivity(
             tuple(dict.fromkeys(args.env or BENCHMARK_IDS)), args.out, args.k, args.noise_deg, args.max_tasks, args.workers, args.force,
-            command="nm-gym sensitivity " + shlex.join(args_list),
+            command="nm-gym sensitivity " + shlex.join(args_list), update=args.update,
         )  # fmt: skip
     except NmGymError as exc:
         parser.error(str(exc))
