@@ -61,7 +61,16 @@ from nm_gym.rollout import EpisodeMetrics, Policy, rollout
 from nm_gym.tasks import TASK_SETS, Task
 from nm_gym.vector import default_accelerator, sub_env_info
 
-SCRIPTED_POLICIES: tuple[str, ...] = ("cs", "nm3", "nm-p*", "power-law", "ramp-power-law", "search")
+# The scripted rules (nm-gym score --policy's names) and the references key each reads its numbers from.
+RULE_KEYS: dict[str, str] = {
+    "cs": "cs",
+    "nm3": "nm3",
+    "nm-p*": "nm_p_star",
+    "power-law": "power_law",
+    "ramp-power-law": "ramp_power_law",
+    "search": "search",
+}
+SCRIPTED_POLICIES: tuple[str, ...] = tuple(RULE_KEYS)
 # Significant digits of a score file's floats: far above the episode-to-episode noise of
 # scripted runs across machines (~1e-12 relative) and below every figure printed.
 SCORE_FILE_DIGITS = 10
@@ -178,8 +187,7 @@ def reference_policy(name: str, entry: dict[str, Any], env: gym.Env) -> Policy:
         raise NmGymError(f"policy must be one of {list(SCRIPTED_POLICIES)}, got {name!r}")
     if name == "cs":
         return ConstantSpeed.from_env(env, STUDY_CS_RATE_RAD_S)
-    key = {"nm3": "nm3", "nm-p*": "nm_p_star", "power-law": "power_law", "ramp-power-law": "ramp_power_law", "search": "search"}[name]
-    run = entry.get(key)
+    run = entry.get(RULE_KEYS[name])
     if not run:
         raise NmGymError(f"the references of task {entry['task']} have no {name!r} rule")
     # The task's own start branch (a family env may hold another task while the batch's policies are built).

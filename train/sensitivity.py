@@ -34,16 +34,12 @@ from nm_gym import references
 from nm_gym.benchmarks import (
     BENCHMARK_IDS,
     FAMILY_IDS,
-    MATCHED_TORQUE_ID,
-    MATCHED_TORQUE_SERVO_ID,
-    PATH_FAMILY_ID,
-    WORKSPACE_ID,
     held_out_sets,
     reported_document,
 )
 from nm_gym.envs.circle_tracking import LIMIT_FLAGS
 from nm_gym.errors import NmGymError
-from nm_gym.evaluation import reference_policy
+from nm_gym.evaluation import RULE_KEYS, reference_policy
 from nm_gym.outputs import check_output_file, refuse_existing, write_results
 from nm_gym.rollout import EpisodeMetrics, rollout
 from nm_gym.train.agent import AGENTS_DIR, CONFIG_FILE, RESULTS_FILE, load_agent
@@ -57,22 +53,6 @@ DIGITS = 6
 SENSITIVITY_FILE = AGENTS_DIR / "sensitivity.json"
 DEFAULT_NOISE_DEG = 1e-9
 DEFAULT_K = 8
-# The scripted rules of each benchmark (nm_gym.evaluation's names) and their references keys.
-RULES: dict[str, tuple[tuple[str, str], ...]] = {
-    MATCHED_TORQUE_ID: (
-        ("cs", "cs"),
-        ("nm3", "nm3"),
-        ("nm-p*", "nm_p_star"),
-        ("power-law", "power_law"),
-        ("ramp-power-law", "ramp_power_law"),
-        ("search", "search"),
-    ),
-    PATH_FAMILY_ID: (
-        ("cs", "cs"), ("nm3", "nm3"), ("nm-p*", "nm_p_star"), ("power-law", "power_law"), ("ramp-power-law", "ramp_power_law"),
-    ),
-}
-RULES[MATCHED_TORQUE_SERVO_ID] = RULES[MATCHED_TORQUE_ID]
-RULES[WORKSPACE_ID] = RULES[PATH_FAMILY_ID]
 # Each task family's reported tasks (the learned rows are test-set results).
 FAMILY_TASK_SETS: dict[str, str] = {env_id: held_out_sets(env_id)[1] for env_id in FAMILY_IDS}
 
@@ -150,7 +130,7 @@ def jobs(env_ids: Sequence[str], agents_dir: Path) -> list[dict[str, Any]]:
     out: list[dict[str, Any]] = []
     for env_id in env_ids:
         entries = references.entries(reported_document(env_id))
-        for rule, key in RULES[env_id]:
+        for rule, key in RULE_KEYS.items():  # each rule whose numbers every reported task's references hold
             if all(entry.get(key) for entry in entries):
                 out.append({"env_id": env_id, "kind": "rule", "name": rule, "rule": rule})
     for set_name, doc in shipped_sets(agents_dir).items():
