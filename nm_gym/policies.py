@@ -59,6 +59,24 @@ def _direction_of(env: Any) -> float:
     return float(getattr(getattr(env, "unwrapped", env), "start_det_sign", 1.0))
 
 
+def check_ramp_floor(ramp_floor: object) -> float:
+    """``ramp_floor`` as a float in [0, 1] (0: the ramp scales the command), else :class:`NmGymError` naming it."""
+    floor = check_finite("ramp_floor", ramp_floor)
+    if not 0.0 <= floor <= 1.0:
+        raise NmGymError(f"ramp_floor must lie in [0, 1] (0: the ramp scales the command), got {ramp_floor!r}")
+    return floor
+
+
+def ramp_divided(rates_rad_s: NDArray[np.float64], ramp_factor: ArrayLike, ramp_floor: float) -> NDArray[np.float64]:
+    """Path rates (n,) with the env's ramp divided out: ``rates / max(rho, ramp_floor)`` (``rho`` the ramp factors (n,)); ``ramp_floor`` 0: as given.
+
+    IEEE division and max, the same on every CPU: the residual law and NM-p divide alike.
+    """
+    if ramp_floor <= 0.0:
+        return rates_rad_s
+    return rates_rad_s / np.maximum(np.asarray(ramp_factor, dtype=np.float64), ramp_floor)
+
+
 class _ScriptedPolicy:
     """Shared action mapping and SB3 ``predict`` plumbing.
 
@@ -259,10 +277,7 @@ class NaturalMotionPower(_ScriptedPolicy):
     ) -> None:
         super().__init__(max_path_rate, signed_rate)
         gain, power = check_finite("k", k), check_finite("p", p)
-        floor = check_finite("ramp_floor", ramp_floor)
-        if not 0.0 <= floor <= 1.0:
-            raise NmGymError(f"ramp_floor must lie in [0, 1] (0: the ramp scales the command), got {ramp_floor!r}")
-        self.ramp_floor = floor
+        self.ramp_floor = check_ramp_floor(ramp_floor)
         if not 0.0 <= power <= 1.0:
             raise NmGymError(f"p must lie in [0, 1] (0: NM, 1: CS), got {p!r}")
         if gain < 0.0 and not self.signed_rate:
@@ -283,10 +298,10 @@ class NaturalMotionPower(_ScriptedPolicy):
     def commanded_rate(self, observation: ArrayLike) -> NDArray[np.float64]:
         det_j = NaturalMotion.det_j_m3(observation)
         rate = self._signed_k * np.sign(det_j) * np.abs(det_j) ** (1.0 - self.p)
-        if self.ramp_floor > 0.0:
-            rho = np.asarray(observation, dtype=np.float64).reshape(-1, _OBS_DIM)[:, _RAMP_INDEX]
-            rate = rate / np.maximum(rho, self.ramp_floor)
-        return rate
+        if self.ramp_floor == 0.0:
+            return rate
+        rho = np.asarray(observation, dtype=np.float64).reshape(-1, _OBS_DIM)[:, _RAMP_INDEX]
+        return ramp_divided(rate, rho, self.ramp_floor)
 
     def __repr__(self) -> str:
         return (

@@ -59,7 +59,7 @@ from nm_gym.envs.path_tracking import OBS_INDEX as FAMILY_OBS_INDEX
 from nm_gym.errors import NmGymError
 from nm_gym.model import with_locked_s3
 from nm_gym.params import EnvParams, rate_map
-from nm_gym.policies import NaturalMotionPower
+from nm_gym.policies import NaturalMotionPower, check_ramp_floor, ramp_divided
 from nm_gym.rollout import make_env, rollout
 from nm_gym.tasks import Task
 from nm_gym.train.config import TrainConfig
@@ -352,9 +352,7 @@ class ResidualLaw:
             float(log_gain_max),
         )
         self.smoothing = float(smoothing)
-        if not (isinstance(ramp_floor, (int, float)) and 0.0 <= ramp_floor <= 1.0):
-            raise NmGymError(f"ramp_floor must lie in [0, 1], got {ramp_floor!r}")
-        self.ramp_floor = float(ramp_floor)
+        self.ramp_floor = check_ramp_floor(ramp_floor)
         self.task_of_observation = task_of_observation
         self.max_path_rate_rad_s = float(max_path_rate_rad_s)
         self._scale, self._offset = rate_map(self.max_path_rate_rad_s, False)
@@ -450,9 +448,8 @@ class ResidualLaw:
         else:
             powers = map(math.pow, np.abs(det_j).tolist(), itertools.repeat(1.0 - self.p))
             base = np.copysign(np.fromiter(powers, np.float64, n), det_j)
-        if self.ramp_floor > 0.0:
-            # The env runs qdot* = rho c: dividing by rho (IEEE division, the same on every CPU) undoes its ramp.
-            base = base / np.maximum(obs[:, _RAMP_FACTOR].astype(np.float64), self.ramp_floor)
+        if self.ramp_floor > 0.0:  # the env runs qdot* = rho c: the base as NM-p's with its ramp divided out
+            base = ramp_divided(base, obs[:, _RAMP_FACTOR], self.ramp_floor)
         self.log_gain = log_gain
         self.command_rad_s = self.gain * base * exp_l
         # nm_gym.params.rates_to_actions: (c - offset) / scale clipped to [-1, 1], then float32.
