@@ -49,14 +49,13 @@ def test_a_measurement_records_each_runs_spread_and_refuses_to_overwrite(tmp_pat
 def test_an_update_measures_its_benchmarks_anew_and_keeps_the_others(tmp_path: Path) -> None:
     out = tmp_path / "s.json"
     none = tmp_path / "no_agents"
-    first = run_sensitivity([MATCHED_TORQUE_ID], str(out), k=1, noise_deg=1e-9, workers=1, agents_dir=none, command="first")
+    run_sensitivity([MATCHED_TORQUE_ID], str(out), k=1, noise_deg=1e-9, workers=1, agents_dir=none, command="first")
     with pytest.raises(NmGymError, match="k, noise_deg, max_tasks"):
         run_sensitivity([WORKSPACE_ID], str(out), k=1, noise_deg=1e-9, max_tasks=1, agents_dir=none, update=True)
     assert json.loads(out.read_text())["command"] == "first"  # a refused update leaves the file
     second = run_sensitivity([MATCHED_TORQUE_ID], str(out), k=2, noise_deg=1e-9, workers=1, agents_dir=none, force=True, command="k2")
     updated = run_sensitivity([MATCHED_TORQUE_ID], str(out), k=2, noise_deg=1e-9, workers=1, agents_dir=none, command="again", update=True)
     assert "kept" not in updated and updated["runs"] == second["runs"]  # every benchmark measured anew: nothing kept
-    assert first["k"] == 1
     task = {"distance_rel_spread": 1e-9, "peak_torque_rel_spread": 1e-9, "end_changed": 0}
     kept_run = {"env_id": WORKSPACE_ID, "kind": "rule", "name": "cs", "tasks": [task]}
     other = {"kind": "nm-gym sensitivity", "k": 2, "noise_deg": 1e-9, "max_tasks": None, "command": "elsewhere", "runs": [kept_run]}

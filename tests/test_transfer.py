@@ -110,7 +110,7 @@ def test_the_torque_trim_steps_up_by_the_square_root_and_down_by_the_ratio_of_th
 def test_a_torque_trim_step_never_overshoots_a_peak_that_grows_as_a_power_between_one_and_two(
     exponent: float, trim: float, scale: float
 ) -> None:
-    """With a peak ``c t^a`` (``a`` in [1, 2]: the quadratic rate term, the linear acceleration term) the next probe lands at or under the target."""
+    """With a peak ``c t^a``, ``a`` in [1, 2] (a scripted rule's quadratic torque and slower growth), the next probe lands at or under the target."""
     target = 1.0
     peak = scale * trim**exponent
     stepped = trim * torque_trim(np.array([target / peak]))
