@@ -111,6 +111,9 @@ CASES: dict[str, list[tuple[list[str], str]]] = {
         (["--algo", "ars", "--tensorboard", "maybe"], "maybe"),
         (["--algo", "ppo", "--ramp-floor", "1.5"], "ramp_floor"),
         (["--algo", "ppo", "--ramp-floor", "nan"], "ramp_floor"),
+        (["--algo", "ppo", "--exponent-offset-max", "0.9"], "exponent_offset_max"),  # p 0.2 + 0.9 >= 1
+        (["--algo", "ppo", "--exponent-offset-min", "0.1"], "exponent_offset_min"),
+        (["--algo", "ars", "--exponent-offset-max", "0.3"], "nm_power_p"),  # NM-p*'s p is the references'
         (["--algo", "ars", "--runs-dir", "/proc/no/such"], "/proc/no/such"),
         (["--resume"], "--resume"),
         (["--resume", "{tmp}/no_run"], "no_run"),

@@ -114,6 +114,68 @@ def test_the_ramp_floor_divides_the_ramp_out_of_the_command_and_zero_leaves_it()
             _law(ramp_floor=bad)
 
 
+def test_the_exponent_offset_turns_the_base_into_the_power_law_at_p_plus_e_with_the_start_s_command() -> None:
+    law = _law(exponent_offset_min=-0.2, exponent_offset_max=0.6, exponent_offset_step=0.01)
+    assert law.n_actions == 2
+    obs = np.zeros((1, 23), np.float32)
+    obs[0, OBS_INDEX["det_j_scaled"]] = 2.0  # det J_0 = 0.02 m^3
+    law.reset(obs)
+    law.act(obs, [[0.0, 1.0]])
+    assert law.exponent_offset[0] == pytest.approx(0.01)  # 0.2 x 0.6 = 0.12, then the rate limit 0.01
+    for _ in range(400):
+        law.act(obs, [[0.0, 1.0]])
+    assert law.exponent_offset[0] == pytest.approx(0.6, abs=1e-9)
+    det_j_0 = float(np.float32(2.0)) * DET_J_SCALE_M3
+    # At the start's det J the offset changes nothing.
+    assert law.command_rad_s[0] == pytest.approx(0.95 * 4.0 * det_j_0**0.7)
+    near_p = obs.copy()
+    near_p[0, OBS_INDEX["det_j_scaled"]] = -0.05  # det J = -5e-4 m^3, past P
+    law.act(near_p, [[0.0, 1.0]])
+    det_j = float(np.float32(-0.05)) * DET_J_SCALE_M3
+    expected = 0.95 * 4.0 * -(abs(det_j) ** 0.7) * (abs(det_j) / det_j_0) ** -0.6
+    assert law.command_rad_s[0] == pytest.approx(expected)
+    # which is NM-p at p + e = 0.9 with the gain that gives the start's command.
+    assert law.command_rad_s[0] == pytest.approx(-0.95 * 4.0 * det_j_0**0.6 * abs(det_j) ** 0.1)
+    for _ in range(400):  # the action -1 targets exponent_offset_min
+        law.act(obs, [[0.0, -3.0]])
+    assert law.exponent_offset[0] == pytest.approx(-0.2, abs=1e-9)
+    with pytest.raises(NmGymError, match="2 action"):
+        law.act(obs, [[0.0]])
+
+
+def test_with_no_exponent_offset_the_law_has_one_action_and_bad_offsets_are_refused() -> None:
+    assert _law().n_actions == 1
+    with pytest.raises(NmGymError, match="1 action"):
+        _law().act(np.zeros((1, 23), np.float32), [[0.0, 0.0]])
+    for bad in ({"exponent_offset_min": 0.1}, {"exponent_offset_max": -0.1}, {"exponent_offset_step": 0.0}):
+        with pytest.raises(NmGymError, match="exponent_offset"):
+            _law(**bad)
+    with pytest.raises(NmGymError, match=r"p \+ e"):
+        _law(exponent_offset_max=0.7)  # p = 0.3: p + e would reach 1
+    with pytest.raises(NmGymError, match=r"p \+ e"):
+        _law(exponent_offset_min=-0.4)
+    with pytest.raises(NmGymError, match=r"p \+ e"):
+        make_config("ppo", {"nm_power_p": 0.2, "exponent_offset_min": -0.3})
+    config = make_config("ppo", {"exponent_offset_min": -0.2, "exponent_offset_max": 0.6})
+    assert config.n_actions == 2 and make_config("ppo").n_actions == 1
+
+
+def test_a_two_action_agent_env_steers_the_exponent_and_its_zero_action_is_the_base() -> None:
+    base = resolve_base(make_config("ars"))  # NM-p* (p = 0.404) from the references
+    config = base.replace(exponent_offset_min=-0.1, exponent_offset_max=0.5)
+    one = make_agent_env(base)
+    two = make_agent_env(config)
+    assert two.action_space.shape == (2,) and one.action_space.shape == (1,)
+    one.reset(seed=0)
+    two.reset(seed=0)
+    for _ in range(200):  # the zero action: e stays 0, the same commands bit for bit
+        _, _, _, _, info_one = one.step(np.zeros(1, np.float32))
+        _, _, _, _, info_two = two.step(np.zeros(2, np.float32))
+        assert info_two["command_rad_s"] == info_one["command_rad_s"]
+    one.close()
+    two.close()
+
+
 def test_rows_of_a_batch_are_independent_episodes() -> None:
     rng = np.random.default_rng(0)
     obs = rng.uniform(-1.0, 1.0, (3, 23)).astype(np.float32)

@@ -172,10 +172,10 @@ def run_both(
     obs_v, obs_d = vec.reset(), dummy.reset()
     _compare_obs(0, vec.features, obs_v, obs_d)
     rng = np.random.default_rng(seed)
-    walk, ends = np.zeros((n, 1)), 0
+    walk, ends = np.zeros((n, int(vec.action_space.shape[0]))), 0
     try:
         for step in range(1, steps + 1):
-            walk = np.clip(walk + rng.normal(scale=0.3, size=(n, 1)), -1.2, 1.2)  # past the cap now and then
+            walk = np.clip(walk + rng.normal(scale=0.3, size=walk.shape), -1.2, 1.2)  # past the cap now and then
             actions = walk.astype(np.float32)
             obs_v, rew_v, done_v, infos_v = vec.step(actions)
             obs_d, rew_d, done_d, infos_d = dummy.step(actions)
@@ -208,6 +208,9 @@ def _config(algo: str, accelerator: str, **fields: Any) -> TrainConfig:
 
 
 MATCHED = {"env_id": MATCHED_TORQUE_ID, "nm_power_p": None}
+EXPONENT = {
+    "env_id": MATCHED_TORQUE_ID, "nm_power_p": 0.4, "nm_power_k": 4.5, "exponent_offset_min": -0.1, "exponent_offset_max": 0.5
+}  # fmt: skip
 
 
 @pytest.mark.parametrize(
@@ -220,6 +223,7 @@ MATCHED = {"env_id": MATCHED_TORQUE_ID, "nm_power_p": None}
         ),
         ("ppo", {**MATCHED, "n_envs": 2}, "numpy"),  # lagrangian at lambda 2, 15 features
         ("sac", {**MATCHED, "n_envs": 2}, "numpy"),  # constraint none: the cap ends the episode and costs 5 m
+        ("ppo", {**EXPONENT, "n_envs": 2}, "numpy"),  # two actions: the log gain and the exponent offset
     ],
 )  # fmt: skip
 def test_the_adapter_gives_the_dummy_vec_envs_transitions(algo: str, fields: dict, accelerator: str) -> None:

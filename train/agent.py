@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from gymnasium import spaces
 from numpy.typing import NDArray
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
@@ -109,9 +110,9 @@ def _raw_spaces(env_id: str) -> tuple[Any, Any]:
 
 def agent_spaces(config: TrainConfig) -> tuple[Any, Any, ObservationFeatures]:
     """The network's observation and action spaces and the features of a config's agent."""
-    raw, action = _raw_spaces(config.env_id)
+    raw, _ = _raw_spaces(config.env_id)
     features = ObservationFeatures(int(raw.shape[0]), config.drop_obs_fields, config.obs_phase_harmonics)
-    return features.space(raw), action, features
+    return features.space(raw), spaces.Box(-1.0, 1.0, shape=(config.n_actions,), dtype=np.float32), features
 
 
 # -- observation statistics --------------------------------------------------------------------------
@@ -298,10 +299,10 @@ class Agent:
         return AgentPolicy(self)
 
     def actions(self, raw_observations: NDArray[np.float32]) -> NDArray[np.float32]:
-        """The network's deterministic actions (n, 1) in [-1, 1] at raw observations (n, d): features, normalisation, network."""
+        """The network's deterministic actions (n, n_actions) in [-1, 1] at raw observations (n, d): features, normalisation, network."""
         x = self.stats.normalize(self.features(raw_observations))
         actions, _ = self.network.predict(x, deterministic=True)
-        return np.asarray(actions, dtype=np.float32).reshape(-1, 1)
+        return np.asarray(actions, dtype=np.float32).reshape(-1, self.config.n_actions)
 
 
 def load_agent(name_or_path: str | Path) -> Agent:

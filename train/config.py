@@ -132,6 +132,12 @@ class TrainConfig:
     """fraction of its distance to the action's target that l moves per step, before the log_gain_step limit (a first-order low pass: exploration noise averages out in ~1/smoothing steps)"""
     ramp_floor: float = _opt(0.0, low=0.0, high=1.0)
     """the base divides out the env's start/stop ramp: c = f k sgn(det J) |det J|^(1-p) exp(l) / max(rho, ramp_floor), rho the observed ramp factor (the env's qdot* = rho c), so the path rate is the unramped base's wherever rho >= ramp_floor and falls to rest with rho below it; 0: off (the ramp scales the base)"""
+    exponent_offset_min: float = _opt(0.0, low=-1.0, high=0.0)
+    """lower bound of the base's exponent offset e (what the second action's -1 targets); with exponent_offset_max, 0 and 0 give the agent one action (the log gain), else two: the second steers e, the base becomes c = f k sgn(det J) |det J|^(1-p) (|det J| / |det J_0|)^(-e) exp(l), det J_0 the episode's first (the exponent p + e, the same command at the start); p + e must stay in [0, 1)"""
+    exponent_offset_max: float = _opt(0.0, low=0.0, high=1.0)
+    """upper bound of the base's exponent offset e (what the second action's +1 targets; exponent_offset_min)"""
+    exponent_offset_step: float = _opt(0.01, low=0.0, high=1.0, open_low=True)
+    """largest change per control step (0.05 s) of the exponent offset e, which moves as l does (log_gain_smoothing of its distance to the target per step)"""
     drop_obs_fields: list[str] = field(
         default_factory=lambda: list(DEFAULT_DROP_OBS_FIELDS), metadata=_meta(choices=ALL_OBSERVATION_FIELD_NAMES)
     )
@@ -196,6 +202,17 @@ class TrainConfig:
                 )
             if self.nm_power_k is not None:
                 raise NmGymError(f"nm_power_k ({self.nm_power_k!r}) needs nm_power_p: NM-p*'s k goes with its own p")
+        if self.nm_power_p is not None and not (
+            self.nm_power_p + self.exponent_offset_min >= 0.0 and self.nm_power_p + self.exponent_offset_max < 1.0
+        ):
+            raise NmGymError(
+                f"the base's exponent p + e must stay in [0, 1): nm_power_p {self.nm_power_p!r} with exponent_offset_min "
+                f"{self.exponent_offset_min!r} and exponent_offset_max {self.exponent_offset_max!r}"
+            )
+        if self.nm_power_p is None and self.n_actions > 1:
+            raise NmGymError(
+                "an exponent offset (exponent_offset_min or _max nonzero) needs nm_power_p: NM-p*'s p is fixed by the references"
+            )
         if self.lagrangian_max < self.lagrangian_init:
             raise NmGymError(
                 f"lagrangian_max must be >= lagrangian_init ({self.lagrangian_init!r}), got {self.lagrangian_max!r}"
@@ -209,6 +226,11 @@ class TrainConfig:
     def replace(self, **changes: Any) -> TrainConfig:
         """A validated copy with ``changes`` (field names; values checked as from JSON)."""
         return config_from_dict({**self.to_dict(), **changes}, "changes")
+
+    @property
+    def n_actions(self) -> int:
+        """The agent's action size: 1 (the log gain), 2 with an exponent offset (``exponent_offset_min`` or ``_max`` nonzero)."""
+        return 2 if (self.exponent_offset_min != 0.0 or self.exponent_offset_max != 0.0) else 1
 
     @property
     def uses_cost(self) -> bool:

@@ -103,7 +103,7 @@ class AgentEnv(gym.Wrapper):
             raise NmGymError(f"the features expect a raw observation of {features.n_raw} fields, the env gives {raw}")
         self.law, self.features = law, features
         self.observation_space = features.space(raw)
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(law.n_actions,), dtype=np.float32)
         self.raw_observation = np.zeros(features.n_raw, dtype=np.float32)
 
     def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:

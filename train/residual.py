@@ -17,6 +17,17 @@ runs ``qdot* = rho c``, so its start/stop ramp no longer slows the base where ``
 ramp_floor`` (the ramp-aware ceiling runs at full speed inside the ramps too; a rule scaled
 by the ramp covers half its steady distance there).
 
+With an exponent offset (``exponent_offset_min`` or ``exponent_offset_max`` nonzero) the
+agent has a second action, which steers ``e`` as the first steers ``l`` (the same low pass,
+its own rate limit ``exponent_offset_step`` and range), and the base becomes::
+
+    c = f k sgn(det J) |det J|^(1-p) (|det J| / |det J_0|)^(-e) exp(l)
+
+``det J_0`` the episode's first: the power law at ``p + e`` with the start's command. The
+tuned power laws' ``p`` ranges from 0 to 0.8 over the workspace's tasks, and a slow log gain
+cannot follow the fast change of ``|det J|^(-e)`` near P that a per-task ``p`` makes; the
+offset gives the policy that choice in one slowly varying number.
+
 :class:`ResidualLaw` is that state machine for a batch of rows (one per env or episode,
 each reset on its own). The training env (:class:`nm_gym.train.envs.AgentEnv`) and a
 loaded agent's policy (:class:`nm_gym.train.agent.AgentPolicy`) both run it, so an agent
@@ -309,6 +320,9 @@ class ResidualLaw:
         fraction: ``nm_gain_fraction`` (> 0).
         ramp_floor: ``ramp_floor`` in [0, 1]: the command is divided by ``max(rho, ramp_floor)``,
             ``rho`` the observation's ramp factor; 0: not divided.
+        exponent_offset_min, exponent_offset_max, exponent_offset_step: the exponent offset
+            ``e``'s range (``min <= 0 <= max``, ``p + e`` in [0, 1)) and rate limit; both bounds 0:
+            one action (the log gain), else two (the second steers ``e``, low-passed as ``l``).
         log_gain_step, log_gain_min, log_gain_max, smoothing: the log gain's rate limit,
             range and low pass (module docstring).
         task_of_observation: the task of an episode's first observation (needed when ``k`` is ``None``).
@@ -329,6 +343,9 @@ class ResidualLaw:
         log_gain_max: float,
         smoothing: float,
         ramp_floor: float = 0.0,
+        exponent_offset_min: float = 0.0,
+        exponent_offset_max: float = 0.0,
+        exponent_offset_step: float = 0.01,
         task_of_observation: Callable[[NDArray[np.float32]], Task] | None = None,
         max_path_rate_rad_s: float = EnvParams().max_path_rate,
     ) -> None:
@@ -345,7 +362,19 @@ class ResidualLaw:
                 f"need fraction > 0, log_gain_step > 0, log_gain_min <= 0 <= log_gain_max, 0 < smoothing <= 1; got "
                 f"{fraction!r}, {log_gain_step!r}, {log_gain_min!r}, {log_gain_max!r}, {smoothing!r}"
             )
+        if not (exponent_offset_min <= 0.0 <= exponent_offset_max and exponent_offset_step > 0.0):
+            raise NmGymError(
+                f"need exponent_offset_min <= 0 <= exponent_offset_max and exponent_offset_step > 0; got "
+                f"{exponent_offset_min!r}, {exponent_offset_max!r}, {exponent_offset_step!r}"
+            )
+        if not (p + exponent_offset_min >= 0.0 and p + exponent_offset_max < 1.0):
+            raise NmGymError(
+                f"the exponent p + e must stay in [0, 1): p {p!r}, e in [{exponent_offset_min!r}, {exponent_offset_max!r}]"
+            )
         self.p, self.k, self.fraction = float(p), k, float(fraction)
+        self.exponent_offset_min, self.exponent_offset_max = float(exponent_offset_min), float(exponent_offset_max)
+        self.exponent_offset_step = float(exponent_offset_step)
+        self.n_actions = 2 if (self.exponent_offset_min != 0.0 or self.exponent_offset_max != 0.0) else 1
         self.log_gain_step, self.log_gain_min, self.log_gain_max = (
             float(log_gain_step),
             float(log_gain_min),
@@ -356,8 +385,11 @@ class ResidualLaw:
         self.task_of_observation = task_of_observation
         self.max_path_rate_rad_s = float(max_path_rate_rad_s)
         self._scale, self._offset = rate_map(self.max_path_rate_rad_s, False)
-        # The state, one entry per row: l, the base's gain f k and the latest command (rad/s).
+        # The state, one entry per row: l, the base's gain f k and the latest command (rad/s); with
+        # two actions the exponent offset e and |det J_0| (m^3), det J at the episode's start.
         self.log_gain: NDArray[np.float64] = np.zeros(0)
+        self.exponent_offset: NDArray[np.float64] = np.zeros(0)
+        self.abs_det_j_start_m3: NDArray[np.float64] = np.zeros(0)
         self.gain: NDArray[np.float64] = np.zeros(0)
         self.command_rad_s: NDArray[np.float64] = np.zeros(0)
 
@@ -376,6 +408,9 @@ class ResidualLaw:
             log_gain_max=config.log_gain_max,
             smoothing=config.log_gain_smoothing,
             ramp_floor=config.ramp_floor,
+            exponent_offset_min=config.exponent_offset_min,
+            exponent_offset_max=config.exponent_offset_max,
+            exponent_offset_step=config.exponent_offset_step,
             task_of_observation=task_of,
             max_path_rate_rad_s=action_map_rad_s(config.env_id),
         )
@@ -402,8 +437,15 @@ class ResidualLaw:
             if not starts.all():
                 raise NmGymError(f"a batch of {n} observations after {self.n_rows}: every row must start an episode")
             self.log_gain, self.gain, self.command_rad_s = np.zeros(n), np.zeros(n), np.zeros(n)
+            self.exponent_offset, self.abs_det_j_start_m3 = np.zeros(n), np.ones(n)
         rows = np.flatnonzero(starts)
         self.log_gain[rows] = 0.0
+        self.exponent_offset[rows] = 0.0
+        # |det J_0|, the exponent offset's reference (a start on P, det J = 0, would make every later
+        # ratio infinite: floored at the float32 observation's smallest normal).
+        self.abs_det_j_start_m3[rows] = np.maximum(
+            np.abs(obs[rows, _DET_J].astype(np.float64)) * DET_J_SCALE_M3, float(np.finfo(np.float32).tiny)
+        )
         self.command_rad_s[rows] = 0.0
         # The start's branch: det J's sign at the episode's first observation (kept along a path off P;
         # nm_gym.policies), 1.0 on the study's pose, so the gain there is fraction x k exactly.
@@ -419,8 +461,20 @@ class ResidualLaw:
         a = np.asarray(actions, dtype=np.float64)
         return np.where(a >= 0.0, a * self.log_gain_max, -a * self.log_gain_min)
 
+    def target_exponent_offset(self, actions: ArrayLike) -> NDArray[np.float64]:
+        """The targets of ``e`` of second actions in [-1, 1] (``a exponent_offset_max`` for ``a >= 0``, else ``|a| exponent_offset_min``)."""
+        a = np.asarray(actions, dtype=np.float64)
+        return np.where(a >= 0.0, a * self.exponent_offset_max, -a * self.exponent_offset_min)
+
+    def _low_pass(
+        self, state: NDArray[np.float64], target: NDArray[np.float64], step: float, low: float, high: float
+    ) -> NDArray[np.float64]:
+        """``state`` moved towards ``target`` by ``smoothing`` x the distance, at most ``step``, kept in [low, high]."""
+        x = np.minimum(np.maximum(self.smoothing * (target - state) / step, -1.0), 1.0)
+        return np.minimum(np.maximum(state + step * x, low), high)
+
     def act(self, observations: NDArray[np.float32], actions: ArrayLike) -> NDArray[np.float32]:
-        """The env actions (n, 1) float32 of the agent's actions (n, 1) at observations (n, d); advances ``l``.
+        """The env actions (n, 1) float32 of the agent's actions (n, n_actions) at observations (n, d); advances ``l`` (and ``e``).
 
         Raises:
             NmGymError: shapes that do not match the state, or a non-finite action.
@@ -428,17 +482,18 @@ class ResidualLaw:
         obs = np.asarray(observations)
         n = obs.shape[0]
         a = np.asarray(actions, dtype=np.float64)
-        if n != self.n_rows or a.size != n:
+        if n != self.n_rows or a.size != n * self.n_actions:
             raise NmGymError(
-                f"act needs one action per row of the {self.n_rows} reset rows, got actions {np.shape(actions)} for observations {obs.shape}"
+                f"act needs {self.n_actions} action(s) per row of the {self.n_rows} reset rows, got actions "
+                f"{np.shape(actions)} for observations {obs.shape}"
             )
-        a = a.reshape(n)
+        a = a.reshape(n, self.n_actions)
         if not np.isfinite(a).all():
             raise NmGymError(f"actions must be finite, got {actions!r}")
         x = np.minimum(np.maximum(a, -1.0), 1.0)
-        target = self.target_log_gain(x)
-        x = np.minimum(np.maximum(self.smoothing * (target - self.log_gain) / self.log_gain_step, -1.0), 1.0)
-        log_gain = np.minimum(np.maximum(self.log_gain + self.log_gain_step * x, self.log_gain_min), self.log_gain_max)
+        log_gain = self._low_pass(
+            self.log_gain, self.target_log_gain(x[:, 0]), self.log_gain_step, self.log_gain_min, self.log_gain_max
+        )
         det_j = obs[:, _DET_J].astype(np.float64) * DET_J_SCALE_M3
         # exp and the power by libm, row by row (Python's math, as the scalar law): numpy's SIMD
         # loops may round them otherwise on some CPUs, and an agent must act as it trained.
@@ -448,6 +503,17 @@ class ResidualLaw:
         else:
             powers = map(math.pow, np.abs(det_j).tolist(), itertools.repeat(1.0 - self.p))
             base = np.copysign(np.fromiter(powers, np.float64, n), det_j)
+        if self.n_actions > 1:  # the exponent p + e: the base times (|det J| / |det J_0|)^(-e)
+            e = self._low_pass(
+                self.exponent_offset,
+                self.target_exponent_offset(x[:, 1]),
+                self.exponent_offset_step,
+                self.exponent_offset_min,
+                self.exponent_offset_max,
+            )
+            ratio = np.maximum(np.abs(det_j), float(np.finfo(np.float32).tiny)) / self.abs_det_j_start_m3
+            base = base * np.fromiter(map(math.pow, ratio.tolist(), (-e).tolist()), np.float64, n)
+            self.exponent_offset = e
         if self.ramp_floor > 0.0:  # the env runs qdot* = rho c: the base as NM-p's with its ramp divided out
             base = ramp_divided(base, obs[:, _RAMP_FACTOR], self.ramp_floor)
         self.log_gain = log_gain

@@ -274,8 +274,8 @@ class AgentVecEnv(VecEnv):
         self.vector_env, self.law, self.features, self.cost = vector_env, law, features, cost
         self.records = EpisodeRecords(n, keywords, monitor_dir, env_id)
         self.raw_observations = np.zeros((n, features.n_raw), dtype=np.float32)
-        self._actions: NDArray[np.float32] = np.zeros((n, 1), dtype=np.float32)
-        super().__init__(n, features.space(raw), spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32))
+        self._actions: NDArray[np.float32] = np.zeros((n, law.n_actions), dtype=np.float32)
+        super().__init__(n, features.space(raw), spaces.Box(-1.0, 1.0, shape=(law.n_actions,), dtype=np.float32))
 
     # -- reset and step ----------------------------------------------------------------------------
     def reset(self) -> VecEnvObs:
@@ -347,7 +347,7 @@ class AgentVecEnv(VecEnv):
     ) -> tuple[NDArray[np.float32], NDArray[np.float64], NDArray[np.bool_], StepBatch]:
         """One step of every row without the per-row info dicts: features (n, n_features), the learner's rewards (n,) float64, dones (n,), the rest.
 
-        The law turns the actions (n, 1) into the env's, the vector env steps, the cost
+        The law turns the actions (n, n_actions) into the env's, the vector env steps, the cost
         shapes the rewards, the records take them, and the rows whose episode ended are reset
         in the same step (their new first observation in the returned features).
         """
