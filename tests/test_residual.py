@@ -143,6 +143,27 @@ def test_the_exponent_offset_turns_the_base_into_the_power_law_at_p_plus_e_with_
         law.act(obs, [[0.0]])
 
 
+def test_an_exponent_bias_makes_a_one_action_law_the_power_law_at_p_plus_b_until_the_next_reset() -> None:
+    law = _law()  # p = 0.3, one action
+    obs = np.zeros((2, 23), np.float32)
+    obs[:, OBS_INDEX["det_j_scaled"]] = 2.0
+    law.reset(obs)
+    law.set_exponent_bias(1, 0.4)
+    later = obs.copy()
+    later[:, OBS_INDEX["det_j_scaled"]] = 0.1
+    law.act(later, np.zeros((2, 1)))
+    det_j_0, det_j = (float(np.float32(x)) * DET_J_SCALE_M3 for x in (2.0, 0.1))
+    plain = 0.95 * 4.0 * det_j**0.7
+    assert law.command_rad_s[0] == plain  # row 0 has no bias: the base bit for bit
+    assert law.command_rad_s[1] == pytest.approx(0.95 * 4.0 * det_j_0**0.4 * det_j**0.3)  # p + b = 0.7
+    law.reset(obs, [False, True])
+    law.act(later, np.zeros((2, 1)))
+    assert law.command_rad_s[1] == plain  # a reset clears the bias
+    for bad in (0.7, -0.31, math.nan):
+        with pytest.raises(NmGymError, match="bias"):
+            law.set_exponent_bias(0, bad)
+
+
 def test_with_no_exponent_offset_the_law_has_one_action_and_bad_offsets_are_refused() -> None:
     assert _law().n_actions == 1
     with pytest.raises(NmGymError, match="1 action"):

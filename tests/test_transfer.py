@@ -96,6 +96,30 @@ def test_a_calibrated_agent_runs_its_best_kept_probe_and_reaches_nearer_the_cap(
         CalibratedAgentPolicy(load_agent(agent_dir), 0)
 
 
+def test_a_calibration_over_exponent_biases_runs_the_furthest_kept_probe_of_them() -> None:
+    """Each bias gets the same trim probes as a calibration at that bias alone; the furthest kept run is the episode, bit for bit."""
+    agent_dir = AGENTS_DIR / "workspace" / "41"
+    single = score_agent(agent_dir, WORKSPACE_ID, "workspace_validation", max_tasks=1, calibration_probes=2)
+    both = score_agent(
+        agent_dir, WORKSPACE_ID, "workspace_validation", max_tasks=1, calibration_probes=2, exponent_biases=(0.0, 0.3)
+    )
+    (one,), (task,) = single["tasks"], both["tasks"]
+    assert both["calibration_probe_episodes"] == 4 and "exponent_bias" not in one
+    assert task["exponent_bias"] in (0.0, 0.3) and task["end"] == "completed"
+    assert task["distance_m"] >= one["distance_m"]  # the bias 0's probes are the single calibration's
+    if task["exponent_bias"] == 0.0:
+        assert task["distance_m"] == one["distance_m"] and task["trim"] == one["trim"]
+    bench = gym.make(WORKSPACE_ID, task_set="workspace_validation")
+    replay = TrimmedAgentPolicy(load_agent(agent_dir), task["trim"], task["exponent_bias"])
+    assert rollout(bench, replay, seed=0, options={"task_index": 0}).metrics.distance_m == task["distance_m"]
+    agent = load_agent(agent_dir)  # p = 0.2: p + b must stay in [0, 1)
+    for bad in ((0.0, 0.8), (0.0, -0.3), (0.0, 0.0), (), (0.0, float("nan"))):
+        with pytest.raises(NmGymError, match="exponent biases"):
+            CalibratedAgentPolicy(agent, 2, bad)
+    with pytest.raises(NmGymError, match="calibration_probes"):
+        agent.policy(0, (0.0, 0.3))
+
+
 def test_the_torque_trim_steps_up_by_the_square_root_and_down_by_the_ratio_of_the_worst_joint() -> None:
     assert torque_trim(np.array([4.0, 9.0, 1.0 + 3e-16])) == 1.0  # the worst joint's: sqrt(1) = 1
     assert torque_trim(np.array([4.0, 9.0])) == 2.0

@@ -26,6 +26,7 @@ import functools
 import json
 import math
 import zipfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -288,14 +289,17 @@ class Agent:
         """The benchmark id the agent was trained on."""
         return self.config.env_id
 
-    def policy(self, calibration_probes: int = 0) -> AgentPolicy:
+    def policy(self, calibration_probes: int = 0, exponent_biases: Sequence[float] = (0.0,)) -> AgentPolicy:
         """A new policy on the benchmark env's raw observation (SB3's ``predict``; its own per-row state).
 
         ``calibration_probes`` > 0: :class:`CalibratedAgentPolicy`, the agent's gain trimmed
-        to each task by that many probe episodes at most.
+        to each task by that many probe episodes at most for each of ``exponent_biases`` (its
+        base's exponent offsets; the best run of them taken).
         """
         if calibration_probes:
-            return CalibratedAgentPolicy(self, calibration_probes)
+            return CalibratedAgentPolicy(self, calibration_probes, exponent_biases)
+        if tuple(exponent_biases) != (0.0,):
+            raise NmGymError(f"exponent_biases {tuple(exponent_biases)!r} are a calibration's: give calibration_probes")
         return AgentPolicy(self)
 
     def actions(self, raw_observations: NDArray[np.float32]) -> NDArray[np.float32]:
@@ -388,6 +392,36 @@ class AgentPolicy:
 # what the next probe measures), and the most probes a task may take.
 CALIBRATION_TARGET = 0.995
 MAX_CALIBRATION_PROBES = 10
+# The most exponent biases a calibration may try (each takes up to its probes).
+MAX_EXPONENT_BIASES = 8
+
+
+def check_exponent_biases(config: TrainConfig, biases: Sequence[float]) -> None:
+    """Refuse exponent biases that are not 1 to :data:`MAX_EXPONENT_BIASES` distinct finite numbers keeping ``p + e + b`` in [0, 1) for the agent's base.
+
+    Raises:
+        NmGymError: naming the biases and the agent's ``p``.
+    """
+    p = config.nm_power_p
+    ok = (
+        p is not None
+        and 1 <= len(biases) <= MAX_EXPONENT_BIASES
+        and len(set(biases)) == len(biases)
+        and all(
+            isinstance(b, (int, float))
+            and not isinstance(b, bool)
+            and math.isfinite(b)
+            and p + b + config.exponent_offset_min >= 0.0
+            and p + b + config.exponent_offset_max < 1.0
+            for b in biases
+        )
+    )
+    if not ok:
+        raise NmGymError(
+            f"exponent biases must be 1 to {MAX_EXPONENT_BIASES} distinct numbers b keeping the base's exponent "
+            f"p + e + b in [0, 1) (p = {p!r}, e in [{config.exponent_offset_min!r}, {config.exponent_offset_max!r}]), "
+            f"got {tuple(biases)!r}"
+        )
 
 
 def torque_trim(ratios: NDArray[np.float64]) -> float:
@@ -407,28 +441,36 @@ def torque_trim(ratios: NDArray[np.float64]) -> float:
 
 
 class TrimmedAgentPolicy(AgentPolicy):
-    """The agent with every episode's residual gain multiplied by a trim: ``trim`` (a calibration probe), or each task's (:meth:`trim_of`)."""
+    """The agent with every episode's residual gain multiplied by a trim and its base's exponent offset by a bias.
 
-    def __init__(self, agent: Agent, trim: float = 1.0) -> None:
+    ``trim`` and ``exponent_bias`` (a calibration probe's), or each task's (:meth:`calibration_of`);
+    the bias makes the base the power law at ``p + bias`` with the start's command
+    (:meth:`~nm_gym.train.residual.ResidualLaw.set_exponent_bias`).
+    """
+
+    def __init__(self, agent: Agent, trim: float = 1.0, exponent_bias: float = 0.0) -> None:
         super().__init__(agent)
-        self.trim_factor = float(trim)
+        self.trim_factor, self.exponent_bias = float(trim), float(exponent_bias)
 
-    def trim_of(self, observation: NDArray[np.float32]) -> float:
-        """The trim of the episode whose first observation this is."""
-        return self.trim_factor
+    def calibration_of(self, observation: NDArray[np.float32]) -> tuple[float, float]:
+        """The trim and the exponent bias of the episode whose first observation this is."""
+        return self.trim_factor, self.exponent_bias
 
     def _start(self, batch: NDArray[np.float32], starts: NDArray[np.bool_] | None) -> None:
         super()._start(batch, starts)
         rows = np.arange(batch.shape[0]) if starts is None else np.flatnonzero(starts)
         for i in rows:
-            self.law.gain[i] *= self.trim_of(batch[i])
+            trim, bias = self.calibration_of(batch[i])
+            self.law.gain[i] *= trim
+            if bias:
+                self.law.set_exponent_bias(int(i), bias)
 
 
 class CalibratedAgentPolicy(TrimmedAgentPolicy):
-    """The agent with its base's gain trimmed per task, so that its run peaks just under the task's cap and speed limits.
+    """The agent with its base's gain trimmed per task, so that its run peaks just under the task's cap and speed limits, and its base's exponent chosen per task.
 
     The scripted rivals are calibrated per task by runs of the rule on it (NM-3's ``b``, the
-    power law's ``k``); this does the same for the learned profile. Before the first episode
+    power law's ``p`` and ``k``); this does the same for the learned profile. Before the first episode
     of a task (the task its first observation states, as the residual's base reads it),
     probe episodes of the agent in the benchmark env pinned to that task (limits measured,
     not enforced) scale the trim ``t`` of the residual's gain, from ``t = 1`` (the agent as
@@ -436,31 +478,48 @@ class CalibratedAgentPolicy(TrimmedAgentPolicy):
     peak_w_j)``, ``target`` :data:`CALIBRATION_TARGET` (:func:`torque_trim`: the square root of
     the worst joint's ratio up, the ratio itself down). The largest ``t`` whose probe kept
     every limit is used (the episode the policy then runs from the same start is that
-    probe's); where none did, the smallest tried. Trims are cached per task and policy;
-    each probe is one episode of the task.
+    probe's); where none did, the smallest tried. With several ``exponent_biases`` (each
+    an offset ``b`` of the base's exponent, :class:`TrimmedAgentPolicy`) the trim is probed so
+    for each in turn, and the kept probe that travelled furthest gives the task's trim and
+    bias (none kept: the first bias's smallest trim). Calibrations are cached per task and
+    policy; each probe is one episode of the task, at most ``probes`` x the biases.
 
     Raises:
-        NmGymError: ``probes`` not an integer in [1, :data:`MAX_CALIBRATION_PROBES`].
+        NmGymError: ``probes`` not an integer in [1, :data:`MAX_CALIBRATION_PROBES`], or
+            ``exponent_biases`` not 1 to :data:`MAX_EXPONENT_BIASES` distinct numbers that keep
+            the base's exponent in [0, 1).
     """
 
-    def __init__(self, agent: Agent, probes: int) -> None:
+    def __init__(self, agent: Agent, probes: int, exponent_biases: Sequence[float] = (0.0,)) -> None:
         if isinstance(probes, bool) or not isinstance(probes, int) or not 1 <= probes <= MAX_CALIBRATION_PROBES:
             raise NmGymError(f"calibration probes must be an integer in [1, {MAX_CALIBRATION_PROBES}], got {probes!r}")
+        biases = tuple(exponent_biases)
+        check_exponent_biases(agent.config, biases)
         super().__init__(agent)
-        self.probes = probes
+        self.probes, self.exponent_biases = probes, tuple(float(b) for b in biases)
         self.trims: dict[str, float] = {}  # task key -> trim
+        self.biases: dict[str, float] = {}  # task key -> exponent bias
         self.probe_episodes = 0
         self.task_of = task_reader(agent.config.env_id)  # the task an episode's first observation states
 
-    def trim_of(self, observation: NDArray[np.float32]) -> float:
-        """The trim of the task ``observation`` (an episode's first) states: cached, else calibrated by probes."""
+    def calibration_of(self, observation: NDArray[np.float32]) -> tuple[float, float]:
+        """The trim and bias of the task ``observation`` (an episode's first) states: cached, else calibrated by probes."""
         task = self.task_of(observation)
         key = task.key()
         if key not in self.trims:
-            self.trims[key] = self._calibrate(task)
-        return self.trims[key]
+            best: tuple[float, float, float] | None = None  # (distance, trim, bias) of the furthest kept probe
+            fallback = None
+            for bias in self.exponent_biases:
+                trim, distance = self._calibrate(task, bias)
+                if fallback is None:
+                    fallback = (trim, bias)
+                if distance is not None and (best is None or distance > best[0]):
+                    best = (distance, trim, bias)
+            self.trims[key], self.biases[key] = (best[1], best[2]) if best is not None else fallback  # type: ignore[misc]
+        return self.trims[key], self.biases[key]
 
-    def _calibrate(self, task: Task) -> float:
+    def _calibrate(self, task: Task, bias: float = 0.0) -> tuple[float, float | None]:
+        """The trim of ``task`` at exponent bias ``bias`` by probes, and its kept probe's distance (m; None: no probe kept the limits)."""
         env_id = self.agent.config.env_id
         kwargs: dict[str, Any] = {"task": task.to_dict()} if env_id in FAMILY_IDS else {}
         env = make_benchmark_env(env_id, limit_mode="cost", **kwargs)
@@ -470,18 +529,18 @@ class CalibratedAgentPolicy(TrimmedAgentPolicy):
         try:
             params = base.params
             torque_limits, speed_limits = params.joint_torque_limits_nm, params.joint_speed_limits_rad_s
-            trim, best, smallest = 1.0, None, 1.0
+            trim, best, smallest, best_distance = 1.0, None, 1.0, None
             for _ in range(self.probes):
-                probe = TrimmedAgentPolicy(self.agent, trim)
+                probe = TrimmedAgentPolicy(self.agent, trim, bias)
                 last: dict[str, Any] = {}
-                rollout(env, probe, seed=0, on_info=last.update)  # the last step's info: its limit flags
+                episode = rollout(env, probe, seed=0, on_info=last.update)  # the last step's info: its limit flags
                 self.probe_episodes += 1
                 metrics = base.tracker.metrics
                 tau = np.asarray(metrics.joint_peak_torques_nm, dtype=np.float64)
                 speeds = np.asarray(metrics.joint_peak_speeds_rad_s, dtype=np.float64)
                 kept = not any(bool(last.get(flag, False)) for flag in LIMIT_FLAGS)
                 if kept and (best is None or trim > best):
-                    best = trim
+                    best, best_distance = trim, float(episode.metrics.distance_m)
                 smallest = min(smallest, trim)
                 scale = np.inf
                 if torque_limits is not None:
@@ -491,6 +550,6 @@ class CalibratedAgentPolicy(TrimmedAgentPolicy):
                 if not math.isfinite(scale):
                     break
                 trim *= scale
-            return best if best is not None else smallest
+            return (best, best_distance) if best is not None else (smallest, None)
         finally:
             env.close()

@@ -215,14 +215,17 @@ def candidates(run_dir: Path) -> list[tuple[int, Path]]:
     return sorted(out.items())
 
 
-def study_task_run(agent_dir: Path, env_id: str, calibration_probes: int = 0) -> dict[str, Any]:
+def study_task_run(
+    agent_dir: Path, env_id: str, calibration_probes: int = 0, exponent_biases: Sequence[float] = (0.0,)
+) -> dict[str, Any]:
     """An agent's deterministic episode on the study's own task (``nm_gym/PA10MatchedTorque-v1``'s: the home pose, the
     study's circle, CS-1's peak torque as the cap) pinned in the family ``env_id``, scored by that task's references
-    (``calibration_probes`` > 0: the agent calibrated to it first, :class:`~nm_gym.train.agent.CalibratedAgentPolicy`)."""
+    (``calibration_probes`` > 0: the agent calibrated to it first, at each of ``exponent_biases``,
+    :class:`~nm_gym.train.agent.CalibratedAgentPolicy`)."""
     task = Task.from_dict(matched_torque_entry()["task"])
     env = gym.make(env_id, task=task)
     try:
-        m = rollout(env, load_agent(agent_dir).policy(calibration_probes), seed=0).metrics
+        m = rollout(env, load_agent(agent_dir).policy(calibration_probes, exponent_biases), seed=0).metrics
     finally:
         env.close()
     end = next((flag for flag in LIMIT_FLAGS if getattr(m, flag)), "completed")
@@ -230,18 +233,23 @@ def study_task_run(agent_dir: Path, env_id: str, calibration_probes: int = 0) ->
 
 
 def score_agent(
-    agent_dir: Path, env_id: str, task_set: str | None, max_tasks: int = 0, calibration_probes: int = 0
+    agent_dir: Path,
+    env_id: str,
+    task_set: str | None,
+    max_tasks: int = 0,
+    calibration_probes: int = 0,
+    exponent_biases: Sequence[float] = (0.0,),
 ) -> dict[str, Any]:
     """The benchmark report (:meth:`nm_gym.evaluation.ScoreReport.to_dict`, tasks without their dicts) of an agent directory.
 
     ``max_tasks`` > 0 (smoke runs): the first tasks of the set only, each episode as
     :func:`nm_gym.evaluation.score_policy` runs it (``rollout(env, policy, seed=0,
     options={"task_index": i})``). ``calibration_probes`` > 0: the agent calibrated to each
-    task (:class:`~nm_gym.train.agent.CalibratedAgentPolicy`); the report adds the probe
-    episodes run and each task's trim.
+    task (:class:`~nm_gym.train.agent.CalibratedAgentPolicy`, at each of ``exponent_biases``);
+    the report adds the probe episodes run and each task's trim (and, with more than one bias, its bias).
     """
     agent = load_agent(agent_dir)
-    policy = agent.policy(calibration_probes)
+    policy = agent.policy(calibration_probes, exponent_biases)
     if max_tasks and task_set is not None:
         report = _first_tasks(policy, env_id, task_set, max_tasks, str(agent_dir))
     else:
@@ -250,7 +258,10 @@ def score_agent(
     if isinstance(policy, CalibratedAgentPolicy):
         report["calibration_probe_episodes"] = policy.probe_episodes
         for row, entry in zip(tasks, references.entries(task_set or reported_document(env_id))):
-            row["trim"] = policy.trims.get(Task.from_dict(entry["task"]).key())
+            key = Task.from_dict(entry["task"]).key()
+            row["trim"] = policy.trims.get(key)
+            if len(policy.exponent_biases) > 1:
+                row["exponent_bias"] = policy.biases.get(key)
     report["tasks"] = tasks
     return report
 

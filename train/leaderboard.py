@@ -42,7 +42,7 @@ from nm_gym.score import normalized_score
 from nm_gym.train.agent import AGENTS_DIR
 from nm_gym.train.experiment import cap_use
 from nm_gym.train.sensitivity import SENSITIVITY_FILE, load_sensitivity, shipped_sets
-from nm_gym.train.transfer import shipped_calibrations, shipped_transfers
+from nm_gym.train.transfer import calibration_probe_budget, shipped_calibrations, shipped_transfers
 
 # (references key, the row's name, nm-gym score's --policy) of the scripted rows.
 SCRIPTED: tuple[tuple[str, str, str], ...] = (
@@ -228,7 +228,7 @@ def learned_rows(env_id: str, best: float | None, agents_dir: Path) -> tuple[lis
     for name, doc in shipped_calibrations(env_id, agents_dir).items():
         method = (
             f"learned + calibrated: {doc['algo'].upper()} (train/agents/{name}, its gain trimmed to each task by at most "
-            f"{doc['calibration_probes']} probe episodes)"
+            f"{calibration_probe_budget(doc)})"
         )
         rows.append(_learned_row(method, doc, best, doc["command"]))
         notes.extend(study_task_note(f"{name} calibrated", doc))

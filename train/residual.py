@@ -390,6 +390,8 @@ class ResidualLaw:
         self.log_gain: NDArray[np.float64] = np.zeros(0)
         self.exponent_offset: NDArray[np.float64] = np.zeros(0)
         self.abs_det_j_start_m3: NDArray[np.float64] = np.zeros(0)
+        # A fixed offset per row added to e (a calibration's, :meth:`set_exponent_bias`; 0 after a reset).
+        self.exponent_bias: NDArray[np.float64] = np.zeros(0)
         self.gain: NDArray[np.float64] = np.zeros(0)
         self.command_rad_s: NDArray[np.float64] = np.zeros(0)
 
@@ -437,10 +439,11 @@ class ResidualLaw:
             if not starts.all():
                 raise NmGymError(f"a batch of {n} observations after {self.n_rows}: every row must start an episode")
             self.log_gain, self.gain, self.command_rad_s = np.zeros(n), np.zeros(n), np.zeros(n)
-            self.exponent_offset, self.abs_det_j_start_m3 = np.zeros(n), np.ones(n)
+            self.exponent_offset, self.abs_det_j_start_m3, self.exponent_bias = np.zeros(n), np.ones(n), np.zeros(n)
         rows = np.flatnonzero(starts)
         self.log_gain[rows] = 0.0
         self.exponent_offset[rows] = 0.0
+        self.exponent_bias[rows] = 0.0
         # |det J_0|, the exponent offset's reference (a start on P, det J = 0, would make every later
         # ratio infinite: floored at the float32 observation's smallest normal).
         self.abs_det_j_start_m3[rows] = np.maximum(
@@ -455,6 +458,25 @@ class ResidualLaw:
         elif self.task_of_observation is not None:  # __init__ ensures one of the two
             for i, s in zip(rows, direction):
                 self.gain[i] = self.fraction * task_nm_power_gain(self.task_of_observation(obs[i]), self.p) * s
+
+    def set_exponent_bias(self, row: int, bias: float) -> None:
+        """Add ``bias`` to row ``row``'s exponent offset for the rest of its episode (a calibration's per-task exponent; 0 at reset).
+
+        The base is then the power law at ``p + e + bias`` with the start's command (the module docstring).
+
+        Raises:
+            NmGymError: ``p + bias`` plus the offset's range leaves [0, 1), or a non-finite bias.
+        """
+        if not (
+            math.isfinite(bias)
+            and self.p + bias + self.exponent_offset_min >= 0.0
+            and self.p + bias + self.exponent_offset_max < 1.0
+        ):
+            raise NmGymError(
+                f"the exponent p + e + bias must stay in [0, 1): p {self.p!r}, e in [{self.exponent_offset_min!r}, "
+                f"{self.exponent_offset_max!r}], bias {bias!r}"
+            )
+        self.exponent_bias[row] = float(bias)
 
     def target_log_gain(self, actions: ArrayLike) -> NDArray[np.float64]:
         """The targets of ``l`` of actions in [-1, 1], element by element (``a log_gain_max`` for ``a >= 0``, else ``|a| log_gain_min``)."""
@@ -503,16 +525,19 @@ class ResidualLaw:
         else:
             powers = map(math.pow, np.abs(det_j).tolist(), itertools.repeat(1.0 - self.p))
             base = np.copysign(np.fromiter(powers, np.float64, n), det_j)
-        if self.n_actions > 1:  # the exponent p + e: the base times (|det J| / |det J_0|)^(-e)
-            e = self._low_pass(
-                self.exponent_offset,
-                self.target_exponent_offset(x[:, 1]),
-                self.exponent_offset_step,
-                self.exponent_offset_min,
-                self.exponent_offset_max,
-            )
+        if self.n_actions > 1 or self.exponent_bias.any():  # the exponent p + e: the base times (|det J| / |det J_0|)^(-e)
+            e = self.exponent_offset
+            if self.n_actions > 1:
+                e = self._low_pass(
+                    e,
+                    self.target_exponent_offset(x[:, 1]),
+                    self.exponent_offset_step,
+                    self.exponent_offset_min,
+                    self.exponent_offset_max,
+                )
             ratio = np.maximum(np.abs(det_j), float(np.finfo(np.float32).tiny)) / self.abs_det_j_start_m3
-            base = base * np.fromiter(map(math.pow, ratio.tolist(), (-e).tolist()), np.float64, n)
+            total = (e + self.exponent_bias).tolist()
+            base = base * np.fromiter(map(math.pow, ratio.tolist(), [-t for t in total]), np.float64, n)
             self.exponent_offset = e
         if self.ramp_floor > 0.0:  # the env runs qdot* = rho c: the base as NM-p's with its ramp divided out
             base = ramp_divided(base, obs[:, _RAMP_FACTOR], self.ramp_floor)

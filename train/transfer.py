@@ -22,6 +22,7 @@ the validation tasks as shipped, on tasks no choice saw.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -31,7 +32,7 @@ from nm_gym.benchmarks import BENCHMARK_IDS, FAMILY_IDS, held_out_sets, reported
 from nm_gym.errors import NmGymError, int_argument
 from nm_gym.outputs import check_output_file, refuse_existing, results_unchanged, write_results
 from nm_gym.progress import progress_bar
-from nm_gym.train.agent import AGENTS_DIR, MAX_CALIBRATION_PROBES
+from nm_gym.train.agent import AGENTS_DIR, MAX_CALIBRATION_PROBES, check_exponent_biases, load_agent
 from nm_gym.train.config import read_json_file
 from nm_gym.train.experiment import (
     DEFAULT_REPS,
@@ -72,13 +73,16 @@ def transfer(
     *,
     task_set: str | None = None,
     calibration_probes: int = 0,
+    exponent_biases: Sequence[float] = (0.0,),
     progress: bool = True,
 ) -> dict[str, Any]:
     """Every seed of a shipped set on ``env_id`` (a family's: on its ``task_set``), unchanged: the rows and their statistics (JSON-ready).
 
     ``calibration_probes`` > 0: each seed's agent calibrated to each task by that many probe
     episodes at most (:class:`~nm_gym.train.agent.CalibratedAgentPolicy`), on a family's own
-    id, on its reported set (``task_set`` None) or another of its sets.
+    id, on its reported set (``task_set`` None) or another of its sets; with several
+    ``exponent_biases`` that many probes at each of the base's exponent offsets, the
+    furthest kept run taken.
 
     Raises:
         NmGymError: an unknown set or id, the set's own id (without a task set), a family
@@ -91,6 +95,9 @@ def transfer(
     source = sets[set_name]
     if env_id not in BENCHMARK_IDS:
         raise NmGymError(f"--env must be a benchmark id {list(BENCHMARK_IDS)}, got {env_id!r}")
+    biases = tuple(float(b) for b in exponent_biases)
+    if biases != (0.0,) and not calibration_probes:
+        raise NmGymError(f"--calibrate-exponents {','.join(map(str, biases))} needs --calibrate N (the probes at each)")
     if calibration_probes:
         if env_id != source["env_id"] or env_id not in FAMILY_IDS:
             raise NmGymError(f"--calibrate runs a family's set on its own tasks: {set_name!r} was trained on {source['env_id']}, got --env {env_id}")
@@ -114,7 +121,11 @@ def transfer(
     with progress_bar(total=len(source["rows"]), desc=f"{set_name} on {env_id}", unit="seed", enabled=progress) as bar:
         for row in source["rows"]:
             agent_dir = agents_dir / set_name / str(row["agent"])
-            report = score_agent(agent_dir, env_id, task_set, calibration_probes=calibration_probes)
+            if calibration_probes:  # every seed's own base: its exponent biases keep it in [0, 1), or the refusal
+                check_exponent_biases(load_agent(agent_dir).config, biases)
+            report = score_agent(
+                agent_dir, env_id, task_set, calibration_probes=calibration_probes, exponent_biases=biases
+            )
             # A calibrated workspace set on its reported tasks also runs the study's own task (as nm-gym experiment does).
             study = "study_task" in row and calibration_probes and task_set == held_out_sets(env_id)[1]
             rows.append(
@@ -127,7 +138,7 @@ def transfer(
                     "under_cap": report["under_cap"],
                     "n_tasks": report["n_tasks"],
                     **({"calibration_probe_episodes": report["calibration_probe_episodes"]} if calibration_probes else {}),
-                    **({"study_task": study_task_run(agent_dir, env_id, calibration_probes)} if study else {}),
+                    **({"study_task": study_task_run(agent_dir, env_id, calibration_probes, biases)} if study else {}),
                     "tasks": report["tasks"],
                 }
             )
@@ -135,10 +146,16 @@ def transfer(
     command = f"nm-gym transfer --set {set_name} --env {env_id}" + ("" if task_set is None else f" --task-set {task_set}")
     if calibration_probes:
         command += f" --calibrate {calibration_probes}"
+        how = f"its gain trimmed to each task of {task_set} by at most {calibration_probes} probe episodes of itself there"
+        if len(biases) > 1:
+            command += f" --calibrate-exponents {','.join(format(b, 'g') for b in biases)}"
+            how += (
+                f" at each of the base's exponent offsets {', '.join(format(b, 'g') for b in biases)} "
+                f"(at most {calibration_probes * len(biases)} probes a task), the furthest run that kept every limit taken"
+            )
         protocol = (
-            f"each seed's shipped agent (chosen on {held_out_sets(env_id)[0]} as shipped), its gain trimmed to each task of "
-            f"{task_set} by at most {calibration_probes} probe episodes of itself there (as the scripted rules are calibrated), "
-            "then that task's episode (nothing chosen, nothing trained)"
+            f"each seed's shipped agent (chosen on {held_out_sets(env_id)[0]} as shipped), {how} "
+            "(as the scripted rules are calibrated), then that task's episode (nothing chosen, nothing trained)"
         )
     elif task_set is None:
         protocol = "each seed's shipped agent, unchanged, on the benchmark's deterministic episode (nothing chosen, nothing trained)"
@@ -154,6 +171,7 @@ def transfer(
         "command": command,
         "task_set": task_set,
         "calibration_probes": calibration_probes,
+        **({"calibration_exponent_biases": list(biases)} if len(biases) > 1 else {}),
         "protocol": protocol,
         "rows": rows,
         "statistics": statistics(rows, env_id, reps),
@@ -212,7 +230,7 @@ def shipped_calibrations(env_id: str, agents_dir: Path = AGENTS_DIR) -> dict[str
 def format_summary(doc: dict[str, Any]) -> str:
     """One line per seed and the statistics."""
     probes = doc.get("calibration_probes", 0)
-    how = f"calibrated to each task (at most {probes} probe episodes)" if probes else "unchanged"
+    how = f"calibrated to each task (at most {calibration_probe_budget(doc)})" if probes else "unchanged"
     lines = [f"{doc['set']} ({doc['algo']}, trained on {doc['trained_on']}) on {doc['env_id']}{'' if doc['task_set'] is None else ' ' + doc['task_set']}, {how}:"]
     for r in doc["rows"]:
         line = f"  seed {r['seed']}: score {r['score']:.3f}, {r['under_cap']}/{r['n_tasks']} under the cap, distance {r['mean_distance_m']:.3f} m"
@@ -240,6 +258,26 @@ def format_summary(doc: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def calibration_probe_budget(doc: dict[str, Any]) -> str:
+    """How a calibrated document's probes were spent: ``N probe episodes`` or ``N probe episodes at each of the base's exponent offsets b1, b2, ...``."""
+    text = f"{doc.get('calibration_probes', 0)} probe episodes"
+    biases = doc.get("calibration_exponent_biases")
+    if not biases:
+        return text
+    return f"{text} at each of the base's exponent offsets {', '.join(format(b, 'g') for b in biases)}"
+
+
+def exponent_list(text: str) -> tuple[float, ...]:
+    """An argparse ``type`` for ``--calibrate-exponents``: comma-separated finite numbers, else argparse's error naming the value."""
+    try:
+        values = tuple(float(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--calibrate-exponents must be comma-separated numbers, got {text!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"--calibrate-exponents must be finite numbers, got {text!r}")
+    return values
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``nm-gym transfer``: run a shipped set on another benchmark, print and write the results; 2 on bad input."""
     parser = argparse.ArgumentParser(prog="nm-gym transfer", description=__doc__.splitlines()[0])
@@ -252,6 +290,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=0,
         help=f"trim each seed's gain to each task by at most this many probe episodes of the agent there (1-{MAX_CALIBRATION_PROBES}; on a family's own id, its reported set unless --task-set; 0: unchanged)",
     )
+    parser.add_argument(
+        "--calibrate-exponents",
+        type=exponent_list,
+        default=(0.0,),
+        help="with --calibrate N: the base's exponent offsets b to calibrate at, comma-separated (e.g. 0,0.25,0.5): N probes at each, the furthest run that kept every limit taken (default 0)",
+    )
     parser.add_argument("--out", default="", help="the results file (default train/agents/NAME/transfer_<ID>[_<TASK SET>].json; calibrated: calibrated_<ID>_<TASK SET>.json)")
     parser.add_argument("--reps", type=int_argument("--reps", 100, 1_000_000), default=DEFAULT_REPS, help="rliable's bootstrap replications")
     parser.add_argument("--force", action="store_true", help="replace an existing results file whose results differ")
@@ -261,7 +305,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         out = Path(args.out) if args.out else transfer_file(args.set, args.env, task_set=args.task_set, calibrated=bool(args.calibrate))
         check_output_file("--out", str(out))
         doc = transfer(
-            args.set, args.env, args.reps, task_set=args.task_set, calibration_probes=args.calibrate, progress=not args.no_progress
+            args.set,
+            args.env,
+            args.reps,
+            task_set=args.task_set,
+            calibration_probes=args.calibrate,
+            exponent_biases=args.calibrate_exponents,
+            progress=not args.no_progress,
         )
         if out.exists() and not results_unchanged(out, doc, RESULTS_DIGITS):
             refuse_existing("--out", out, args.force)
