@@ -181,8 +181,13 @@ def test_the_shipped_calibrated_runs_rerun_to_their_rows(task_set: str) -> None:
     measured = load_sensitivity()
     group = (measured or {}).get("summary", {}).get(WORKSPACE_ID, {}).get("agents:workspace")
     tolerance = max(group["distance_rel_spread_max"] if group else 0.0, 1e-7)
-    report = score_agent(AGENTS_DIR / "workspace" / row["agent"], WORKSPACE_ID, task_set, max_tasks=2, calibration_probes=doc["calibration_probes"])
+    biases = tuple(doc.get("calibration_exponent_biases", [0.0]))
+    report = score_agent(
+        AGENTS_DIR / "workspace" / row["agent"], WORKSPACE_ID, task_set, max_tasks=2,
+        calibration_probes=doc["calibration_probes"], exponent_biases=biases,
+    )  # fmt: skip
     for task, expected in zip(report["tasks"], row["tasks"][:2], strict=True):
+        assert task.get("exponent_bias") == expected.get("exponent_bias")  # the same bias chosen
         assert task["trim"] == pytest.approx(expected["trim"], rel=max(tolerance, 1e-7))
         assert task["distance_m"] == pytest.approx(expected["distance_m"], rel=tolerance)
         assert task["end"] == expected["end"]
