@@ -239,6 +239,10 @@ def format_summary(doc: dict[str, Any]) -> str:
             line += f", median peak torque / cap {use:.3f}"
         if "calibration_probe_episodes" in r:
             line += f", {r['calibration_probe_episodes']} probe episodes"
+        chosen = [t["exponent_bias"] for t in r.get("tasks", []) if t.get("exponent_bias") is not None]
+        if chosen:
+            counts = ", ".join(f"{b:g}: {chosen.count(b)}" for b in doc.get("calibration_exponent_biases", sorted(set(chosen))))
+            line += f", exponent offsets chosen (tasks) {counts}"
         lines.append(line)
     study = [r.get("study_task") for r in doc["rows"]]
     if study and all(run is not None for run in study):
