@@ -18,7 +18,7 @@ from nm_gym.rollout import rollout
 from nm_gym.train.agent import AGENTS_DIR, CalibratedAgentPolicy, TrimmedAgentPolicy, load_agent, torque_trim
 from nm_gym.train.experiment import score_agent
 from nm_gym.train.sensitivity import load_sensitivity
-from nm_gym.train.transfer import main, shipped_calibrations, shipped_transfers, transfer, transfer_file
+from nm_gym.train.transfer import format_summary, main, shipped_calibrations, shipped_transfers, transfer, transfer_file
 
 
 @pytest.fixture(scope="module")
@@ -118,6 +118,18 @@ def test_a_calibration_over_exponent_biases_runs_the_furthest_kept_probe_of_them
             CalibratedAgentPolicy(agent, 2, bad)
     with pytest.raises(NmGymError, match="calibration_probes"):
         agent.policy(0, (0.0, 0.3))
+
+
+def test_the_calibrated_summary_counts_the_exponent_offsets_each_seed_chose() -> None:
+    doc = json.loads(transfer_file("workspace", WORKSPACE_ID, task_set="workspace_test", calibrated=True).read_text())
+    biases = doc["calibration_exponent_biases"]
+    lines = [line for line in format_summary(doc).splitlines() if line.startswith("  seed ")]
+    assert len(lines) == len(doc["rows"]) and "at each of the base's exponent offsets" in format_summary(doc)
+    for line, row in zip(lines, doc["rows"], strict=True):
+        counts = line.split("exponent offsets chosen (tasks) ")[1]
+        chosen = [t["exponent_bias"] for t in row["tasks"]]
+        assert counts == ", ".join(f"{b:g}: {chosen.count(b)}" for b in biases)
+        assert sum(chosen.count(b) for b in biases) == row["n_tasks"]  # every task chose one of the offsets
 
 
 def test_the_torque_trim_steps_up_by_the_square_root_and_down_by_the_ratio_of_the_worst_joint() -> None:
