@@ -55,6 +55,7 @@ from nm_gym.train.config import (
     SB3Config,
     TrainConfig,
     config_from_dict,
+    exponent_in_range,
     read_json_file,
 )
 from nm_gym.train.envs import CLIP_OBS, NORM_EPSILON, make_benchmark_env
@@ -411,8 +412,7 @@ def check_exponent_biases(config: TrainConfig, biases: Sequence[float]) -> None:
             isinstance(b, (int, float))
             and not isinstance(b, bool)
             and math.isfinite(b)
-            and p + b + config.exponent_offset_min >= 0.0
-            and p + b + config.exponent_offset_max < 1.0
+            and exponent_in_range(p + b, config.exponent_offset_min, config.exponent_offset_max)
             for b in biases
         )
     )
@@ -507,15 +507,11 @@ class CalibratedAgentPolicy(TrimmedAgentPolicy):
         task = self.task_of(observation)
         key = task.key()
         if key not in self.trims:
-            best: tuple[float, float, float] | None = None  # (distance, trim, bias) of the furthest kept probe
-            fallback = None
-            for bias in self.exponent_biases:
-                trim, distance = self._calibrate(task, bias)
-                if fallback is None:
-                    fallback = (trim, bias)
-                if distance is not None and (best is None or distance > best[0]):
-                    best = (distance, trim, bias)
-            self.trims[key], self.biases[key] = (best[1], best[2]) if best is not None else fallback  # type: ignore[misc]
+            runs = [(bias, *self._calibrate(task, bias)) for bias in self.exponent_biases]  # (bias, trim, distance)
+            kept = [(b, t, d) for b, t, d in runs if d is not None]
+            # The furthest kept run (the first of equals), else the first bias's smallest trim.
+            bias, trim = max(kept, key=lambda run: run[2])[:2] if kept else runs[0][:2]
+            self.trims[key], self.biases[key] = trim, bias
         return self.trims[key], self.biases[key]
 
     def _calibrate(self, task: Task, bias: float = 0.0) -> tuple[float, float | None]:

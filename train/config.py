@@ -97,6 +97,16 @@ def _opt(
     return field(default=default, metadata=_meta(low=low, high=high, choices=choices, open_low=open_low))
 
 
+def exponent_in_range(p: float, offset_min: float, offset_max: float) -> bool:
+    """Whether the residual base's exponent ``p + e`` stays in [0, 1) for every offset ``e`` in [offset_min, offset_max]."""
+    return p + offset_min >= 0.0 and p + offset_max < 1.0
+
+
+def residual_actions(exponent_offset_min: float, exponent_offset_max: float) -> int:
+    """The residual agent's action size: 1 (the log gain), 2 with an exponent offset (either bound nonzero)."""
+    return 2 if (exponent_offset_min != 0.0 or exponent_offset_max != 0.0) else 1
+
+
 @dataclass
 class TrainConfig:
     """Settings every algorithm shares: the benchmark, the agent's action and observation, the constraint, bookkeeping."""
@@ -202,8 +212,8 @@ class TrainConfig:
                 )
             if self.nm_power_k is not None:
                 raise NmGymError(f"nm_power_k ({self.nm_power_k!r}) needs nm_power_p: NM-p*'s k goes with its own p")
-        if self.nm_power_p is not None and not (
-            self.nm_power_p + self.exponent_offset_min >= 0.0 and self.nm_power_p + self.exponent_offset_max < 1.0
+        if self.nm_power_p is not None and not exponent_in_range(
+            self.nm_power_p, self.exponent_offset_min, self.exponent_offset_max
         ):
             raise NmGymError(
                 f"the base's exponent p + e must stay in [0, 1): nm_power_p {self.nm_power_p!r} with exponent_offset_min "
@@ -230,7 +240,7 @@ class TrainConfig:
     @property
     def n_actions(self) -> int:
         """The agent's action size: 1 (the log gain), 2 with an exponent offset (``exponent_offset_min`` or ``_max`` nonzero)."""
-        return 2 if (self.exponent_offset_min != 0.0 or self.exponent_offset_max != 0.0) else 1
+        return residual_actions(self.exponent_offset_min, self.exponent_offset_max)
 
     @property
     def uses_cost(self) -> bool:

@@ -73,7 +73,7 @@ from nm_gym.params import EnvParams, rate_map
 from nm_gym.policies import NaturalMotionPower, check_ramp_floor, ramp_divided
 from nm_gym.rollout import make_env, rollout
 from nm_gym.tasks import Task
-from nm_gym.train.config import TrainConfig
+from nm_gym.train.config import TrainConfig, exponent_in_range, residual_actions
 
 N_BASE_FIELDS = len(OBS_INDEX)
 _DET_J = OBS_INDEX["det_j_scaled"]
@@ -367,14 +367,14 @@ class ResidualLaw:
                 f"need exponent_offset_min <= 0 <= exponent_offset_max and exponent_offset_step > 0; got "
                 f"{exponent_offset_min!r}, {exponent_offset_max!r}, {exponent_offset_step!r}"
             )
-        if not (p + exponent_offset_min >= 0.0 and p + exponent_offset_max < 1.0):
+        if not exponent_in_range(p, exponent_offset_min, exponent_offset_max):
             raise NmGymError(
                 f"the exponent p + e must stay in [0, 1): p {p!r}, e in [{exponent_offset_min!r}, {exponent_offset_max!r}]"
             )
         self.p, self.k, self.fraction = float(p), k, float(fraction)
         self.exponent_offset_min, self.exponent_offset_max = float(exponent_offset_min), float(exponent_offset_max)
         self.exponent_offset_step = float(exponent_offset_step)
-        self.n_actions = 2 if (self.exponent_offset_min != 0.0 or self.exponent_offset_max != 0.0) else 1
+        self.n_actions = residual_actions(self.exponent_offset_min, self.exponent_offset_max)
         self.log_gain_step, self.log_gain_min, self.log_gain_max = (
             float(log_gain_step),
             float(log_gain_min),
@@ -467,11 +467,7 @@ class ResidualLaw:
         Raises:
             NmGymError: ``p + bias`` plus the offset's range leaves [0, 1), or a non-finite bias.
         """
-        if not (
-            math.isfinite(bias)
-            and self.p + bias + self.exponent_offset_min >= 0.0
-            and self.p + bias + self.exponent_offset_max < 1.0
-        ):
+        if not (math.isfinite(bias) and exponent_in_range(self.p + bias, self.exponent_offset_min, self.exponent_offset_max)):
             raise NmGymError(
                 f"the exponent p + e + bias must stay in [0, 1): p {self.p!r}, e in [{self.exponent_offset_min!r}, "
                 f"{self.exponent_offset_max!r}], bias {bias!r}"

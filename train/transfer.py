@@ -32,7 +32,7 @@ from nm_gym.benchmarks import BENCHMARK_IDS, FAMILY_IDS, held_out_sets, reported
 from nm_gym.errors import NmGymError, int_argument
 from nm_gym.outputs import check_output_file, refuse_existing, results_unchanged, write_results
 from nm_gym.progress import progress_bar
-from nm_gym.train.agent import AGENTS_DIR, MAX_CALIBRATION_PROBES, check_exponent_biases, load_agent
+from nm_gym.train.agent import AGENTS_DIR, MAX_CALIBRATION_PROBES
 from nm_gym.train.config import read_json_file
 from nm_gym.train.experiment import (
     DEFAULT_REPS,
@@ -121,8 +121,6 @@ def transfer(
     with progress_bar(total=len(source["rows"]), desc=f"{set_name} on {env_id}", unit="seed", enabled=progress) as bar:
         for row in source["rows"]:
             agent_dir = agents_dir / set_name / str(row["agent"])
-            if calibration_probes:  # every seed's own base: its exponent biases keep it in [0, 1), or the refusal
-                check_exponent_biases(load_agent(agent_dir).config, biases)
             report = score_agent(
                 agent_dir, env_id, task_set, calibration_probes=calibration_probes, exponent_biases=biases
             )
